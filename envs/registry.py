@@ -1,0 +1,99 @@
+"""One factory for every task/model combination: :func:`make`.
+
+>>> import envs
+>>> env = envs.make("waypoint", model="bluerov2_4dof", batch_size=[256])
+>>> td = env.rollout(10)
+
+Model options (``frame=``, ``parameters=``, ``disturbance=``, ``current=``,
+...) and task options (``preset=``, ``reward=``, ``max_steps=``, ...) are
+both passed as keyword overrides; each goes to whichever accepts it, and a
+keyword neither accepts is an error that names it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from typing import Callable, Sequence
+
+import torch
+
+from .tasks.waypoint import WaypointEnv
+from .vehicles.base import VehicleModel
+from .vehicles.bluerov2_4dof import BlueROV2_4DOF
+from .vehicles.bluerov2_6dof import BlueROV2_6DOF
+
+__all__ = ["make", "make_model", "MODELS", "TASKS", "list_models", "list_tasks"]
+
+#: vehicle model name -> class (a frozen dataclass of its options)
+MODELS: dict[str, type[VehicleModel]] = {
+    BlueROV2_4DOF.name: BlueROV2_4DOF,
+    BlueROV2_6DOF.name: BlueROV2_6DOF,
+}
+#: task name -> env class taking ``(model, batch_size, device, **options)``
+TASKS: dict[str, Callable[..., object]] = {
+    "waypoint": WaypointEnv,
+}
+
+
+def list_models() -> list[str]:
+    return sorted(MODELS)
+
+
+def list_tasks() -> list[str]:
+    return sorted(TASKS)
+
+
+def _model_options(cls) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls) if f.init}
+
+
+def make_model(model: str | VehicleModel = "bluerov2_4dof", **options) -> VehicleModel:
+    """A vehicle model by name with its dataclass options."""
+    if isinstance(model, VehicleModel):
+        if options:
+            return dataclasses.replace(model, **options)
+        return model
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; known: {list_models()}")
+    cls = MODELS[model]
+    unknown = set(options) - _model_options(cls)
+    if unknown:
+        raise ValueError(f"model {model!r} has no option(s) {sorted(unknown)}; options: {sorted(_model_options(cls))}")
+    return cls(**options)
+
+
+def make(
+    task: str = "waypoint",
+    *,
+    model: str | VehicleModel = "bluerov2_4dof",
+    batch_size: Sequence[int] | int = (1,),
+    device: torch.device | str | None = None,
+    **overrides,
+):
+    """Build the TorchRL env for ``task`` on ``model``.
+
+    Args:
+        task: a name in :data:`TASKS` (``"waypoint"``).
+        model: a name in :data:`MODELS` or a model instance.
+        batch_size: vehicles stepped together (int or shape).
+        device: ``"cpu"``, ``"cuda"``, ...
+        **overrides: model options and task options (see module docstring).
+    """
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {list_tasks()}")
+    if isinstance(batch_size, int):
+        batch_size = (batch_size,)
+    cls = MODELS.get(model) if isinstance(model, str) else type(model)
+    if cls is None:
+        raise ValueError(f"unknown model {model!r}; known: {list_models()}")
+    model_keys = _model_options(cls)
+    task_keys = set(inspect.signature(TASKS[task].__init__).parameters) - {"self", "model", "batch_size", "device"}
+    unknown = set(overrides) - model_keys - task_keys
+    if unknown:
+        raise ValueError(
+            f"unknown option(s) {sorted(unknown)} for task {task!r} on model {cls.name!r}; "
+            f"model options: {sorted(model_keys)}; task options: {sorted(task_keys)}"
+        )
+    vehicle = make_model(model, **{k: v for k, v in overrides.items() if k in model_keys})
+    return TASKS[task](vehicle, batch_size, device, **{k: v for k, v in overrides.items() if k in task_keys})

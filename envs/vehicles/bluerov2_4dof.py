@@ -1,0 +1,153 @@
+"""The report's identified 4-DOF BlueROV2 model (SPEC B1), batched.
+
+Source: the BlueROV2 hydrobatics report (``shared/seeds/001_…``) and its public
+repository (``bluerov2_gym/envs/core/dynamics.py``), restated in SPEC §B1.
+The coefficients come from a system identification shared with the report's
+authors; they are per-unit-mass accelerations, so the model has no mass.
+
+State ``[..., 8]``: ``[x, y, z, θ, vx, vy, vz, ω]``
+
+* ``x, y, z`` (m): position in the report's world frame. The report never
+  says whether z is up or down; a positive heave command drives z positive
+  (``b_vz > 0``). World bounds are ±15 m in x, y and ±10 m in z.
+* ``θ`` (rad): heading, *not* wrapped (the report integrates it freely).
+* ``vx, vy, vz`` (m/s): surge, sway, heave velocity in the body frame.
+* ``ω`` (rad/s): yaw rate.
+
+Action ``[..., 4]``: ``w = [w_x, w_y, w_z, w_ω]`` = surge, sway, heave, yaw,
+each in ``[-1, 1]`` (normalised PWM 1000–2000 µs). The report lists its
+channels as surge, yaw, heave, sway; the dynamics use this order.
+
+Integration: explicit Euler at ``dt = 0.1 s``, every right-hand side taken at
+the old state (exactly as the repository's ``Dynamics.step``)::
+
+    x += (vx cosθ − vy sinθ) dt        y += (vx sinθ + vy cosθ) dt
+    z += vz dt                         θ += ω dt
+    vx += (a_vx vx + a_vx2 vx|vx| + a_vyw vy ω + b_vx w_x + d_x) dt
+    vy += (a_vy vy + a_vy2 vy|vy| + a_vwx vx ω + b_vy w_y + d_y) dt
+    vz += (a_vz vz + a_vz2 vz|vz|              + b_vz w_z + d_z) dt
+    ω  += (a_vw ω  + a_vw2 ω|ω|   + a_vxy vx vy + b_vw w_ω + d_ω) dt
+
+``d ~ N(mean, cov)`` is drawn every step (the repository's
+``scipy.stats.multivariate_normal(...).rvs()``); here as ``mean + L z`` with
+``L`` the Cholesky factor of ``cov`` and ``z`` standard normal from the task
+env's generator. With ``disturbance=False`` d = 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar, Sequence
+
+import torch
+from tensordict import TensorDict
+
+from .base import VehicleModel
+
+__all__ = ["BlueROV2_4DOF", "REPORT_COEFFICIENTS", "DISTURBANCE_MEAN", "DISTURBANCE_COV"]
+
+#: Identified coefficients, SPEC B1 (report repository, ``Dynamics.params``).
+#: Units: ``a_v*`` 1/s, ``a_v*2`` 1/m (1/rad for ω), cross terms 1/rad (vy ω, vx ω) and
+#: 1/m (vx vy), ``b_v*`` m/s² (rad/s² for yaw) per unit command.
+REPORT_COEFFICIENTS: dict[str, float] = {
+    "a_vx": -0.5265, "a_vy": -0.5357, "a_vz": -1.0653, "a_vw": -4.2579,
+    "a_vx2": -1.1984, "a_vy2": -5.1626, "a_vz2": -1.7579e-5, "a_vw2": -2.4791e-8,
+    "a_vyw": -0.5350, "a_vwx": -1.2633, "a_vxy": -0.9808,
+    "b_vx": 1.2810, "b_vy": 0.9512, "b_vz": 0.7820, "b_vw": 2.6822,
+}
+#: Disturbance mean (m/s², m/s², m/s², rad/s²), SPEC B1.
+DISTURBANCE_MEAN = (-0.01461447, -0.02102184, -0.00115958, 0.05391866)
+#: Disturbance covariance, SPEC B1.
+DISTURBANCE_COV = (
+    (2.89596342e-2, 5.90296868e-3, -4.22672521e-5, -6.38837738e-3),
+    (5.90296868e-3, 2.05937494e-2, 8.59805304e-5, 2.92258483e-3),
+    (-4.22672521e-5, 8.59805304e-5, 2.44296056e-3, 1.64117342e-3),
+    (-6.38837738e-3, 2.92258483e-3, 1.64117342e-3, 3.71338116e-1),
+)
+
+
+@dataclass(frozen=True)
+class BlueROV2_4DOF(VehicleModel):
+    """The report's 4-DOF model (module docstring gives equations and sources).
+
+    Args:
+        disturbance: draw the identified multivariate-normal disturbance every
+            step (True, the report's setting) or not.
+        dt: Euler step and control period (s); the report's 0.1 s. The
+            coefficients were identified at this step, so change it only to
+            study the integrator.
+    """
+
+    disturbance: bool = True
+    dt: float = 0.1
+
+    name: ClassVar[str] = "bluerov2_4dof"
+    state_dim: ClassVar[int] = 8
+    action_names: ClassVar[tuple[str, ...]] = ("surge", "sway", "heave", "yaw")
+    motion_feature_names: ClassVar[tuple[str, ...]] = ("vx", "vy", "vz", "omega")
+    vertical: ClassVar[str] = "z along positive heave command (report's frame)"
+    heave_sign: ClassVar[float] = 1.0
+
+    def __post_init__(self):
+        if not (math.isfinite(self.dt) and 0.0 < self.dt <= 1.0):
+            raise ValueError(f"bluerov2_4dof: dt must be in (0, 1] s, got {self.dt!r}")
+
+    @property
+    def noise_dim(self) -> int:  # type: ignore[override]
+        return 4 if self.disturbance else 0
+
+    def default_params(self, batch_shape: Sequence[int], device=None, dtype=torch.float32) -> TensorDict:
+        c = REPORT_COEFFICIENTS
+        batch_shape = tuple(batch_shape)
+
+        def vec(*values):
+            return torch.tensor(values, device=device, dtype=dtype).expand(*batch_shape, len(values)).clone()
+
+        chol = torch.linalg.cholesky(torch.tensor(DISTURBANCE_COV, dtype=torch.float64)).to(device=device, dtype=dtype)
+        return TensorDict(
+            {
+                # [vx, vy, vz, ω] linear damping (1/s)
+                "lin": vec(c["a_vx"], c["a_vy"], c["a_vz"], c["a_vw"]),
+                # [vx, vy, vz, ω] quadratic damping
+                "quad": vec(c["a_vx2"], c["a_vy2"], c["a_vz2"], c["a_vw2"]),
+                # cross couplings [a_vyw (vy ω → vx), a_vwx (vx ω → vy), a_vxy (vx vy → ω)]
+                "cross": vec(c["a_vyw"], c["a_vwx"], c["a_vxy"]),
+                # control effectiveness [b_vx, b_vy, b_vz, b_vw]
+                "gain": vec(c["b_vx"], c["b_vy"], c["b_vz"], c["b_vw"]),
+                "dist_mean": vec(*DISTURBANCE_MEAN),
+                "dist_chol": chol.expand(*batch_shape, 4, 4).clone(),
+            },
+            batch_size=batch_shape,
+            device=device,
+        )
+
+    def initial_state(self, position, yaw, velocity=None):
+        vel = torch.zeros_like(position[..., :1]).expand(*position.shape[:-1], 4) if velocity is None else velocity
+        return torch.cat((position, yaw.unsqueeze(-1), vel), -1)
+
+    def position(self, state):
+        return state[..., 0:3]
+
+    def yaw(self, state):
+        return state[..., 3]
+
+    def motion_features(self, state):
+        return state[..., 4:8]
+
+    def step(self, state, action, params, noise=None):
+        theta = state[..., 3]
+        vel = state[..., 4:8]
+        vx, vy, vz, om = vel.unbind(-1)
+        c, s = torch.cos(theta), torch.sin(theta)
+        dt = self.dt
+        pos_rate = torch.stack((vx * c - vy * s, vx * s + vy * c, vz, om), -1)
+        cross = params["cross"]
+        zero = torch.zeros_like(vx)
+        coupling = torch.stack((cross[..., 0] * vy * om, cross[..., 1] * vx * om, zero, cross[..., 2] * vx * vy), -1)
+        acc = params["lin"] * vel + params["quad"] * vel * vel.abs() + coupling + params["gain"] * action
+        if self.disturbance:
+            if noise is None:
+                raise ValueError("bluerov2_4dof: disturbance=True needs `noise` ([..., 4] standard normal)")
+            acc = acc + params["dist_mean"] + (params["dist_chol"] @ noise.unsqueeze(-1)).squeeze(-1)
+        return torch.cat((state[..., 0:4] + pos_rate * dt, vel + acc * dt), -1)

@@ -1,0 +1,315 @@
+"""Fossen 6-DOF BlueROV2 model with ArduSub mixing and T200 thrusters, batched.
+
+Equations of motion (Fossen 2021, eq. 6.3 and §10.3 for currents), body
+frame about the centre of gravity (CG)::
+
+    M_RB ν̇ + C_RB(ν) ν + M_A ν̇_r + C_A(ν_r) ν_r + D(ν_r) ν_r + g(η) = τ
+    ṗ = R(q) v,   q̇ = ½ q ⊗ [0, ω]
+
+* State ``[..., 13]``: ``[x, y, z, qw, qx, qy, qz, u, v, w, p, q, r]``:
+  position in NED (m, z down), unit attitude quaternion body->NED, body
+  linear velocity ``v = [u, v, w]`` (m/s) and angular rate ``ω = [p, q, r]``
+  (rad/s). A quaternion rather than Euler angles so that hydrobatics (a full
+  roll or loop) never meets the pitch singularity.
+* ``ν_r = ν − [R(q)ᵀ v_c, 0]`` with ``v_c`` the ocean current (NED, m/s,
+  constant and irrotational), so ``ν̇_c = [−ω × R(q)ᵀ v_c, 0]``.
+* The body origin is the CG (as von Benzon et al. 2022), so ``M_RB =
+  diag(m, m, m, Ix, Iy, Iz)`` and, with diagonal added mass, ``M`` is diagonal;
+  ``C_RB(ν)ν = [m ω×v, ω×(I ω)]``, ``C_A(ν_r)ν_r = [ω×(A₁v_r), v_r×(A₁v_r) +
+  ω×(A₂ω)]`` — the vector form of Fossen's ``m2c`` (tests compare the two).
+* ``D(ν_r) = D_L + D_NL |ν_r|`` (diagonal).
+* ``g(η) = [−(W−B) R(q)ᵀe₃, B r_b × R(q)ᵀe₃]`` with ``W = m g``,
+  ``B = ρ g ∇`` and ``r_b`` the centre of buoyancy relative to the CG.
+* ``τ = thrust_scale · B_alloc F(out)`` with motor outputs ``out`` from
+  ArduSub's mixer (``action_mode="pilot"``) or given directly
+  (``action_mode="thrusters"``), see :mod:`envs.vehicles.thrusters`.
+
+Integration: classical RK4, ``substeps`` steps per control period ``dt``
+(default 0.1 s / 2 = 0.05 s, an internal rate of 20 Hz; the fastest
+closed-loop time constants of this vehicle are ~0.1 s at full spin), thrust
+held constant over the control period (zero-order hold, as ArduSub's
+outputs are), quaternion renormalised after every sub-step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import ClassVar, Sequence
+
+import torch
+from tensordict import TensorDict
+
+from ..gnc import cross, euler_to_quat, quat_kinematics, quat_rotate, quat_rotate_inverse, quat_to_euler
+from .base import VehicleModel
+from .thrusters import FRAMES, THRUST_CURVES, mix
+
+__all__ = ["BlueROV2_6DOF", "PARAMETER_SETS", "GRAVITY"]
+
+GRAVITY = 9.81  # m/s²
+
+
+@dataclass(frozen=True)
+class ParameterSet:
+    """Physical parameters of one BlueROV2 identification (SI units)."""
+
+    source: str
+    mass: float  # kg
+    volume: float  # m³, displaced volume ∇
+    inertia: tuple[float, float, float]  # kg·m², (Ix, Iy, Iz) about the CG
+    cob: tuple[float, float, float]  # m, centre of buoyancy relative to CG (body, z down)
+    added_mass: tuple[float, ...]  # kg, kg·m²: −(X_u̇, Y_v̇, Z_ẇ, K_ṗ, M_q̇, N_ṙ)
+    linear_damping: tuple[float, ...]  # N·s/m, N·m·s/rad: −(X_u, Y_v, Z_w, K_p, M_q, N_r)
+    quadratic_damping: tuple[float, ...]  # N·s²/m², N·m·s²/rad²: −(X_u|u|, …)
+    rho: float = 1025.0  # kg/m³, sea water
+
+
+_VB = dict(
+    mass=13.5, volume=0.0134, inertia=(0.26, 0.23, 0.37), cob=(0.0, 0.0, -0.01),
+)
+PARAMETER_SETS: dict[str, ParameterSet] = {
+    # von Benzon et al. 2022, JMSE 10(12) 1898, Table A1 (BlueROV2 Heavy).
+    "von_benzon_2022": ParameterSet(
+        source="von Benzon et al. 2022, 'An Open-Source Benchmark Simulator: Control of a BlueROV2 Underwater Robot', JMSE, Table A1",
+        added_mass=(6.36, 7.12, 18.68, 0.189, 0.135, 0.222),
+        linear_damping=(13.7, 0.0, 33.0, 0.0, 0.8, 0.0),
+        quadratic_damping=(141.0, 217.0, 190.0, 1.19, 0.47, 1.50),
+        **_VB,
+    ),
+    # Wu 2018 (Flinders MEng thesis, identified on a BlueROV2 Heavy), also used
+    # by MarineGym. Wu gives m ≈ 10–11.5 kg and no volume/inertia/CoB: we take
+    # m = 11.5 kg, von Benzon's inertia and CoB, and the volume that keeps von
+    # Benzon's buoyancy-to-weight ratio (ρ∇/m = 1025·0.0134/13.5).
+    "wu_2018": ParameterSet(
+        source="Wu 2018, Flinders University MEng thesis (BlueROV2 Heavy identification); mass/volume/inertia see comment",
+        mass=11.5,
+        volume=11.5 * 0.0134 / 13.5,
+        inertia=_VB["inertia"],
+        cob=_VB["cob"],
+        added_mass=(5.5, 12.7, 14.57, 0.12, 0.12, 0.12),
+        linear_damping=(4.03, 6.22, 5.18, 0.07, 0.07, 0.07),
+        quadratic_damping=(18.18, 21.66, 36.99, 1.55, 1.55, 1.55),
+    ),
+}
+
+ACTION_MODES = ("pilot", "thrusters")
+
+
+@dataclass(frozen=True)
+class BlueROV2_6DOF(VehicleModel):
+    """Fossen 6-DOF BlueROV2 (equations and sources in the module docstring).
+
+    Args:
+        frame: ``"vectored"`` (standard, 6 thrusters; pilot axes forward,
+            lateral, throttle, yaw) or ``"vectored_6dof"`` (Heavy, 8
+            thrusters; adds roll, pitch).
+        parameters: ``"von_benzon_2022"`` (default) or ``"wu_2018"``.
+        action_mode: ``"pilot"`` (ArduSub pilot axes mixed as ArduSub does) or
+            ``"thrusters"`` (one output in [-1, 1] per thruster).
+        thrust_curve: ``"von_benzon_2022"`` or ``"ardusub_sitl"``.
+        current: ocean current in NED (m/s), the default for every element;
+            per-element values live in the params under ``"current"``.
+        dt: control period (s). substeps: RK4 steps per period.
+    """
+
+    frame: str = "vectored"
+    parameters: str = "von_benzon_2022"
+    action_mode: str = "pilot"
+    thrust_curve: str = "von_benzon_2022"
+    current: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    dt: float = 0.1
+    substeps: int = 2
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    name: ClassVar[str] = "bluerov2_6dof"
+    state_dim: ClassVar[int] = 13
+    motion_feature_names: ClassVar[tuple[str, ...]] = ("u", "v", "w", "p", "q", "r", "gx", "gy", "gz")
+
+    def __post_init__(self):
+        for value, known, what in (
+            (self.frame, FRAMES, "frame"),
+            (self.parameters, PARAMETER_SETS, "parameters"),
+            (self.action_mode, ACTION_MODES, "action_mode"),
+            (self.thrust_curve, THRUST_CURVES, "thrust_curve"),
+        ):
+            if value not in known:
+                raise ValueError(f"bluerov2_6dof: unknown {what} {value!r}; known: {sorted(known)}")
+        if not (math.isfinite(self.dt) and 0.0 < self.dt <= 1.0):
+            raise ValueError(f"bluerov2_6dof: dt must be in (0, 1] s, got {self.dt!r}")
+        if not (isinstance(self.substeps, int) and 1 <= self.substeps <= 100):
+            raise ValueError(f"bluerov2_6dof: substeps must be an int in [1, 100], got {self.substeps!r}")
+        if len(self.current) != 3 or not all(math.isfinite(c) and abs(c) <= 5.0 for c in self.current):
+            raise ValueError(f"bluerov2_6dof: current must be 3 finite NED components within ±5 m/s, got {self.current!r}")
+
+    # ------------------------------------------------------------------ shapes
+    @property
+    def frame_spec(self):
+        return FRAMES[self.frame]
+
+    @property
+    def action_names(self) -> tuple[str, ...]:  # type: ignore[override]
+        if self.action_mode == "thrusters":
+            return tuple(f"thruster{i + 1}" for i in range(self.frame_spec.n_thrusters))
+        return self.frame_spec.axes
+
+    # -------------------------------------------------------------- parameters
+    def default_params(self, batch_shape: Sequence[int], device=None, dtype=torch.float32) -> TensorDict:
+        p = PARAMETER_SETS[self.parameters]
+        batch_shape = tuple(batch_shape)
+
+        def vec(values):
+            values = tuple(values) if isinstance(values, (tuple, list)) else (values,)
+            t = torch.tensor(values, device=device, dtype=dtype).expand(*batch_shape, len(values)).clone()
+            return t
+
+        return TensorDict(
+            {
+                "mass": vec(p.mass).squeeze(-1),
+                "volume": vec(p.volume).squeeze(-1),
+                "rho": vec(p.rho).squeeze(-1),
+                "inertia": vec(p.inertia),
+                "cob": vec(p.cob),
+                "added_mass": vec(p.added_mass),
+                "linear_damping": vec(p.linear_damping),
+                "quadratic_damping": vec(p.quadratic_damping),
+                "current": vec(self.current),
+                "thrust_scale": vec(1.0).squeeze(-1),  # dimensionless, for domain randomisation
+            },
+            batch_size=batch_shape,
+            device=device,
+        )
+
+    def mass_matrix(self, params: TensorDict) -> torch.Tensor:
+        """Full ``M = M_RB + M_A`` ``[..., 6, 6]`` (diagonal for a CG origin)."""
+        m = params["mass"].unsqueeze(-1)
+        diag = torch.cat((m.expand(*m.shape[:-1], 3), params["inertia"]), -1) + params["added_mass"]
+        return torch.diag_embed(diag)
+
+    # -------------------------------------------------------------- kinematics
+    def initial_state(self, position, yaw, velocity=None):
+        zero = torch.zeros_like(yaw)
+        q = euler_to_quat(torch.stack((zero, zero, yaw), -1))
+        nu = torch.zeros_like(position[..., :1]).expand(*position.shape[:-1], 6) if velocity is None else velocity
+        return torch.cat((position, q, nu), -1)
+
+    def position(self, state):
+        return state[..., 0:3]
+
+    def euler(self, state):
+        """``[..., 3]`` roll, pitch, yaw (rad)."""
+        return quat_to_euler(state[..., 3:7])
+
+    def yaw(self, state):
+        w, x, y, z = state[..., 3:7].unbind(-1)
+        return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+    def motion_features(self, state):
+        q = state[..., 3:7]
+        e3 = torch.zeros_like(q[..., 1:])
+        e3[..., 2] = 1.0
+        gravity_body = quat_rotate_inverse(q, e3)  # R(q)ᵀ e₃: "down" seen in the body frame
+        return torch.cat((state[..., 7:13], gravity_body), -1)
+
+    # ------------------------------------------------------------------ forces
+    def _constants(self, device, dtype):
+        key = (device, dtype)
+        if key not in self._cache:
+            frame = self.frame_spec
+            self._cache[key] = (
+                frame.allocation().to(device=device, dtype=dtype),
+                frame.axis_matrix().to(device=device, dtype=dtype),
+            )
+        return self._cache[key]
+
+    def thruster_outputs(self, action: torch.Tensor) -> torch.Tensor:
+        """Motor outputs ``[..., n_thrusters]`` in [-1, 1] for an action."""
+        if self.action_mode == "thrusters":
+            return action.clamp(-1.0, 1.0)
+        _, axis_matrix = self._constants(action.device, action.dtype)
+        return mix(action, self.frame_spec, axis_matrix)
+
+    def generalized_force(self, action: torch.Tensor, params: TensorDict) -> torch.Tensor:
+        """``τ [..., 6]`` (N, N·m) for an action held over the control period."""
+        allocation, _ = self._constants(action.device, action.dtype)
+        forces = THRUST_CURVES[self.thrust_curve](self.thruster_outputs(action))
+        return (forces @ allocation.T) * params["thrust_scale"].unsqueeze(-1)
+
+    def derivative(self, state: torch.Tensor, tau: torch.Tensor, params: TensorDict) -> torch.Tensor:
+        """``ẋ [..., 13]`` for state ``x [..., 13]`` under generalised force ``tau [..., 6]``."""
+        pre = self._precompute(params)
+        xdot = self._derivative_t(state.movedim(-1, 0).contiguous(), tau.movedim(-1, 0).contiguous(), pre)
+        return xdot.movedim(0, -1)
+
+    def _derivative_t(self, x: torch.Tensor, tau: torch.Tensor, pre: dict) -> torch.Tensor:
+        # Component-first layout: x [13, ...], tau [6, ...], every entry of
+        # ``pre`` [k, ...]. Rows are contiguous, so each elementwise op is one
+        # long loop (on [..., 3] slices torch iterates 3 elements at a time,
+        # measured 5-8x slower on CPU).
+        q = x[3:7]
+        v, w = x[7:10], x[10:13]
+        pos_dot = quat_rotate(q, v, dim=0)
+        q_dot = quat_kinematics(q, w, dim=0)
+        down = quat_rotate_inverse(q, pre["e3"], dim=0)  # R(q)ᵀ e₃
+        A1 = pre["A1"]
+        if pre["has_current"]:
+            vc = quat_rotate_inverse(q, pre["current"], dim=0)  # current in the body frame
+            vr = v - vc
+            current_term = A1 * cross(w, vc, dim=0)  # − M_A ν̇_c with ν̇_c = −ω × v_c(body)
+        else:
+            vr, current_term = v, 0.0
+        A1vr = A1 * vr
+        nu_r = torch.cat((vr, w), 0)
+        damping = (pre["DL"] + pre["DQ"] * nu_r.abs()) * nu_r
+        force = (
+            tau[:3]
+            - cross(w, pre["m"] * v + A1vr, dim=0)  # C_RB + C_A, translational rows
+            - damping[:3]
+            + pre["W_minus_B"] * down
+            - current_term
+        )
+        moment = (
+            tau[3:]
+            - cross(w, pre["I_A2"] * w, dim=0)  # ω×(I ω) + ω×(A₂ ω)
+            - cross(vr, A1vr, dim=0)  # Munk moment
+            - damping[3:]
+            - pre["B"] * cross(pre["cob"], down, dim=0)
+        )
+        nu_dot = torch.cat((force, moment), 0) * pre["Minv"]
+        return torch.cat((pos_dot, q_dot, nu_dot), 0)
+
+    def _precompute(self, params: TensorDict) -> dict:
+        """Per-element constants of one control period, component-first ``[k, ...]``."""
+
+        def t(x):
+            return x.movedim(-1, 0).contiguous()
+
+        m = params["mass"].unsqueeze(0)
+        added = t(params["added_mass"])
+        inertia = t(params["inertia"])
+        M = torch.cat((m.expand(3, *m.shape[1:]), inertia), 0) + added
+        B = params["rho"].unsqueeze(0) * params["volume"].unsqueeze(0) * GRAVITY
+        e3 = torch.zeros_like(inertia)
+        e3[2] = 1.0
+        return {
+            "m": m, "A1": added[:3], "I_A2": inertia + added[3:], "Minv": 1.0 / M,
+            "DL": t(params["linear_damping"]), "DQ": t(params["quadratic_damping"]),
+            "W_minus_B": m * GRAVITY - B, "B": B, "cob": t(params["cob"]), "current": t(params["current"]), "e3": e3,
+            # one host sync per control period; skips 3 cross products per RK4 stage in still water
+            "has_current": bool(params["current"].any()),
+        }
+
+    def step(self, state, action, params, noise=None):
+        tau = self.generalized_force(action, params).movedim(-1, 0).contiguous()
+        pre = self._precompute(params)
+        h = self.dt / self.substeps
+        x = state.movedim(-1, 0).contiguous()
+        f = self._derivative_t
+        for _ in range(self.substeps):
+            k1 = f(x, tau, pre)
+            k2 = f(x + (0.5 * h) * k1, tau, pre)
+            k3 = f(x + (0.5 * h) * k2, tau, pre)
+            k4 = f(x + h * k3, tau, pre)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            q = x[3:7]
+            x = torch.cat((x[:3], q * (q * q).sum(0, keepdim=True).rsqrt(), x[7:]), 0)
+        return x.movedim(0, -1)

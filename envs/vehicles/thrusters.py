@@ -1,0 +1,189 @@
+"""BlueROV2 thruster layout, ArduSub's motor mixing and the T200 thrust curve.
+
+Everything here is batched torch over a leading ``[...]`` shape.
+
+Pilot axes (ArduSub's ``AP_Motors6DOF`` inputs, SPEC D2 / ARDUSUB.md), each in
+``[-1, 1]``: ``forward`` (+ ahead), ``lateral`` (+ starboard), ``throttle``
+(bidirectional, + **up**, i.e. ``2·(thr − 0.5)`` of ArduSub's 0..1 throttle),
+``yaw`` (+ clockwise seen from above, +ψ in NED), and on the Heavy frame
+``roll`` (+ starboard down) and ``pitch`` (+ nose up). These are the
+``norm_input()`` values ArduSub's MANUAL mode hands to the motor library; a
+MAVLink ``MANUAL_CONTROL`` of ±1000 reaches ±1 with ``JS_GAIN = 1``.
+
+Mixing, as ``AP_Motors6DOF::output_armed_stabilizing`` (ArduSub 4.x; read by
+this project from ArduPilot's source, see ARDUSUB.md for the factor table):
+
+* ``vectored`` (6 thrusters): ``out_i = clamp(R_i r + P_i p + Y_i y + T_i t +
+  F_i f + L_i l, −1, 1)`` with forward/vertical decoupling: on the four
+  horizontal motors whose coupling direction matches the sign of ``f``, ``f``
+  is limited to ``±max(0, 1 − k|t|)``, ``k = MOT_FV_CPLNG_K = 1``.
+* ``vectored_6dof`` (Heavy, 8 thrusters): roll/pitch/throttle and
+  yaw/forward/lateral are two groups; each group's per-motor sums are divided
+  by their largest magnitude when that exceeds 1, then added and clamped.
+
+Not modelled: ArduSub's throttle low-pass filter, battery current limiting,
+``MOT_n_DIRECTION`` reversal (a wiring detail that cancels in the physics).
+
+Thrust: motor output ``out ∈ [−1, 1]`` (PWM ``1500 + 400·out`` µs) -> force
+along the thruster's axis. Default curve: von Benzon et al. 2022 (JMSE,
+Table A1) ``F(V) = −140.3V⁹ + 389.9V⁷ − 404.1V⁵ + 176.0V³ + 8.9V`` N
+(≈ 30.4 N at |V| = 1), with the T200 dead band 1472–1528 µs at 16 V (Blue
+Robotics test data, SPEC D1) i.e. ``|out| < 0.07`` gives no thrust, and
+saturation at ``|out| = 1``. Alternative: ArduSub's own SITL sub,
+``F = 51.48·out·|out|`` N with dead band 1475–1525 µs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, ClassVar
+
+import torch
+
+__all__ = ["Frame", "FRAMES", "ThrustCurve", "THRUST_CURVES", "mix", "thrust"]
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A thruster frame: ArduSub factor table plus the geometry it implies.
+
+    ``factors[i] = (roll, pitch, yaw, throttle, forward, lateral)`` for motor
+    ``i+1`` (ArduSub's ``add_motor_raw_6dof`` order). ``positions[i]`` (m, body
+    frame about the centre of gravity) and ``directions[i]`` (unit vector, body
+    frame) give the force of a positive motor output. The directions follow
+    from the factors: a positive output pushes along ``(F_i, L_i, −T_i)``
+    normalised (throttle + is up = −z body), which is what makes ArduSub's table
+    produce the intended body force; the real vehicle reaches the same by its
+    propeller handedness and ``MOT_n_DIRECTION``.
+    """
+
+    name: str
+    axes: tuple[str, ...]
+    factors: tuple[tuple[float, ...], ...]
+    positions: tuple[tuple[float, float, float], ...]
+    fv_coupling: tuple[float, ...] | None
+    group_normalise: bool
+
+    AXIS_ORDER: ClassVar[tuple[str, ...]] = ("roll", "pitch", "yaw", "throttle", "forward", "lateral")
+
+    @property
+    def n_thrusters(self) -> int:
+        return len(self.factors)
+
+    def directions(self) -> torch.Tensor:
+        f = torch.tensor(self.factors, dtype=torch.float64)
+        d = torch.stack((f[:, 4], f[:, 5], -f[:, 3]), -1)
+        return d / d.norm(dim=-1, keepdim=True)
+
+    def allocation(self) -> torch.Tensor:
+        """``B [6, n]``: generalised force ``τ = B F`` for thruster forces ``F [n]`` (N)."""
+        d = self.directions()
+        r = torch.tensor(self.positions, dtype=torch.float64)
+        return torch.cat((d, torch.linalg.cross(r, d)), -1).T.contiguous()
+
+    def axis_matrix(self) -> torch.Tensor:
+        """``A [n_axes, n]``: factor of each action axis (in ``self.axes`` order) per motor."""
+        f = torch.tensor(self.factors, dtype=torch.float64)
+        return torch.stack([f[:, self.AXIS_ORDER.index(a)] for a in self.axes], 0)
+
+
+# Horizontal thrusters: ±0.156 m x, ±0.111 m y, giving the 0.1888 m yaw arm of
+# SPEC D1 (0.707·(0.156 + 0.111)); mounted in the plane of the CG (z = 0, the
+# literature gives no offset we could source). M1 front-right, M2 front-left,
+# M3 rear-right, M4 rear-left, as the factor table implies.
+_H = ((0.156, 0.111, 0.0), (0.156, -0.111, 0.0), (-0.156, 0.111, 0.0), (-0.156, -0.111, 0.0))
+_HF = ((0, 0, 1, 0, -1, 1), (0, 0, -1, 0, -1, -1), (0, 0, -1, 0, 1, 1), (0, 0, 1, 0, 1, -1))
+
+FRAMES: dict[str, Frame] = {
+    # Standard BlueROV2, SUB_FRAME_VECTORED. Verticals: roll arm ±0.218 m,
+    # pitch arm −0.12 m (SPEC D1): x = 0.12 m, y = ±0.218 m.
+    "vectored": Frame(
+        name="vectored",
+        axes=("forward", "lateral", "throttle", "yaw"),
+        factors=_HF + ((1, 0, 0, -1, 0, 0), (-1, 0, 0, -1, 0, 0)),
+        positions=_H + ((0.12, 0.218, 0.0), (0.12, -0.218, 0.0)),
+        fv_coupling=(-1, -1, 1, 1, 0, 0),
+        group_normalise=False,
+    ),
+    # BlueROV2 Heavy, SUB_FRAME_VECTORED_6DOF: four verticals at (±0.12, ±0.218) m.
+    # M5 front-right, M6 front-left, M7 rear-right, M8 rear-left (factors below).
+    "vectored_6dof": Frame(
+        name="vectored_6dof",
+        axes=("forward", "lateral", "throttle", "yaw", "roll", "pitch"),
+        factors=_HF
+        + ((1, -1, 0, -1, 0, 0), (-1, -1, 0, -1, 0, 0), (1, 1, 0, -1, 0, 0), (-1, 1, 0, -1, 0, 0)),
+        positions=_H + ((0.12, 0.218, 0.0), (0.12, -0.218, 0.0), (-0.12, 0.218, 0.0), (-0.12, -0.218, 0.0)),
+        fv_coupling=None,
+        group_normalise=True,
+    ),
+}
+
+
+def mix(axes: torch.Tensor, frame: Frame, axis_matrix: torch.Tensor, fv_k: float = 1.0) -> torch.Tensor:
+    """ArduSub's mixer: pilot axes ``[..., n_axes]`` -> motor outputs ``[..., n]`` in ``[-1, 1]``.
+
+    ``axis_matrix`` is ``frame.axis_matrix()`` on the right device/dtype (passed in
+    so that it is built once, not every step).
+    """
+    if frame.group_normalise:
+        # rows of axis_matrix in frame.axes order: forward, lateral, throttle, yaw, roll, pitch
+        linear = axes[..., [0, 1, 3]] @ axis_matrix[[0, 1, 3]]  # yaw, forward, lateral group
+        rpt = axes[..., [2, 4, 5]] @ axis_matrix[[2, 4, 5]]  # roll, pitch, throttle group
+        linear = linear / linear.abs().amax(-1, keepdim=True).clamp_min(1.0)
+        rpt = rpt / rpt.abs().amax(-1, keepdim=True).clamp_min(1.0)
+        return (linear + rpt).clamp(-1.0, 1.0)
+    out = axes @ axis_matrix
+    if frame.fv_coupling is not None:
+        fwd, thr = axes[..., 0], axes[..., 2]
+        limit = (1.0 - fv_k * thr.abs()).clamp_min(0.0)
+        coupling = axis_matrix.new_tensor(frame.fv_coupling)
+        fwd_row = axis_matrix[0]
+        limited = fwd.unsqueeze(-1).clamp(-limit.unsqueeze(-1), limit.unsqueeze(-1))
+        # motors whose coupling direction has the sign of forward use the limited value
+        affected = (coupling != 0) & ((fwd.unsqueeze(-1) < 0) == (coupling < 0))
+        out = out + torch.where(affected, (limited - fwd.unsqueeze(-1)) * fwd_row, torch.zeros_like(out))
+    return out.clamp(-1.0, 1.0)
+
+
+def _von_benzon_2022(v: torch.Tensor) -> torch.Tensor:
+    v2 = v * v  # Horner form of the odd 9th-order polynomial
+    return v * (8.9 + v2 * (176.0 + v2 * (-404.1 + v2 * (389.9 + v2 * -140.3))))
+
+
+def _ardusub_sitl(v: torch.Tensor) -> torch.Tensor:
+    return 51.48 * v * v.abs()
+
+
+@dataclass(frozen=True)
+class ThrustCurve:
+    """Motor output ``[-1, 1]`` -> thrust (N) with a symmetric dead band."""
+
+    name: str
+    dead_band: float  # |out| below which there is no thrust (fraction of 400 us)
+    force: Callable[[torch.Tensor], torch.Tensor]
+    source: str
+
+    def __call__(self, out: torch.Tensor) -> torch.Tensor:
+        v = out.clamp(-1.0, 1.0)
+        f = self.force(v)
+        return torch.where(v.abs() < self.dead_band, torch.zeros_like(f), f)
+
+
+THRUST_CURVES: dict[str, ThrustCurve] = {
+    "von_benzon_2022": ThrustCurve(
+        "von_benzon_2022", 28.0 / 400.0, _von_benzon_2022,
+        "von Benzon et al. 2022 Table A1; T200 dead band 1472-1528 us at 16 V (Blue Robotics)",
+    ),
+    "ardusub_sitl": ThrustCurve(
+        "ardusub_sitl", 25.0 / 400.0, _ardusub_sitl,
+        "ArduSub SITL sub model: 51.48 N * out|out|, ESC dead band 1475-1525 us",
+    ),
+}
+
+
+def thrust(out: torch.Tensor, curve: str = "von_benzon_2022") -> torch.Tensor:
+    """Thrust (N) of motor outputs ``out [..., n]`` for a named curve."""
+    try:
+        return THRUST_CURVES[curve](out)
+    except KeyError:
+        raise ValueError(f"unknown thrust curve {curve!r}; known: {sorted(THRUST_CURVES)}") from None

@@ -1,0 +1,59 @@
+"""Plots people would rather look at than read: evaluation trajectories."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from tensordict import TensorDictBase  # noqa: E402
+
+__all__ = ["plot_waypoint_trajectories"]
+
+
+def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.PathLike, max_episodes: int = 12, title: str = "") -> Path:
+    """3-D paths (start, goal, final heading) of the first episodes of a ``[B, T]`` rollout.
+
+    Writes a PNG with a 3-D view and a top view (heading arrows at start, goal
+    and end). Steps after an episode's first ``done`` are not drawn.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    done = rollout["next", "done"].squeeze(-1)
+    B, T = done.shape
+    n = min(max_episodes, B)
+    first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1))
+    states = torch.cat((rollout["state"][:, :1], rollout["next", "state"]), 1)  # [B, T+1, n]
+    goal = rollout["goal"][:, 0]
+    success = rollout["next", "success"].squeeze(-1).gather(-1, first.unsqueeze(-1)).squeeze(-1)
+    fig = plt.figure(figsize=(12, 5.5))
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    ax2 = fig.add_subplot(1, 2, 2)
+    colors = plt.cm.tab20.colors
+    for i in range(n):
+        k = int(first[i]) + 2
+        pos = model.position(states[i, :k]).double().numpy()
+        yaw = model.yaw(states[i, :k]).double().numpy()
+        c = colors[i % len(colors)]
+        ls = "-" if bool(success[i]) else "--"
+        ax3.plot(pos[:, 0], pos[:, 1], pos[:, 2], ls, color=c)
+        ax3.scatter(*goal[i, :3].double().numpy(), marker="*", s=80, color=c)
+        ax2.plot(pos[:, 0], pos[:, 1], ls, color=c)
+        g = goal[i].double().numpy()
+        ax2.quiver(g[0], g[1], torch.cos(torch.tensor(g[3])), torch.sin(torch.tensor(g[3])), color=c, scale=18, width=0.004)
+        ax2.quiver(pos[-1, 0], pos[-1, 1], torch.cos(torch.tensor(yaw[-1])), torch.sin(torch.tensor(yaw[-1])),
+                   color=c, scale=18, width=0.004, alpha=0.5)
+    ax3.set_xlabel("x [m]"), ax3.set_ylabel("y [m]"), ax3.set_zlabel(f"z [m] ({model.vertical})")
+    ax2.set_xlabel("x [m]"), ax2.set_ylabel("y [m]"), ax2.set_aspect("equal", adjustable="datalim")
+    ax2.set_title("top view (solid: success, dashed: failure)\narrows: goal heading and final heading", fontsize=10)
+    fig.suptitle(title or f"{n} evaluation episodes on {model.name}")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,3 @@
+"""The ``torchsub`` command line (thin: it calls into envs/, policies/, ...)."""
+
+__version__ = "0.1.0"
