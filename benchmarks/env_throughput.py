@@ -1,0 +1,137 @@
+"""Env steps per second with random actions; prints one JSON object.
+
+    python benchmarks/env_throughput.py [--threads 1] [--batch-sizes 1 256 4096 65536] [--seconds 2]
+
+For each model and batch size three figures (vehicle-steps per second):
+
+* ``physics``: the pure batched step function alone (``model.step``).
+* ``env_step``: ``WaypointEnv.step`` through TorchRL's ``EnvBase`` (specs,
+  ``"next"`` nesting), no resets.
+* ``env_auto_reset``: ``step_and_maybe_reset`` as a TorchRL collector runs it
+  (random actions, episodes end and are partially reset every few steps).
+
+Alongside, in the same run, ``report_style_loop``: one vehicle in numpy doing
+the per-step work of the report's Gymnasium env (SPEC B1 dynamics, a fresh
+``scipy.stats.multivariate_normal(...).rvs()`` draw every step, a dict
+observation, Python bookkeeping for reward and termination). It is written
+here from the SPEC's equations to reproduce that cost, not copied.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import time
+
+import numpy as np
+import torch
+
+
+def _rate(fn, batch: int, seconds: float, min_iters: int = 3) -> float:
+    fn()  # warm up (allocations, caches)
+    n, start = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds and n >= min_iters:
+            return batch * n / elapsed
+
+
+def report_style_loop(seconds: float) -> float:
+    from scipy import stats
+
+    from envs.vehicles.bluerov2_4dof import DISTURBANCE_COV, DISTURBANCE_MEAN, REPORT_COEFFICIENTS as p
+
+    dist = stats.multivariate_normal(mean=DISTURBANCE_MEAN, cov=DISTURBANCE_COV)
+    rng = np.random.default_rng(0)
+    state = dict(x=0.0, y=0.0, z=0.0, theta=0.0, vx=0.0, vy=0.0, vz=0.0, omega=0.0)
+    goal = np.array([1.0, 0.5, -0.3, 0.4])
+    dt, steps = 0.1, 0
+
+    def reset():
+        state.update(x=0.0, y=0.0, z=0.0, theta=0.0, vx=0.0, vy=0.0, vz=0.0, omega=0.0)
+
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(50):
+            w = rng.uniform(-1, 1, 4)
+            dvx, dvy, dvz, dw = dist.rvs()
+            s = state
+            x, y, z, th, vx, vy, vz, om = (s[k] for k in ("x", "y", "z", "theta", "vx", "vy", "vz", "omega"))
+            s["x"] += (vx * np.cos(th) - vy * np.sin(th)) * dt
+            s["y"] += (vx * np.sin(th) + vy * np.cos(th)) * dt
+            s["z"] += vz * dt
+            s["theta"] += om * dt
+            s["vx"] += (p["a_vx"] * vx + p["a_vx2"] * vx * abs(vx) + p["a_vyw"] * vy * om + p["b_vx"] * w[0] + dvx) * dt
+            s["vy"] += (p["a_vy"] * vy + p["a_vy2"] * vy * abs(vy) + p["a_vwx"] * vx * om + p["b_vy"] * w[1] + dvy) * dt
+            s["vz"] += (p["a_vz"] * vz + p["a_vz2"] * vz * abs(vz) + p["b_vz"] * w[2] + dvz) * dt
+            s["omega"] += (p["a_vw"] * om + p["a_vw2"] * om * abs(om) + p["a_vxy"] * vx * vy + p["b_vw"] * w[3] + dw) * dt
+            pose = np.array([s["x"], s["y"], s["z"], s["theta"]])
+            offset = goal - pose
+            obs = {"offset": offset.astype(np.float32), "velocity": np.array([s["vx"], s["vy"], s["vz"], s["omega"]], dtype=np.float32)}
+            d = float(np.linalg.norm(offset[:3]))
+            reward = math.exp(-d**2) + math.exp(-offset[3] ** 2)
+            terminated = d < 0.1 or abs(s["x"]) > 15 or abs(s["y"]) > 15 or abs(s["z"]) > 10
+            info = {"distance": d, "reward": reward, "obs": obs}
+            steps += 1
+            if terminated:
+                reset()
+        reset()
+    return steps / (time.perf_counter() - start)
+
+
+def bench_model(model_name: str, batch: int, seconds: float, **opts) -> dict:
+    import envs
+
+    env = envs.make("waypoint", model=model_name, batch_size=[batch], seed=0, **opts)
+    torch.manual_seed(0)
+    td = env.reset()
+    action = env.action_spec.rand()
+    m, params = env.model, td["params"]
+    state = td["state"]
+    noise = torch.randn(batch, m.noise_dim) if m.noise_dim else None
+    physics = _rate(lambda: m.step(state, action, params, noise), batch, seconds)
+    td["action"] = action
+    env_step = _rate(lambda: env.step(td.clone(False)), batch, seconds)
+
+    carrier = {"td": env.reset()}
+
+    def auto_reset():
+        t = carrier["td"]
+        t["action"] = env.action_spec.rand()
+        _, carrier["td"] = env.step_and_maybe_reset(t)
+
+    env_auto = _rate(auto_reset, batch, seconds)
+    return {"physics": round(physics), "env_step": round(env_step), "env_auto_reset": round(env_auto)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (set on purpose; default 1)")
+    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 256, 4096, 65536])
+    ap.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
+    args = ap.parse_args()
+    if args.threads < 1:
+        ap.error("--threads must be >= 1")
+    torch.set_num_threads(args.threads)
+
+    result = {
+        "machine": {"python": platform.python_version(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+                    "cpu": platform.processor() or platform.machine()},
+        "unit": "vehicle-steps per second",
+        "report_style_loop": round(report_style_loop(args.seconds)),
+        "models": {},
+    }
+    for name, opts in (("bluerov2_4dof", {}), ("bluerov2_6dof", {"frame": "vectored"})):
+        result["models"][name] = {str(b): bench_model(name, b, args.seconds, **opts) for b in args.batch_sizes}
+    best = {name: max(v["env_auto_reset"] for v in rows.values()) for name, rows in result["models"].items()}
+    result["best_env_auto_reset"] = best
+    result["speedup_vs_report_style_loop"] = {k: round(v / result["report_style_loop"], 1) for k, v in best.items()}
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,191 @@
+"""Physics invariants and ArduSub mixing of the 6-DOF BlueROV2 model."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from envs.gnc import m2c
+from envs.vehicles.bluerov2_6dof import GRAVITY, PARAMETER_SETS, BlueROV2_6DOF
+from envs.vehicles.thrusters import FRAMES, THRUST_CURVES, mix
+
+F64 = torch.float64
+
+
+def neutral(params):
+    """Make buoyancy equal weight (neutral), keeping everything else."""
+    params["volume"] = params["mass"] / params["rho"]
+    return params
+
+
+@pytest.mark.parametrize("parameters", sorted(PARAMETER_SETS))
+def test_mass_matrix_is_symmetric_positive_definite(parameters):
+    model = BlueROV2_6DOF(parameters=parameters)
+    M = model.mass_matrix(model.default_params([2], dtype=F64))
+    assert torch.allclose(M, M.transpose(-1, -2))
+    assert (torch.linalg.eigvalsh(M) > 0).all()
+
+
+@pytest.mark.parametrize("parameters", sorted(PARAMETER_SETS))
+def test_coriolis_vector_form_matches_m2c_and_does_no_work(parameters):
+    model = BlueROV2_6DOF(parameters=parameters)
+    params = model.default_params([64], dtype=F64)
+    g = torch.Generator().manual_seed(0)
+    nu = torch.randn(64, 6, generator=g, dtype=F64)
+    m = params["mass"][0].item()
+    MRB = torch.diag(torch.tensor([m, m, m, *params["inertia"][0].tolist()], dtype=F64))
+    MA = torch.diag(params["added_mass"][0])
+    C = m2c(MRB.expand(64, 6, 6), nu) + m2c(MA.expand(64, 6, 6), nu)
+    # power of the Coriolis-centripetal forces is zero
+    assert torch.allclose((nu.unsqueeze(-2) @ C @ nu.unsqueeze(-1)).squeeze(), torch.zeros(64, dtype=F64), atol=1e-9)
+    # the model's vector form (no current, level attitude, no damping/restoring) equals -C(ν)ν / M
+    p = params.clone()
+    p["linear_damping"].zero_()
+    p["quadratic_damping"].zero_()
+    p["cob"].zero_()
+    neutral(p)
+    state = model.initial_state(torch.zeros(64, 3, dtype=F64), torch.zeros(64, dtype=F64), velocity=nu)
+    xdot = model.derivative(state, torch.zeros(64, 6, dtype=F64), p)
+    expected = -(C @ nu.unsqueeze(-1)).squeeze(-1) / (MRB + MA).diagonal()
+    assert torch.allclose(xdot[:, 7:], expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("parameters", sorted(PARAMETER_SETS))
+def test_kinetic_energy_decays_with_thrust_off_and_neutral_buoyancy(parameters):
+    model = BlueROV2_6DOF(parameters=parameters)
+    params = neutral(model.default_params([32], dtype=F64))
+    params["cob"].zero_()  # no restoring moment either: pure damping + Coriolis
+    g = torch.Generator().manual_seed(1)
+    nu = torch.randn(32, 6, generator=g, dtype=F64) * 0.5
+    state = model.initial_state(torch.zeros(32, 3, dtype=F64), torch.zeros(32, dtype=F64), velocity=nu)
+    M = model.mass_matrix(params)
+
+    def energy(s):
+        v = s[:, 7:].unsqueeze(-1)
+        return 0.5 * (v.transpose(-1, -2) @ M @ v).squeeze()
+
+    e = energy(state)
+    zero = torch.zeros(32, model.action_dim, dtype=F64)
+    for _ in range(100):
+        state = model.step(state, zero, params)
+        e_next = energy(state)
+        assert (e_next <= e + 1e-12).all()
+        e = e_next
+    assert (e < 0.05 * energy(model.initial_state(torch.zeros(32, 3, dtype=F64), torch.zeros(32, dtype=F64), velocity=nu))).all()
+
+
+@pytest.mark.parametrize("frame", sorted(FRAMES))
+def test_static_forward_thrust_reaches_the_expected_terminal_velocity(frame):
+    model = BlueROV2_6DOF(frame=frame)
+    params = neutral(model.default_params([1], dtype=F64))
+    action = torch.zeros(1, model.action_dim, dtype=F64)
+    action[0, 0] = 0.5
+    tau_x = model.generalized_force(action, params)[0, 0].item()
+    # four horizontal thrusters at 45°: X = 4·cos45·F(0.5)
+    F = THRUST_CURVES["von_benzon_2022"](torch.tensor(0.5, dtype=F64)).item()
+    assert tau_x == pytest.approx(4 * math.cos(math.pi / 4) * F, rel=1e-9)
+    Xu, Xuu = 13.7, 141.0  # von Benzon 2022 Table A1
+    u_expected = (-Xu + math.sqrt(Xu**2 + 4 * Xuu * tau_x)) / (2 * Xuu)
+    state = model.initial_state(torch.zeros(1, 3, dtype=F64), torch.zeros(1, dtype=F64))
+    for _ in range(400):
+        state = model.step(state, action, params)
+    assert state[0, 7].item() == pytest.approx(u_expected, rel=1e-4)
+    assert state[0, 8:].abs().max().item() < 1e-9  # no sway/heave/rotation from pure surge
+
+
+def test_net_buoyancy_makes_the_default_vehicle_rise_at_the_expected_rate():
+    model = BlueROV2_6DOF()
+    p = PARAMETER_SETS["von_benzon_2022"]
+    params = model.default_params([1], dtype=F64)
+    net = (p.rho * p.volume - p.mass) * GRAVITY  # N upward
+    w_expected = -(-p.linear_damping[2] + math.sqrt(p.linear_damping[2] ** 2 + 4 * p.quadratic_damping[2] * net)) / (2 * p.quadratic_damping[2])
+    state = model.initial_state(torch.zeros(1, 3, dtype=F64), torch.zeros(1, dtype=F64))
+    for _ in range(300):
+        state = model.step(state, torch.zeros(1, 4, dtype=F64), params)
+    assert state[0, 9].item() == pytest.approx(w_expected, rel=1e-4)  # w < 0: rising in NED
+
+
+def test_vehicle_drifts_with_the_current():
+    model = BlueROV2_6DOF(current=(0.3, -0.2, 0.0))
+    params = neutral(model.default_params([1], dtype=F64))
+    state = model.initial_state(torch.zeros(1, 3, dtype=F64), torch.tensor([0.7], dtype=F64))
+    for _ in range(600):
+        state = model.step(state, torch.zeros(1, 4, dtype=F64), params)
+    vel_ned = (state[0, :3] - model.step(state, torch.zeros(1, 4, dtype=F64), params)[0, :3]) / -model.dt
+    np.testing.assert_allclose(vel_ned.numpy(), [0.3, -0.2, 0.0], atol=2e-3)
+
+
+@pytest.mark.parametrize("frame", sorted(FRAMES))
+def test_each_pilot_axis_produces_its_own_generalised_force(frame):
+    model = BlueROV2_6DOF(frame=frame)
+    params = model.default_params([model.action_dim], dtype=F64)
+    tau = model.generalized_force(0.5 * torch.eye(model.action_dim, dtype=F64), params)
+    dof = {"forward": (0, 1), "lateral": (1, 1), "throttle": (2, -1), "yaw": (5, 1), "roll": (3, 1), "pitch": (4, 1)}
+    for i, axis in enumerate(model.action_names):
+        k, sign = dof[axis]
+        assert sign * tau[i, k] > 1.0, (axis, tau[i])
+        others = [j for j in range(6) if j != k and not (frame == "vectored" and axis == "throttle" and j == 4)]
+        assert tau[i, others].abs().max() < 1e-9, (axis, tau[i])  # vectored: heave is tied to pitch (rank 5)
+
+
+def test_allocation_rank():
+    assert torch.linalg.matrix_rank(FRAMES["vectored"].allocation()) == 5
+    assert torch.linalg.matrix_rank(FRAMES["vectored_6dof"].allocation()) == 6
+
+
+def test_ardusub_mixing_rules():
+    v, h = FRAMES["vectored"], FRAMES["vectored_6dof"]
+    # vectored: plain sum, clamped; forward limited by |throttle| on the coupled motors
+    out = mix(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), v, v.axis_matrix().float())
+    assert torch.allclose(out, torch.tensor([[-1.0, -1.0, 1.0, 1.0, 0.0, 0.0]]))
+    out = mix(torch.tensor([[1.0, 0.0, 0.5, 0.0]]), v, v.axis_matrix().float())
+    assert torch.allclose(out[0, :4], torch.tensor([-1.0, -1.0, 0.5, 0.5]))  # M3, M4 limited to 1 - |t|
+    # 6dof: each group normalised by its largest magnitude when above 1
+    out = mix(torch.tensor([[1.0, 1.0, 0.0, 1.0, 0.0, 0.0]]), h, h.axis_matrix().float())
+    assert out[0, :4].abs().max() <= 1.0 and torch.allclose(out[0, :4].abs().max(), torch.tensor(1.0))
+    assert torch.allclose(out[0, 0], torch.tensor(1.0 / 3.0))  # M1: (+1 yaw −1 fwd +1 lat)/3
+
+
+def test_thruster_curve_dead_band_and_saturation():
+    c = THRUST_CURVES["von_benzon_2022"]
+    assert c(torch.tensor(0.05)).item() == 0.0
+    assert c(torch.tensor(1.0)).item() == pytest.approx(30.4, abs=0.05)
+    assert c(torch.tensor(3.0)).item() == c(torch.tensor(1.0)).item()
+    assert c(torch.tensor(-1.0)).item() == pytest.approx(-30.4, abs=0.05)
+    assert THRUST_CURVES["ardusub_sitl"](torch.tensor(0.5)).item() == pytest.approx(51.48 * 0.25)
+
+
+def test_thruster_action_mode_and_batched_equals_single():
+    model = BlueROV2_6DOF(frame="vectored_6dof", action_mode="thrusters")
+    assert model.action_dim == 8
+    g = torch.Generator().manual_seed(2)
+    state = model.initial_state(torch.randn(6, 3, generator=g), torch.randn(6, generator=g), velocity=torch.randn(6, 6, generator=g) * 0.3)
+    action = torch.rand(6, 8, generator=g) * 2 - 1
+    batched = model.step(state, action, model.default_params([6]))
+    for i in range(6):
+        single = model.step(state[i], action[i], model.default_params([]))
+        assert torch.allclose(batched[i], single, atol=1e-5)
+
+
+def test_a_full_loop_passes_the_pitch_singularity_without_nan():
+    model = BlueROV2_6DOF(frame="vectored_6dof", action_mode="thrusters")
+    params = model.default_params([1], dtype=F64)
+    state = model.initial_state(torch.zeros(1, 3, dtype=F64), torch.zeros(1, dtype=F64))
+    pitch = torch.tensor([[0, 0, 0, 0, -1, -1, 1, 1]], dtype=F64)  # front and rear verticals opposed: full pitch torque
+    for _ in range(200):
+        state = model.step(state, pitch, params)
+        assert torch.isfinite(state).all()
+        assert abs(state[0, 3:7].norm().item() - 1.0) < 1e-9
+    assert abs(model.euler(state)[0, 1].item()) > 0 and state[0, 11].abs().item() > 1.0  # pitching fast, well past 90°
+
+
+def test_bad_options_name_the_bad_value():
+    with pytest.raises(ValueError, match="frame 'x8'"):
+        BlueROV2_6DOF(frame="x8")
+    with pytest.raises(ValueError, match="parameters 'nope'"):
+        BlueROV2_6DOF(parameters="nope")
+    with pytest.raises(ValueError, match="substeps"):
+        BlueROV2_6DOF(substeps=0)
+    with pytest.raises(ValueError, match="current"):
+        BlueROV2_6DOF(current=(float("nan"), 0.0, 0.0))

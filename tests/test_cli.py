@@ -1,0 +1,49 @@
+"""The installed ``torchsub`` console command, end to end."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+EXE = shutil.which("torchsub")
+pytestmark = pytest.mark.skipif(EXE is None, reason="torchsub console script not installed (pip install -e .)")
+
+
+def run(*args, check=True):
+    proc = subprocess.run([EXE, *args], capture_output=True, text=True, timeout=300)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_envs_lists_the_registry():
+    out = json.loads(run("envs").stdout)
+    assert out["models"] == ["bluerov2_4dof", "bluerov2_6dof"]
+    assert "torchsub/Waypoint-BlueROV2-4DOF-v0" in out["gymnasium_ids"]
+    assert set(out["presets"]) == {"report", "report_code"}
+
+
+@pytest.mark.parametrize("preset", ["report", "report_code"])
+def test_rollout_prints_evaluation_json_and_plots(tmp_path, preset):
+    png = tmp_path / "traj.png"
+    out = json.loads(run("rollout", "--preset", preset, "--episodes", "50", "--plot", str(png)).stdout)
+    for key in ("success_rate", "success_rate_position_only", "mean_return", "std_return", "mean_length", "std_length", "episodes"):
+        assert key in out
+    assert out["episodes"] == 50 and out["preset"] == preset
+    assert png.stat().st_size > 10_000
+
+
+def test_rollout_on_the_heavy_6dof_frame():
+    out = json.loads(run("rollout", "--model", "bluerov2_6dof", "--frame", "vectored_6dof", "--episodes", "20").stdout)
+    assert out["frame"] == "vectored_6dof" and 0.0 <= out["success_rate"] <= 1.0
+
+
+def test_bad_values_give_one_clear_line():
+    proc = run("rollout", "--episodes", "0", check=False)
+    assert proc.returncode == 2 and "--episodes must be >= 1, got 0" in proc.stderr and "Traceback" not in proc.stderr
+    proc = run("rollout", "--preset", "easy", check=False)
+    assert proc.returncode != 0 and "easy" in proc.stderr and "Traceback" not in proc.stderr
+    proc = run("rollout", "--threads", "0", check=False)
+    assert proc.returncode == 2 and "--threads" in proc.stderr
