@@ -1,6 +1,6 @@
 """Env steps per second with random actions; prints one JSON object.
 
-    python benchmarks/env_throughput.py [--threads 1] [--batch-sizes 1 256 4096 65536] [--seconds 2]
+    python benchmarks/env_throughput.py [--threads 1] [--batch-sizes 1 256 4096 65536] [--seconds 2] [--compile]
 
 For each model and batch size three figures (vehicle-steps per second):
 
@@ -9,6 +9,9 @@ For each model and batch size three figures (vehicle-steps per second):
   ``"next"`` nesting), no resets.
 * ``env_auto_reset``: ``step_and_maybe_reset`` as a TorchRL collector runs it
   (random actions, episodes end and are partially reset every few steps).
+* with ``--compile``: ``physics_compiled`` and ``env_auto_reset_compiled``, the
+  same with the model built with ``compile=True`` (``torch.compile`` of the
+  step kernel; compile time is excluded and reported as ``compile_s``).
 
 Alongside, in the same run, ``report_style_loop``: one vehicle in numpy doing
 the per-step work of the report's Gymnasium env (SPEC B1 dynamics, a fresh
@@ -83,16 +86,19 @@ def report_style_loop(seconds: float) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def bench_model(model_name: str, batch: int, seconds: float, **opts) -> dict:
+def bench_model(model_name: str, batch: int, seconds: float, compiled: bool = False, **opts) -> dict:
     import envs
 
-    env = envs.make("waypoint", model=model_name, batch_size=[batch], seed=0, **opts)
+    env = envs.make("waypoint", model=model_name, batch_size=[batch], seed=0, compile=compiled, **opts)
     torch.manual_seed(0)
     td = env.reset()
     action = env.action_spec.rand()
     m, params = env.model, td["params"]
     state = td["state"]
     noise = torch.randn(batch, m.noise_dim) if m.noise_dim else None
+    start = time.perf_counter()
+    m.step(state, action, params, noise)
+    compile_s = time.perf_counter() - start
     physics = _rate(lambda: m.step(state, action, params, noise), batch, seconds)
     td["action"] = action
     env_step = _rate(lambda: env.step(td.clone(False)), batch, seconds)
@@ -105,6 +111,8 @@ def bench_model(model_name: str, batch: int, seconds: float, **opts) -> dict:
         _, carrier["td"] = env.step_and_maybe_reset(t)
 
     env_auto = _rate(auto_reset, batch, seconds)
+    if compiled:
+        return {"physics_compiled": round(physics), "env_auto_reset_compiled": round(env_auto), "compile_s": round(compile_s, 1)}
     return {"physics": round(physics), "env_step": round(env_step), "env_auto_reset": round(env_auto)}
 
 
@@ -113,6 +121,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (set on purpose; default 1)")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 256, 4096, 65536])
     ap.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
+    ap.add_argument("--compile", action="store_true", help="also measure with torch.compile (batch sizes >= 256; slow to compile)")
     args = ap.parse_args()
     if args.threads < 1:
         ap.error("--threads must be >= 1")
@@ -126,10 +135,19 @@ def main() -> None:
         "models": {},
     }
     for name, opts in (("bluerov2_4dof", {}), ("bluerov2_6dof", {"frame": "vectored"})):
-        result["models"][name] = {str(b): bench_model(name, b, args.seconds, **opts) for b in args.batch_sizes}
-    best = {name: max(v["env_auto_reset"] for v in rows.values()) for name, rows in result["models"].items()}
-    result["best_env_auto_reset"] = best
-    result["speedup_vs_report_style_loop"] = {k: round(v / result["report_style_loop"], 1) for k, v in best.items()}
+        rows = {str(b): bench_model(name, b, args.seconds, **opts) for b in args.batch_sizes}
+        if args.compile:
+            for b in args.batch_sizes:
+                if b >= 256:
+                    rows[str(b)].update(bench_model(name, b, args.seconds, compiled=True, **opts))
+        result["models"][name] = rows
+    loop = result["report_style_loop"]
+    result["speedup_vs_report_style_loop"] = {
+        name: {kind: round(max(r.get(kind, 0) for r in rows.values()) / loop, 1)
+               for kind in ("physics", "env_step", "env_auto_reset", "physics_compiled", "env_auto_reset_compiled")
+               if any(kind in r for r in rows.values())}
+        for name, rows in result["models"].items()
+    }
     print(json.dumps(result, indent=2))
 
 

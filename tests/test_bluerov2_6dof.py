@@ -189,3 +189,20 @@ def test_bad_options_name_the_bad_value():
         BlueROV2_6DOF(substeps=0)
     with pytest.raises(ValueError, match="current"):
         BlueROV2_6DOF(current=(float("nan"), 0.0, 0.0))
+
+
+def test_default_substeps_are_accurate_against_a_fine_reference():
+    """RK4 with the default 2 sub-steps vs 20 sub-steps, 5 s of bang-bang pilot commands."""
+    def run(substeps):
+        m = BlueROV2_6DOF(frame="vectored_6dof", substeps=substeps)
+        p = m.default_params([32], dtype=F64)
+        g = torch.Generator().manual_seed(0)
+        x = m.initial_state(torch.zeros(32, 3, dtype=F64), torch.zeros(32, dtype=F64))
+        for k in range(50):
+            if k % 10 == 0:
+                a = torch.sign(torch.rand(32, m.action_dim, generator=g, dtype=F64) - 0.5)
+            x = m.step(x, a, p)
+        return x
+
+    err = (run(2)[:, :3] - run(20)[:, :3]).norm(dim=-1)
+    assert err.max() < 0.01  # 1 cm after 5 s

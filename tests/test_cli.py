@@ -47,3 +47,5 @@ def test_bad_values_give_one_clear_line():
     assert proc.returncode != 0 and "easy" in proc.stderr and "Traceback" not in proc.stderr
     proc = run("rollout", "--threads", "0", check=False)
     assert proc.returncode == 2 and "--threads" in proc.stderr
+    proc = run("rollout", "--frame", "vectored_6dof", check=False)  # 4-DOF model: the option would be lost
+    assert proc.returncode == 2 and "--frame applies to bluerov2_6dof only" in proc.stderr

@@ -88,7 +88,7 @@ def _env_at(goal, yaw_goal, **kw):
     env = envs.make("waypoint", batch_size=[1], disturbance=False, seed=0, **kw)
     td = env.reset()
     td["goal"] = torch.tensor([[*goal, yaw_goal]])
-    td["d0"] = td["d_min"] = td["d_prev"] = torch.tensor([float(torch.tensor(goal).norm())])
+    td["d0"] = td["d_min"] = torch.tensor([float(torch.tensor(goal).norm())])
     return env, td
 
 

@@ -28,10 +28,10 @@ class EnvOptions:
     """goal sampling: 'report' (the report's text) or 'report_code' (its code, where its results table came from)"""
     reward: Optional[Literal["l2", "exponential", "progress", "report_code"]] = None
     """reward function; default the preset's"""
-    frame: Literal["vectored", "vectored_6dof"] = "vectored"
-    """6-DOF thruster frame: standard (6) or Heavy (8)"""
-    disturbance: bool = True
-    """4-DOF: draw the identified per-step disturbance"""
+    frame: Optional[Literal["vectored", "vectored_6dof"]] = None
+    """6-DOF only: thruster frame, standard 'vectored' (6, default) or Heavy 'vectored_6dof' (8)"""
+    disturbance: Optional[bool] = None
+    """4-DOF only: draw the identified per-step disturbance (default True)"""
     device: str = "cpu"
     """torch device, e.g. cpu or cuda"""
     threads: int = 1
@@ -45,7 +45,14 @@ class EnvOptions:
         if self.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {self.threads}")
         torch.set_num_threads(self.threads)
-        model_opts = {"frame": self.frame} if self.model == "bluerov2_6dof" else {"disturbance": self.disturbance}
+        if self.model == "bluerov2_6dof":
+            if self.disturbance is not None:
+                raise ValueError("--disturbance applies to bluerov2_4dof only (the 6-DOF model takes --current in Python)")
+            model_opts = {"frame": self.frame or "vectored"}
+        else:
+            if self.frame is not None:
+                raise ValueError(f"--frame applies to bluerov2_6dof only, not {self.model}")
+            model_opts = {"disturbance": True if self.disturbance is None else self.disturbance}
         return envs.make(
             self.task, model=self.model, batch_size=[batch_size], device=self.device,
             preset=self.preset, reward=self.reward, seed=seed, **model_opts,
@@ -103,7 +110,9 @@ def rollout_cmd(
     metrics.update(controller=controller, task=env.task, model=env.model, preset=env.preset,
                    reward=e.reward_name, seed=seed, wall_time_s=round(time.perf_counter() - start, 3))
     if env.model == "bluerov2_6dof":
-        metrics["frame"] = env.frame
+        metrics["frame"] = e.model.frame
+    else:
+        metrics["disturbance"] = e.model.disturbance
     if plot is not None:
         from policies.plots import plot_waypoint_trajectories
 

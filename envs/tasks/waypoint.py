@@ -50,6 +50,9 @@ Reward (``reward=``, see :data:`REWARDS`), d the distance, e the wrapped heading
 Arguments
     See :class:`WaypointEnv`. Physical parameters live under ``"params"`` in
     the tensordict (one set per batch element); pass ``params=`` to change them.
+    The tensordict's ``"params"`` share storage with ``env.params`` (they are
+    constant across episodes and not copied every reset): an in-place edit of
+    either changes the physics of that element from the next step on.
 
 Version history
     v0: first release.
@@ -253,7 +256,6 @@ class WaypointEnv(EnvBase):
                 goal=unb(4),
                 d0=unb(),
                 d_min=unb(),
-                d_prev=unb(),
                 step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64, device=dev),
                 params=from_td(self.params),
             )
@@ -316,18 +318,21 @@ class WaypointEnv(EnvBase):
         false = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
             {
-                "state": state, "goal": goal, "d0": d, "d_min": d, "d_prev": d,
+                "state": state, "goal": goal, "d0": d, "d_min": d,
                 "step_count": torch.zeros((*B, 1), dtype=torch.int64, device=self.device),
-                "params": self.params.clone(),
+                # the env's per-element parameters (not a copy: they are constant
+                # across episodes; change them with ``env.params`` or ``params=``)
+                "params": self.params,
                 "observation": obs, "success": false, "success_position": false.clone(),
                 "done": false.clone(), "terminated": false.clone(), "truncated": false.clone(),
             },
             batch_size=B, device=self.device,
         )
 
-    def _transition(self, state, goal, d0, d_prev, d_min, step_count, action, params, noise):
+    def _transition(self, state, goal, d0, d_min, step_count, action, params, noise):
         """The pure tensor part of a step: tensors in, tensors out."""
         m = self.model
+        d_prev = self._distance(state, goal)
         action = sanitize_action(action)
         state = m.step(state, action, params, noise)
         obs, heading_err = self._observe(state, goal)
@@ -347,7 +352,7 @@ class WaypointEnv(EnvBase):
             d, d_prev, d_min, heading_err, success.to(dtype), failed.to(dtype), self.time_penalty
         )
         reward = torch.nan_to_num(reward, nan=-1000.0).unsqueeze(-1)
-        return (state, obs, d, torch.minimum(d_min, d), step_count, success.unsqueeze(-1),
+        return (state, obs, torch.minimum(d_min, d), step_count, success.unsqueeze(-1),
                 at_position.unsqueeze(-1), reward, terminated, truncated)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -359,13 +364,13 @@ class WaypointEnv(EnvBase):
         if m.noise_dim:
             noise = torch.randn((*self.batch_size, m.noise_dim), generator=self.rng, device=self.device, dtype=state.dtype)
         params = tensordict["params"]
-        (state, obs, d, d_min, step_count, success, at_position, reward, terminated, truncated) = self._transition(
-            state, tensordict["goal"], tensordict["d0"], tensordict["d_prev"], tensordict["d_min"],
-            tensordict["step_count"], action, dict(params.items()), noise,
+        (state, obs, d_min, step_count, success, at_position, reward, terminated, truncated) = self._transition(
+            state, tensordict["goal"], tensordict["d0"], tensordict["d_min"],
+            tensordict["step_count"], action, params, noise,
         )
         return TensorDict(
             {
-                "state": state, "goal": tensordict["goal"], "d0": tensordict["d0"], "d_min": d_min, "d_prev": d,
+                "state": state, "goal": tensordict["goal"], "d0": tensordict["d0"], "d_min": d_min,
                 "step_count": step_count, "params": params,
                 "observation": obs, "success": success, "success_position": at_position,
                 "reward": reward,

@@ -73,6 +73,29 @@ class VehicleModel(abc.ABC):
     ) -> torch.Tensor:
         """Advance ``dt`` seconds under ``action`` (already finite and in ``[-1, 1]``)."""
 
+    def kernel(self):
+        """The model's pure step kernel, through ``torch.compile`` if ``self.compile``.
+
+        Subclasses implement ``_kernel(state, action, params, *flags)`` with no
+        host syncs or data-dependent Python branches, so that it compiles to one
+        graph; ``step`` computes any flags eagerly and calls this.
+        """
+        if not getattr(self, "compile", False):
+            return self._kernel
+        cache = self._cache  # a non-compared dataclass field of every model
+        if "fn" not in cache:
+            kernel = self._kernel
+
+            def pure_kernel(state, action, params, *flags):  # a plain function: dynamo captures this frame only
+                return kernel(state, action, params, *flags)
+
+            compiled = torch.compile(pure_kernel, dynamic=False)
+            # TensorDict params enter as a plain dict of tensors (no TensorDict guards)
+            cache["fn"] = lambda state, action, params, *flags: compiled(
+                state, action, params if isinstance(params, dict) else dict(params.items()), *flags
+            )
+        return cache["fn"]
+
     def check_action(self, action: torch.Tensor, batch_shape: Sequence[int]) -> None:
         """Raise a clear ``ValueError`` if ``action`` has the wrong shape."""
         expected = (*batch_shape, self.action_dim)

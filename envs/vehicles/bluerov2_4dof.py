@@ -37,7 +37,7 @@ env's generator. With ``disturbance=False`` d = 0.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, Sequence
 
 import torch
@@ -77,10 +77,13 @@ class BlueROV2_4DOF(VehicleModel):
         dt: Euler step and control period (s); the report's 0.1 s. The
             coefficients were identified at this step, so change it only to
             study the integrator.
+        compile: run the step through ``torch.compile`` (fused kernels).
     """
 
     disturbance: bool = True
     dt: float = 0.1
+    compile: bool = False
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     name: ClassVar[str] = "bluerov2_4dof"
     state_dim: ClassVar[int] = 8
@@ -136,6 +139,11 @@ class BlueROV2_4DOF(VehicleModel):
         return state[..., 4:8]
 
     def step(self, state, action, params, noise=None):
+        if self.disturbance and noise is None:
+            raise ValueError("bluerov2_4dof: disturbance=True needs `noise` ([..., 4] standard normal)")
+        return self.kernel()(state, action, params, noise)
+
+    def _kernel(self, state, action, params, noise):
         theta = state[..., 3]
         vel = state[..., 4:8]
         vx, vy, vz, om = vel.unbind(-1)
@@ -146,8 +154,6 @@ class BlueROV2_4DOF(VehicleModel):
         zero = torch.zeros_like(vx)
         coupling = torch.stack((cross[..., 0] * vy * om, cross[..., 1] * vx * om, zero, cross[..., 2] * vx * vy), -1)
         acc = params["lin"] * vel + params["quad"] * vel * vel.abs() + coupling + params["gain"] * action
-        if self.disturbance:
-            if noise is None:
-                raise ValueError("bluerov2_4dof: disturbance=True needs `noise` ([..., 4] standard normal)")
+        if noise is not None:
             acc = acc + params["dist_mean"] + (params["dist_chol"] @ noise.unsqueeze(-1)).squeeze(-1)
         return torch.cat((state[..., 0:4] + pos_rate * dt, vel + acc * dt), -1)

@@ -110,6 +110,8 @@ class BlueROV2_6DOF(VehicleModel):
         current: ocean current in NED (m/s), the default for every element;
             per-element values live in the params under ``"current"``.
         dt: control period (s). substeps: RK4 steps per period.
+        compile: run the step through ``torch.compile`` (fused kernels; the
+            first step of each batch shape compiles for tens of seconds).
     """
 
     frame: str = "vectored"
@@ -119,6 +121,7 @@ class BlueROV2_6DOF(VehicleModel):
     current: tuple[float, float, float] = (0.0, 0.0, 0.0)
     dt: float = 0.1
     substeps: int = 2
+    compile: bool = False
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     name: ClassVar[str] = "bluerov2_6dof"
@@ -236,7 +239,7 @@ class BlueROV2_6DOF(VehicleModel):
 
     def derivative(self, state: torch.Tensor, tau: torch.Tensor, params: TensorDict) -> torch.Tensor:
         """``ẋ [..., 13]`` for state ``x [..., 13]`` under generalised force ``tau [..., 6]``."""
-        pre = self._precompute(params)
+        pre = self._precompute(params, bool(params["current"].any()))
         xdot = self._derivative_t(state.movedim(-1, 0).contiguous(), tau.movedim(-1, 0).contiguous(), pre)
         return xdot.movedim(0, -1)
 
@@ -277,7 +280,7 @@ class BlueROV2_6DOF(VehicleModel):
         nu_dot = torch.cat((force, moment), 0) * pre["Minv"]
         return torch.cat((pos_dot, q_dot, nu_dot), 0)
 
-    def _precompute(self, params: TensorDict) -> dict:
+    def _precompute(self, params, has_current: bool) -> dict:
         """Per-element constants of one control period, component-first ``[k, ...]``."""
 
         def t(x):
@@ -294,22 +297,29 @@ class BlueROV2_6DOF(VehicleModel):
             "m": m, "A1": added[:3], "I_A2": inertia + added[3:], "Minv": 1.0 / M,
             "DL": t(params["linear_damping"]), "DQ": t(params["quadratic_damping"]),
             "W_minus_B": m * GRAVITY - B, "B": B, "cob": t(params["cob"]), "current": t(params["current"]), "e3": e3,
-            # one host sync per control period; skips 3 cross products per RK4 stage in still water
-            "has_current": bool(params["current"].any()),
+            "has_current": has_current,
         }
 
-    def step(self, state, action, params, noise=None):
+    def _kernel(self, state, action, params, has_current: bool):
+        """One control period: thrust (zero-order hold), then ``substeps`` RK4 steps."""
         tau = self.generalized_force(action, params).movedim(-1, 0).contiguous()
-        pre = self._precompute(params)
+        pre = self._precompute(params, has_current)
         h = self.dt / self.substeps
         x = state.movedim(-1, 0).contiguous()
         f = self._derivative_t
         for _ in range(self.substeps):
             k1 = f(x, tau, pre)
-            k2 = f(x + (0.5 * h) * k1, tau, pre)
-            k3 = f(x + (0.5 * h) * k2, tau, pre)
-            k4 = f(x + h * k3, tau, pre)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            k2 = f(torch.add(x, k1, alpha=0.5 * h), tau, pre)
+            k3 = f(torch.add(x, k2, alpha=0.5 * h), tau, pre)
+            k4 = f(torch.add(x, k3, alpha=h), tau, pre)
+            x = torch.add(x, k1.add_(k4).add_(k2.add_(k3), alpha=2.0), alpha=h / 6.0)
             q = x[3:7]
-            x = torch.cat((x[:3], q * (q * q).sum(0, keepdim=True).rsqrt(), x[7:]), 0)
-        return x.movedim(0, -1)
+            q.mul_(q.square().sum(0, keepdim=True).rsqrt())  # renormalise the quaternion
+        return x.movedim(0, -1).contiguous()  # batch-first and contiguous, like the input
+
+    def step(self, state, action, params, noise=None):
+        # Still water skips the current terms (3 cross products per RK4 stage);
+        # deciding it costs one host sync per control period.
+        has_current = bool(params["current"].any())
+        self._constants(action.device, action.dtype)  # fill the cache outside any compiled region
+        return self.kernel()(state, action, params, has_current)

@@ -134,20 +134,26 @@ def mix(axes: torch.Tensor, frame: Frame, axis_matrix: torch.Tensor, fv_k: float
         return (linear + rpt).clamp(-1.0, 1.0)
     out = axes @ axis_matrix
     if frame.fv_coupling is not None:
+        # Forward/vertical decoupling: on the motors whose coupling direction has
+        # the sign of `forward`, forward is limited to ±max(0, 1 − k|throttle|).
         fwd, thr = axes[..., 0], axes[..., 2]
         limit = (1.0 - fv_k * thr.abs()).clamp_min(0.0)
+        excess = torch.maximum(torch.minimum(fwd, limit), -limit) - fwd  # [...], 0 unless |fwd| > limit
         coupling = axis_matrix.new_tensor(frame.fv_coupling)
         fwd_row = axis_matrix[0]
-        limited = fwd.unsqueeze(-1).clamp(-limit.unsqueeze(-1), limit.unsqueeze(-1))
-        # motors whose coupling direction has the sign of forward use the limited value
-        affected = (coupling != 0) & ((fwd.unsqueeze(-1) < 0) == (coupling < 0))
-        out = out + torch.where(affected, (limited - fwd.unsqueeze(-1)) * fwd_row, torch.zeros_like(out))
+        pos_rows = fwd_row * (coupling > 0)  # motors limited when forward > 0
+        neg_rows = fwd_row * (coupling < 0)  # motors limited when forward < 0
+        rows = torch.where((fwd > 0).unsqueeze(-1), pos_rows, neg_rows)
+        out = torch.addcmul(out, excess.unsqueeze(-1), rows)
     return out.clamp(-1.0, 1.0)
 
 
 def _von_benzon_2022(v: torch.Tensor) -> torch.Tensor:
-    v2 = v * v  # Horner form of the odd 9th-order polynomial
-    return v * (8.9 + v2 * (176.0 + v2 * (-404.1 + v2 * (389.9 + v2 * -140.3))))
+    v2 = v * v  # Horner form of the odd 9th-order polynomial, in place (runs every step)
+    p = v2 * -140.3
+    for c in (389.9, -404.1, 176.0):
+        p.add_(c).mul_(v2)
+    return p.add_(8.9).mul_(v)
 
 
 def _ardusub_sitl(v: torch.Tensor) -> torch.Tensor:
@@ -165,8 +171,7 @@ class ThrustCurve:
 
     def __call__(self, out: torch.Tensor) -> torch.Tensor:
         v = out.clamp(-1.0, 1.0)
-        f = self.force(v)
-        return torch.where(v.abs() < self.dead_band, torch.zeros_like(f), f)
+        return self.force(v) * (v.abs() >= self.dead_band)
 
 
 THRUST_CURVES: dict[str, ThrustCurve] = {
