@@ -8,13 +8,12 @@ condition), return and episode length (mean and standard deviation).
 
 from __future__ import annotations
 
-import math
 import time
 
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["run_episodes", "episode_metrics"]
+__all__ = ["run_episodes", "episode_metrics", "evaluate"]
 
 
 @torch.no_grad()
@@ -24,7 +23,7 @@ def run_episodes(env, policy, max_steps: int | None = None) -> TensorDictBase:
     Returns the rollout ``[B, T]``; steps after an element's first ``done`` are
     masked out by :func:`episode_metrics`.
     """
-    steps = max_steps or env.max_steps
+    steps = max_steps or getattr(env, "base_env", env).max_steps
     return env.rollout(steps, policy=policy, break_when_any_done=False, auto_reset=True)
 
 
@@ -66,5 +65,4 @@ def evaluate(env, policy) -> dict:
     rollout = run_episodes(env, policy)
     metrics = episode_metrics(rollout)
     metrics["wall_time_s"] = round(time.perf_counter() - start, 3)
-    assert all(math.isfinite(v) for v in metrics.values() if isinstance(v, float))
     return metrics

@@ -12,7 +12,30 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-__all__ = ["plot_waypoint_trajectories"]
+__all__ = ["plot_waypoint_trajectories", "plot_learning_curve"]
+
+
+def _save(fig, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_learning_curve(rows: list[dict], path: str | os.PathLike, title: str = "") -> Path:
+    """Training success rate, episode return and length vs frames (from progress.csv rows)."""
+    path = Path(path)
+    frames = [r["frames"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for ax, key, label in zip(axes, ("train/success_rate", "train/episode_return", "train/episode_length"),
+                              ("success rate", "episode return (raw reward)", "episode length (steps)")):
+        ax.plot(frames, [r.get(key, float("nan")) for r in rows])
+        ax.set_xlabel("frames"), ax.set_ylabel(label), ax.grid(alpha=0.3)
+    fig.suptitle(title or "learning curve")
+    fig.tight_layout()
+    return _save(fig, path)
 
 
 def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.PathLike, max_episodes: int = 12, title: str = "") -> Path:
@@ -22,7 +45,6 @@ def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.Pa
     and end). Steps after an episode's first ``done`` are not drawn.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     done = rollout["next", "done"].squeeze(-1)
     B, T = done.shape
     n = min(max_episodes, B)
@@ -52,8 +74,4 @@ def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.Pa
     ax2.set_title("top view (solid: success, dashed: failure)\narrows: goal heading and final heading", fontsize=10)
     fig.suptitle(title or f"{n} evaluation episodes on {model.name}")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return _save(fig, path)

@@ -219,3 +219,19 @@ def test_runs_on_cuda(model):
     env = envs.make("waypoint", model=model, batch_size=[1024], device="cuda", seed=0)
     td = env.rollout(20, break_when_any_done=False)
     assert td.device.type == "cuda" and torch.isfinite(td["next", "state"]).all()
+
+
+def test_reset_and_step_outputs_share_no_storage():
+    # regression: d0 and d_min once aliased one tensor after reset, and pass-through
+    # entries (goal, d0) were the input's own tensors; TorchRL's in-place partial
+    # reset and an in-place restore (resume) then overwrote one with the other
+    env = envs.make("waypoint", batch_size=[8], seed=1)
+    td = env.reset()
+    ptrs = [v.data_ptr() for k, v in td.items(True, True) if not (isinstance(k, tuple) and k[0] == "params")]
+    assert len(ptrs) == len(set(ptrs))
+    td["action"] = torch.zeros(8, 4)
+    nxt = env.step(td)["next"]
+    for key in ("goal", "d0", "d_min", "state"):
+        assert nxt[key].data_ptr() != td[key].data_ptr(), key
+    td["d_min"].add_(1.0)
+    assert not torch.equal(td["d0"], td["d_min"])

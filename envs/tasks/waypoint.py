@@ -40,12 +40,14 @@ Reward (``reward=``, see :data:`REWARDS`), d the distance, e the wrapped heading
     ``l2`` (report eq. 2): ``−d² − 0.1e² + 1000·success``.
     ``exponential`` (eq. 3, with the printed ``+0.1e^{θ²}`` read as the intended
     ``e^{−θ²}``; the printed form grows without bound away from the goal):
-    ``e^{−d²} + 0.1e^{−e²} + 1000·success − time_penalty``.
+    ``e^{−d²} + 0.1e^{−e²} + 1000·success``.
     ``progress`` (eq. 4): ``1000·success + e^{−d²} + e^{−e²} + 20(d_{t−1} − d_t)
     − 500·[bounds or moving away]``.
     ``report_code`` (the report's code for its table, SPEC B1):
     ``e^{−d³} + e^{−e²} + 15(d_min − d) − 500·terminated + 1500·success``
     with ``d_min`` the closest distance before this step.
+    Every reward then has ``time_penalty`` (default 0) subtracted per step:
+    the report's "time penalty" option, available to all four.
 
 Arguments
     See :class:`WaypointEnv`. Physical parameters live under ``"params"`` in
@@ -115,7 +117,7 @@ def reward_l2(d, d_prev, d_min, e, success, failed, time_penalty):
 
 
 def reward_exponential(d, d_prev, d_min, e, success, failed, time_penalty):
-    return torch.exp(-d * d) + 0.1 * torch.exp(-e * e) + 1000.0 * success - time_penalty
+    return torch.exp(-d * d) + 0.1 * torch.exp(-e * e) + 1000.0 * success
 
 
 def reward_progress(d, d_prev, d_min, e, success, failed, time_penalty):
@@ -155,7 +157,7 @@ class WaypointEnv(EnvBase):
         move_away_margin: terminate when d > d₀ + margin (m); report: 0.5.
         success_distance, success_heading: override the preset's thresholds.
         offset_frame: ``"body"`` (heading frame, default) or ``"world"``.
-        time_penalty: per-step penalty of the ``exponential`` reward.
+        time_penalty: per-step penalty subtracted from the reward (≥ 0).
         params: physical parameters (a TensorDict of ``batch_size``); default
             the model's.
         dtype: float32 (default) or float64.
@@ -318,7 +320,9 @@ class WaypointEnv(EnvBase):
         false = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
             {
-                "state": state, "goal": goal, "d0": d, "d_min": d,
+                # every entry its own tensor: TorchRL's partial reset writes in place
+                # (``where(..., out=...)``), so aliased entries would overwrite each other
+                "state": state, "goal": goal, "d0": d, "d_min": d.clone(),
                 "step_count": torch.zeros((*B, 1), dtype=torch.int64, device=self.device),
                 # the env's per-element parameters (not a copy: they are constant
                 # across episodes; change them with ``env.params`` or ``params=``)
@@ -351,6 +355,8 @@ class WaypointEnv(EnvBase):
         reward = REWARDS[self.reward_name](
             d, d_prev, d_min, heading_err, success.to(dtype), failed.to(dtype), self.time_penalty
         )
+        if self.time_penalty:
+            reward = reward - self.time_penalty
         reward = torch.nan_to_num(reward, nan=-1000.0).unsqueeze(-1)
         return (state, obs, torch.minimum(d_min, d), step_count, success.unsqueeze(-1),
                 at_position.unsqueeze(-1), reward, terminated, truncated)
@@ -370,7 +376,9 @@ class WaypointEnv(EnvBase):
         )
         return TensorDict(
             {
-                "state": state, "goal": tensordict["goal"], "d0": tensordict["d0"], "d_min": d_min,
+                # pass-through entries are copied: a later in-place partial reset must
+                # not rewrite earlier steps that a rollout still holds
+                "state": state, "goal": tensordict["goal"].clone(), "d0": tensordict["d0"].clone(), "d_min": d_min,
                 "step_count": step_count, "params": params,
                 "observation": obs, "success": success, "success_position": at_position,
                 "reward": reward,

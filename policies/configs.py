@@ -1,0 +1,261 @@
+"""Typed experiment configuration (dataclasses; the CLI is generated from them).
+
+One :class:`TrainConfig` holds everything a run needs; it is written resolved
+to ``<run>/config.json`` and read back by ``eval``, ``plot`` and ``--resume``.
+Every algorithm has its own config with defaults tuned on the waypoint task
+(see the README for the figures they produce); only the chosen one is used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import tyro
+
+__all__ = [
+    "EnvConfig", "NetConfig", "PPOConfig", "A2CConfig", "SACConfig", "TD3Config", "DDPGConfig",
+    "TrainConfig", "ALGOS", "load_config", "save_config",
+]
+
+ALGOS = ("ppo", "a2c", "sac", "td3", "ddpg")
+
+
+def _check(name: str, value, lo=None, hi=None, integer=False):
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and integer:
+        ok = float(value).is_integer()
+    if ok and lo is not None:
+        ok = value >= lo
+    if ok and hi is not None:
+        ok = value <= hi
+    if not ok:
+        rng = f" in [{lo}, {hi}]" if lo is not None or hi is not None else ""
+        raise ValueError(f"{name} must be a finite {'integer' if integer else 'number'}{rng}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Task and vehicle."""
+
+    task: Literal["waypoint"] = "waypoint"
+    """task name (envs.list_tasks())"""
+    model: Literal["bluerov2_4dof", "bluerov2_6dof"] = "bluerov2_4dof"
+    """vehicle model (envs.list_models())"""
+    preset: Literal["report", "report_code"] = "report_code"
+    """goal sampling: 'report' (the report's text) or 'report_code' (its code, where its results table came from)"""
+    reward: Optional[Literal["l2", "exponential", "progress", "report_code"]] = None
+    """reward function; default the preset's"""
+    frame: Optional[Literal["vectored", "vectored_6dof"]] = None
+    """6-DOF only: thruster frame, standard 'vectored' (6, default) or Heavy 'vectored_6dof' (8)"""
+    disturbance: Optional[bool] = None
+    """4-DOF only: draw the identified per-step disturbance (default True)"""
+    device: str = "cpu"
+    """torch device of the env, e.g. cpu or cuda"""
+
+    def model_options(self) -> dict:
+        if self.model == "bluerov2_6dof":
+            if self.disturbance is not None:
+                raise ValueError("--disturbance applies to bluerov2_4dof only")
+            return {"frame": self.frame or "vectored"}
+        if self.frame is not None:
+            raise ValueError(f"--frame applies to bluerov2_6dof only, not {self.model}")
+        return {"disturbance": True if self.disturbance is None else self.disturbance}
+
+    def make(self, batch_size: int, seed: int):
+        """The TorchRL env (no transforms) with ``batch_size`` vehicles."""
+        import envs
+
+        _check("batch size", batch_size, 1, 10_000_000, integer=True)
+        return envs.make(
+            self.task, model=self.model, batch_size=[int(batch_size)], device=self.device,
+            preset=self.preset, reward=self.reward, seed=seed, **self.model_options(),
+        )
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Multilayer perceptrons of actor and critic."""
+
+    hidden: int = 64
+    """units per hidden layer"""
+    layers: int = 2
+    """hidden layers"""
+    activation: Literal["tanh", "relu"] = "tanh"
+
+    def validate(self):
+        _check("net.hidden", self.hidden, 1, 4096, integer=True)
+        _check("net.layers", self.layers, 1, 16, integer=True)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO (TorchRL ClipPPOLoss + GAE)."""
+
+    lr: float = 3e-3
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 1e-3
+    critic_coeff: float = 0.5
+    epochs: int = 4
+    """passes over each batch"""
+    minibatch: int = 4096
+    steps_per_env: int = 32
+    """collector steps per env per batch (batch = num_envs * steps_per_env frames)"""
+    max_grad_norm: float = 1.0
+
+
+@dataclass(frozen=True)
+class A2CConfig:
+    """A2C (TorchRL A2CLoss + GAE): one gradient step per collected batch."""
+
+    lr: float = 3e-3
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    entropy_coeff: float = 1e-3
+    critic_coeff: float = 0.5
+    steps_per_env: int = 8
+    max_grad_norm: float = 1.0
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC (TorchRL SACLoss, two Q-nets, learned temperature, replay buffer)."""
+
+    lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    """target-network soft update rate"""
+    batch_size: int = 1024
+    buffer_size: int = 200_000
+    updates_per_batch: int = 8
+    steps_per_env: int = 4
+    init_random_frames: int = 20_000
+    alpha_init: float = 0.1
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """TD3 (TorchRL TD3Loss: twin Q, target policy smoothing, delayed actor)."""
+
+    lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 1024
+    buffer_size: int = 200_000
+    updates_per_batch: int = 8
+    steps_per_env: int = 4
+    init_random_frames: int = 20_000
+    exploration_sigma: float = 0.2
+    policy_delay: int = 2
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """DDPG (TorchRL DDPGLoss, Gaussian exploration noise)."""
+
+    lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 1024
+    buffer_size: int = 200_000
+    updates_per_batch: int = 8
+    steps_per_env: int = 4
+    init_random_frames: int = 20_000
+    exploration_sigma: float = 0.2
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run."""
+
+    algo: Literal["ppo", "a2c", "sac", "td3", "ddpg"] = "ppo"
+    frames: int = 1_000_000
+    """environment frames (vehicle-steps) to train for"""
+    num_envs: int = 1024
+    """vehicles simulated in one batch"""
+    collectors: int = 1
+    """>1: TorchRL MultiSyncCollector with this many worker processes (num_envs split between them)"""
+    seed: int = 0
+    threads: int = 1
+    """torch CPU threads, set on purpose (torch's default count is 5-25x slower here for small networks)"""
+    reward_scale: float = 0.01
+    """training rewards are multiplied by this (TorchRL RewardScaling); evaluation reports raw env rewards"""
+    eval_episodes: int = 1000
+    """episodes of the final deterministic evaluation"""
+    checkpoint_every: int = 10
+    """batches between checkpoints (one is always written at the end)"""
+    env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EnvConfig)
+    """task and vehicle (flags without prefix: --model, --preset, ...)"""
+    net: NetConfig = field(default_factory=NetConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    a2c: A2CConfig = field(default_factory=A2CConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
+    td3: TD3Config = field(default_factory=TD3Config)
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)
+
+    @property
+    def algo_config(self):
+        return getattr(self, self.algo)
+
+    @property
+    def frames_per_batch(self) -> int:
+        return self.num_envs * self.algo_config.steps_per_env
+
+    def validate(self) -> "TrainConfig":
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algo {self.algo!r}; known: {list(ALGOS)}")
+        _check("frames", self.frames, 1, 1e12, integer=True)
+        _check("num_envs", self.num_envs, 1, 10_000_000, integer=True)
+        _check("collectors", self.collectors, 1, 64, integer=True)
+        if self.num_envs % self.collectors:
+            raise ValueError(f"num_envs ({self.num_envs}) must be divisible by collectors ({self.collectors})")
+        _check("threads", self.threads, 1, 1024, integer=True)
+        _check("reward_scale", self.reward_scale, 1e-9, 1e9)
+        _check("eval_episodes", self.eval_episodes, 1, 10_000_000, integer=True)
+        _check("checkpoint_every", self.checkpoint_every, 1, 1e9, integer=True)
+        self.net.validate()
+        a = self.algo_config
+        _check(f"{self.algo}.lr", a.lr, 1e-9, 1.0)
+        _check(f"{self.algo}.gamma", a.gamma, 0.0, 1.0)
+        _check(f"{self.algo}.steps_per_env", a.steps_per_env, 1, 100_000, integer=True)
+        for name in ("lmbda", "clip_epsilon", "tau", "exploration_sigma"):
+            if hasattr(a, name):
+                _check(f"{self.algo}.{name}", getattr(a, name), 0.0, 1.0)
+        for name in ("epochs", "minibatch", "batch_size", "buffer_size", "updates_per_batch", "policy_delay"):
+            if hasattr(a, name):
+                _check(f"{self.algo}.{name}", getattr(a, name), 1, 1e9, integer=True)
+        self.env.model_options()
+        return self
+
+
+def _from_dict(cls, data: dict):
+    kwargs = {}
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown config key(s) {sorted(unknown)}")
+    for k, v in data.items():
+        sub = {"env": EnvConfig, "net": NetConfig, "ppo": PPOConfig, "a2c": A2CConfig,
+               "sac": SACConfig, "td3": TD3Config, "ddpg": DDPGConfig}.get(k) if cls is TrainConfig else None
+        kwargs[k] = _from_dict(sub, v) if sub is not None else v
+    return cls(**kwargs)
+
+
+def save_config(cfg: TrainConfig, path: Path) -> None:
+    path.write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+
+
+def load_config(path: Path) -> TrainConfig:
+    if not path.is_file():
+        raise FileNotFoundError(f"no config.json in run directory {path.parent} (is it a torchsub run?)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    return _from_dict(TrainConfig, data).validate()
