@@ -68,7 +68,11 @@ class OnPolicy:
         logs["grad_norm"] = float(grad)
         return logs
 
-    def update(self, data: TensorDictBase) -> dict:
+    def update(self, data: TensorDictBase, progress: float = 0.0) -> dict:
+        """One batch; ``progress`` is the fraction of the frame budget done (for the lr schedule)."""
+        if self.a.anneal_lr:
+            for group in self.optim.param_groups:
+                group["lr"] = self.a.lr * max(1.0 - progress, 0.0)
         with torch.no_grad():
             self.gae(data)
         flat = data.reshape(-1)
@@ -131,7 +135,7 @@ class OffPolicy:
             return self.updates % self.a.policy_delay == 0
         return True
 
-    def update(self, data: TensorDictBase) -> dict:
+    def update(self, data: TensorDictBase, progress: float = 0.0) -> dict:
         self.buffer.extend(data.reshape(-1))
         if len(self.buffer) < max(self.a.init_random_frames, self.a.batch_size):
             return {}

@@ -108,6 +108,8 @@ class PPOConfig:
     steps_per_env: int = 32
     """collector steps per env per batch (batch = num_envs * steps_per_env frames)"""
     max_grad_norm: float = 1.0
+    anneal_lr: bool = False
+    """decay the learning rate linearly to 0 over the frame budget"""
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,8 @@ class A2CConfig:
     critic_coeff: float = 0.5
     steps_per_env: int = 8
     max_grad_norm: float = 1.0
+    anneal_lr: bool = True
+    """decay the learning rate linearly to 0 over the frame budget (A2C collapses without it at this lr)"""
 
 
 @dataclass(frozen=True)

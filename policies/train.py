@@ -154,7 +154,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     try:
         while frames < cfg.frames:
             data = next(it)
-            logs = algo.update(data)
+            logs = algo.update(data, progress=frames / cfg.frames)
             collector.update_policy_weights_()
             batch += 1
             frames += data.numel()
