@@ -12,7 +12,10 @@ A run directory holds::
 ``--resume`` reloads the checkpoint (networks, optimisers, replay buffer,
 observation-normalisation statistics, RNG states, the collector's in-flight
 env states) and continues as if never stopped: on CPU with a fixed seed the
-parameters equal an uninterrupted run's (tested).
+parameters equal an uninterrupted run's (tested). With ``collectors > 1``
+(TorchRL ``MultiSyncCollector``, one process per worker) the worker envs
+restart their episodes on resume, so such a resume is statistically, not
+bit-exactly, the same run.
 """
 
 from __future__ import annotations
@@ -94,7 +97,10 @@ def _make_collector(cfg: TrainConfig, env_fn, policy):
     if cfg.collectors == 1:
         return Collector(env_fn(), policy, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
                          auto_register_policy_transforms=False)
-    return MultiSyncCollector([env_fn] * cfg.collectors, policy, frames_per_batch=cfg.frames_per_batch, total_frames=-1)
+    collector = MultiSyncCollector([env_fn] * cfg.collectors, policy, frames_per_batch=cfg.frames_per_batch,
+                                   total_frames=-1)
+    collector.set_seed(cfg.seed)  # TorchRL gives each worker its own seed derived from this one
+    return collector
 
 
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
@@ -180,6 +186,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     eval_env = build_env(cfg, cfg.eval_episodes, cfg.seed + 1_000_003, loc, scale, train=False)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         metrics = evaluate(eval_env, algo.actor)
+    metrics["eval_time_s"] = metrics.pop("wall_time_s")
     metrics.update(algo=cfg.algo, model=cfg.env.model, preset=cfg.env.preset, frames=frames,
                    train_time_s=round(train_time, 2), seed=cfg.seed)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -210,14 +217,9 @@ def _restore_collector(collector, state):
 
 
 def _tensorboard(out: Path):
-    try:
-        from torchrl.record.loggers import TensorboardLogger
-    except ImportError:  # pragma: no cover
-        return None
-    try:
-        return TensorboardLogger(exp_name="tb", log_dir=str(out))
-    except (ImportError, ModuleNotFoundError):
-        return None
+    from torchrl.record.loggers import TensorboardLogger  # needs the `tensorboard` package (a dependency)
+
+    return TensorboardLogger(exp_name="tb", log_dir=str(out))
 
 
 def _read_rows(path: Path) -> list[dict]:

@@ -104,3 +104,12 @@ def test_cli_errors_name_the_problem(tmp_path):
     assert proc.returncode == 2 and "ppo.lr" in proc.stderr
     proc = cli("train", "waypoint", "--out", str(tmp_path / "r"), "--algo", "dqn", check=False)
     assert proc.returncode != 0 and "dqn" in proc.stderr
+
+
+def test_multi_process_collection(tmp_path):
+    cfg = TrainConfig(algo="ppo", frames=8192, num_envs=128, collectors=2, eval_episodes=20,
+                      ppo=PPOConfig(steps_per_env=16, minibatch=1024, epochs=1))
+    m = train(cfg, tmp_path / "mc", progress=False)
+    assert m["frames"] >= 8192 and m["episodes"] == 20
+    rows = (tmp_path / "mc" / "progress.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4  # 4 batches of 2048 frames from two worker processes

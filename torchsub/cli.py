@@ -125,9 +125,11 @@ def train_cmd(
 
     from policies.train import train
 
+    start = time.perf_counter()
     cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, task=task))
     metrics = train(cfg, out, resume=resume, progress=not quiet)
     metrics["run_dir"] = str(out)
+    metrics["wall_time_s"] = round(time.perf_counter() - start, 2)  # training + evaluation + set-up
     print(json.dumps(metrics, indent=2))
 
 
