@@ -18,7 +18,7 @@ from typing import Annotated, Literal, Optional
 import tyro
 
 __all__ = [
-    "EnvConfig", "NetConfig", "PPOConfig", "A2CConfig", "SACConfig", "TD3Config", "DDPGConfig",
+    "EnvConfig", "NetConfig", "OnPolicyConfig", "PPOConfig", "A2CConfig", "OffPolicyConfig", "SACConfig", "TD3Config", "DDPGConfig",
     "TrainConfig", "ALGOS", "load_config", "save_config",
 ]
 
@@ -93,18 +93,15 @@ class NetConfig:
 
 
 @dataclass(frozen=True)
-class PPOConfig:
-    """PPO (TorchRL ClipPPOLoss + GAE)."""
+class OnPolicyConfig:
+    """Settings shared by the GAE actor-critic algorithms."""
 
     lr: float = 3e-3
     gamma: float = 0.99
     lmbda: float = 0.95
-    clip_epsilon: float = 0.2
+    """GAE lambda"""
     entropy_coeff: float = 1e-3
     critic_coeff: float = 0.5
-    epochs: int = 4
-    """passes over each batch"""
-    minibatch: int = 4096
     steps_per_env: int = 32
     """collector steps per env per batch (batch = num_envs * steps_per_env frames)"""
     max_grad_norm: float = 1.0
@@ -113,65 +110,63 @@ class PPOConfig:
 
 
 @dataclass(frozen=True)
-class A2CConfig:
+class PPOConfig(OnPolicyConfig):
+    """PPO (TorchRL ClipPPOLoss + GAE)."""
+
+    clip_epsilon: float = 0.2
+    epochs: int = 4
+    """passes over each batch"""
+    minibatch: int = 4096
+
+
+@dataclass(frozen=True)
+class A2CConfig(OnPolicyConfig):
     """A2C (TorchRL A2CLoss + GAE): one gradient step per collected batch."""
 
-    lr: float = 3e-3
-    gamma: float = 0.99
-    lmbda: float = 0.95
-    entropy_coeff: float = 1e-3
-    critic_coeff: float = 0.5
     steps_per_env: int = 8
-    max_grad_norm: float = 1.0
     anneal_lr: bool = True
     """decay the learning rate linearly to 0 over the frame budget (A2C collapses without it at this lr)"""
 
 
 @dataclass(frozen=True)
-class SACConfig:
-    """SAC (TorchRL SACLoss, two Q-nets, learned temperature, replay buffer)."""
+class OffPolicyConfig:
+    """Settings shared by the replay-buffer algorithms."""
 
     lr: float = 1e-3
     gamma: float = 0.99
     tau: float = 0.005
     """target-network soft update rate"""
     batch_size: int = 1024
+    """transitions per gradient step"""
     buffer_size: int = 200_000
     updates_per_batch: int = 8
+    """gradient steps per collected batch"""
     steps_per_env: int = 4
     init_random_frames: int = 20_000
+    """frames in the buffer before the first update"""
+
+
+@dataclass(frozen=True)
+class SACConfig(OffPolicyConfig):
+    """SAC (TorchRL SACLoss, two Q-nets, learned temperature, replay buffer)."""
+
     alpha_init: float = 0.1
 
 
 @dataclass(frozen=True)
-class TD3Config:
-    """TD3 (TorchRL TD3Loss: twin Q, target policy smoothing, delayed actor)."""
+class DDPGConfig(OffPolicyConfig):
+    """DDPG (TorchRL DDPGLoss, Gaussian exploration noise)."""
 
-    lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.005
-    batch_size: int = 1024
-    buffer_size: int = 200_000
-    updates_per_batch: int = 8
-    steps_per_env: int = 4
-    init_random_frames: int = 20_000
     exploration_sigma: float = 0.2
-    policy_delay: int = 2
+    """std of the Gaussian exploration noise (action units)"""
 
 
 @dataclass(frozen=True)
-class DDPGConfig:
-    """DDPG (TorchRL DDPGLoss, Gaussian exploration noise)."""
+class TD3Config(DDPGConfig):
+    """TD3 (TorchRL TD3Loss: twin Q, target policy smoothing, delayed actor)."""
 
-    lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.005
-    batch_size: int = 1024
-    buffer_size: int = 200_000
-    updates_per_batch: int = 8
-    steps_per_env: int = 4
-    init_random_frames: int = 20_000
-    exploration_sigma: float = 0.2
+    policy_delay: int = 2
+    """critic updates per actor update"""
 
 
 @dataclass(frozen=True)
@@ -184,7 +179,11 @@ class TrainConfig:
     num_envs: int = 1024
     """vehicles simulated in one batch"""
     collectors: int = 1
-    """>1: TorchRL MultiSyncCollector with this many worker processes (num_envs split between them)"""
+    """>1: collect with this many workers (num_envs split between them)"""
+    backend: Literal["local", "ray"] = "local"
+    """'local': TorchRL Collector / MultiSyncCollector processes; 'ray': TorchRL RayCollector (extra 'distributed')"""
+    ray_address: Optional[str] = None
+    """with backend 'ray': address of a running Ray cluster (e.g. 'auto' or 'head-node:6379'); None starts a local one"""
     seed: int = 0
     threads: int = 1
     """torch CPU threads, set on purpose (torch's default count is 5-25x slower here for small networks)"""
@@ -217,6 +216,8 @@ class TrainConfig:
         _check("frames", self.frames, 1, 1e12, integer=True)
         _check("num_envs", self.num_envs, 1, 10_000_000, integer=True)
         _check("collectors", self.collectors, 1, 64, integer=True)
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"unknown backend {self.backend!r}; known: ['local', 'ray']")
         if self.num_envs % self.collectors:
             raise ValueError(f"num_envs ({self.num_envs}) must be divisible by collectors ({self.collectors})")
         _check("threads", self.threads, 1, 1024, integer=True)

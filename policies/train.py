@@ -91,9 +91,22 @@ def _batch_stats(data, reward_scale: float) -> dict:
             "train/episode_length": float(length), "train/episodes": n}
 
 
-def _make_collector(cfg: TrainConfig, env_fn, policy):
+def _make_collector(cfg: TrainConfig, env_fn, policy, remaining_frames: int):
     from torchrl.collectors import Collector, MultiSyncCollector
 
+    if cfg.backend == "ray":
+        try:
+            from torchrl.collectors.distributed import RayCollector
+            import ray  # noqa: F401
+        except ImportError:
+            raise ValueError("backend 'ray' needs the 'distributed' extra: pip install 'torchsub[distributed]'") from None
+        # worker logs stay on the workers: the driver's stdout carries the run's JSON
+        init = {"address": cfg.ray_address} if cfg.ray_address else {"num_cpus": cfg.collectors, "include_dashboard": False}
+        init["log_to_driver"] = False
+        # RayCollector stops at once with total_frames=-1: give it the remaining budget
+        total = remaining_frames + cfg.frames_per_batch
+        return RayCollector([env_fn] * cfg.collectors, policy, frames_per_batch=cfg.frames_per_batch, total_frames=total,
+                            sync=True, ray_init_config=init, remote_configs={"num_cpus": 1, "memory": 1024**3})
     if cfg.collectors == 1:
         return Collector(env_fn(), policy, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
                          auto_register_policy_transforms=False)
@@ -144,7 +157,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     if state is not None:
         algo.load_state_dict(state["algo"])
         batch, frames, elapsed = state["batch"], state["frames"], state["time_s"]
-    collector = _make_collector(cfg, env_fn, algo.collect_policy)
+    collector = _make_collector(cfg, env_fn, algo.collect_policy, cfg.frames - frames)
     if state is not None:
         _restore_collector(collector, state)
         torch.set_rng_state(state["rng"]["torch"])
@@ -156,12 +169,20 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     bar = tqdm(total=cfg.frames, initial=frames, unit="frames", unit_scale=True, disable=not progress,
                desc=f"{cfg.algo} {cfg.env.model} {cfg.env.preset}")
     start = time.perf_counter() - elapsed
+    def sync_weights():
+        # Ray workers hold copies: hand the learner's policy over explicitly
+        if cfg.backend == "ray":
+            collector.update_policy_weights_(algo.collect_policy)
+        else:
+            collector.update_policy_weights_()
+
+    sync_weights()
     it = iter(collector)
     try:
         while frames < cfg.frames:
             data = next(it)
             logs = algo.update(data, progress=frames / cfg.frames)
-            collector.update_policy_weights_()
+            sync_weights()
             batch += 1
             frames += data.numel()
             now = time.perf_counter() - start

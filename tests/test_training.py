@@ -113,3 +113,16 @@ def test_multi_process_collection(tmp_path):
     assert m["frames"] >= 8192 and m["episodes"] == 20
     rows = (tmp_path / "mc" / "progress.csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # 4 batches of 2048 frames from two worker processes
+
+
+def test_ray_backend_on_a_local_ray_instance(tmp_path):
+    pytest.importorskip("ray", reason="the 'distributed' extra (ray) is not installed: pip install '.[distributed]'")
+    cfg = TrainConfig(algo="ppo", frames=4096, num_envs=64, collectors=2, backend="ray", eval_episodes=10,
+                      ppo=PPOConfig(steps_per_env=16, minibatch=512, epochs=1))
+    try:
+        m = train(cfg, tmp_path / "ray", progress=False)
+    finally:
+        import ray
+
+        ray.shutdown()
+    assert m["frames"] >= 4096 and m["episodes"] == 10
