@@ -116,7 +116,7 @@ class OffPolicy:
             if cfg.algo == "td3":
                 self.loss = TD3Loss(self.actor, qnet, bounds=(-1.0, 1.0), num_qvalue_nets=2)
             else:
-                self.loss = DDPGLoss(self.actor, qnet)
+                self.loss = DDPGLoss(self.actor, qnet, delay_actor=True, delay_value=True)  # target actor and critic
             # constant Gaussian exploration noise (sigma in action units), clipped to the spec
             self.noise = AdditiveGaussianModule(action_spec, sigma_init=a.exploration_sigma,
                                                 sigma_end=a.exploration_sigma, annealing_num_steps=1)
@@ -152,7 +152,7 @@ class OffPolicy:
             self.optim_critic.step()
             if do_actor:
                 self.optim_actor.step()
-            self.target.step()
+                self.target.step()  # TD3 moves its targets with the delayed actor steps
             self.updates += 1
             logs.append({k: float(out[k].detach()) for k in out.keys() if k.startswith("loss_")})
         return _mean_logs(logs)

@@ -23,6 +23,8 @@ __all__ = [
 ]
 
 ALGOS = ("ppo", "a2c", "sac", "td3", "ddpg")
+#: default frame budget per algorithm (what the README's figures used)
+DEFAULT_FRAMES = {"ppo": 1_000_000, "a2c": 5_000_000, "sac": 1_000_000, "td3": 1_000_000, "ddpg": 1_000_000}
 
 
 def _check(name: str, value, lo=None, hi=None, integer=False):
@@ -68,9 +70,17 @@ class EnvConfig:
 
     def make(self, batch_size: int, seed: int):
         """The TorchRL env (no transforms) with ``batch_size`` vehicles."""
+        import torch
+
         import envs
 
         _check("batch size", batch_size, 1, 10_000_000, integer=True)
+        try:
+            dev = torch.device(self.device)
+        except RuntimeError:
+            raise ValueError(f"--device {self.device!r} is not a torch device") from None
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"--device {self.device!r}: CUDA is not available on this machine")
         return envs.make(
             self.task, model=self.model, batch_size=[int(batch_size)], device=self.device,
             preset=self.preset, reward=self.reward, seed=seed, **self.model_options(),
@@ -174,8 +184,8 @@ class TrainConfig:
     """A training run."""
 
     algo: Literal["ppo", "a2c", "sac", "td3", "ddpg"] = "ppo"
-    frames: int = 1_000_000
-    """environment frames (vehicle-steps) to train for"""
+    frames: Optional[int] = None
+    """environment frames (vehicle-steps) to train for; default the algorithm's (DEFAULT_FRAMES); on --resume, the run's"""
     num_envs: int = 1024
     """vehicles simulated in one batch"""
     collectors: int = 1
@@ -211,8 +221,11 @@ class TrainConfig:
         return self.num_envs * self.algo_config.steps_per_env
 
     def validate(self) -> "TrainConfig":
+        """Check every value; return the config with defaults resolved (frames)."""
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; known: {list(ALGOS)}")
+        if self.frames is None:
+            return dataclasses.replace(self, frames=DEFAULT_FRAMES[self.algo]).validate()
         _check("frames", self.frames, 1, 1e12, integer=True)
         _check("num_envs", self.num_envs, 1, 10_000_000, integer=True)
         _check("collectors", self.collectors, 1, 64, integer=True)

@@ -32,8 +32,8 @@ def episode_metrics(rollout: TensorDictBase) -> dict:
     done = rollout["next", "done"].squeeze(-1)  # [B, T]
     B, T = done.shape
     any_done = done.any(-1)
-    first = torch.where(any_done, done.float().argmax(-1), torch.full((B,), T - 1))
-    t = torch.arange(T).expand(B, T)
+    first = torch.where(any_done, done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
+    t = torch.arange(T, device=done.device).expand(B, T)
     alive = t <= first.unsqueeze(-1)
     reward = rollout["next", "reward"].squeeze(-1)
     returns = (reward * alive).sum(-1).double()

@@ -48,6 +48,8 @@ def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.Pa
     done = rollout["next", "done"].squeeze(-1)
     B, T = done.shape
     n = min(max_episodes, B)
+    rollout = rollout.cpu()
+    done = done.cpu()
     first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1))
     states = torch.cat((rollout["state"][:, :1], rollout["next", "state"]), 1)  # [B, T+1, n]
     goal = rollout["goal"][:, 0]

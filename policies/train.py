@@ -65,7 +65,8 @@ def build_env(cfg: TrainConfig, batch_size: int, seed: int, loc, scale, train: b
     base = cfg.env.make(batch_size, seed)
     loc = loc.to(base.device, base.dtype_)
     scale = scale.to(base.device, base.dtype_)
-    transforms = [ObservationNorm(loc=loc, scale=1.0 / scale, in_keys=["observation"], standard_normal=False)]
+    # standard_normal=True: the transform computes (obs - loc) / scale
+    transforms = [ObservationNorm(loc=loc, scale=scale, in_keys=["observation"], standard_normal=True)]
     if train:
         transforms.append(RewardScaling(loc=0.0, scale=cfg.reward_scale))
     return TransformedEnv(base, Compose(*transforms))
@@ -129,8 +130,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     if resume:
         if not ckpt_path.is_file():
             raise RunDirError(f"--resume: no checkpoint at {ckpt_path}")
-        # the saved config wins; only the frame budget may be raised on resume
-        cfg = dataclasses.replace(load_config(out / "config.json"), frames=cfg.frames).validate()
+        # the saved config wins; only the frame budget may be changed (--frames), never below what is done
+        saved = load_config(out / "config.json")
+        cfg = dataclasses.replace(saved, frames=cfg.frames if cfg.frames is not None else saved.frames).validate()
+        save_config(cfg, out / "config.json")
     else:
         cfg = cfg.validate()
         if ckpt_path.exists():
@@ -140,7 +143,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    state = torch.load(ckpt_path, weights_only=False) if resume else None
+    state = torch.load(ckpt_path, weights_only=False, map_location="cpu") if resume else None
     if state is not None:
         loc, scale = state["obs_loc"], state["obs_scale"]
     else:
@@ -157,6 +160,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     if state is not None:
         algo.load_state_dict(state["algo"])
         batch, frames, elapsed = state["batch"], state["frames"], state["time_s"]
+        if cfg.frames < frames:
+            raise RunDirError(f"--resume: --frames {cfg.frames} is below the {frames} frames already trained")
     collector = _make_collector(cfg, env_fn, algo.collect_policy, cfg.frames - frames)
     if state is not None:
         _restore_collector(collector, state)
@@ -225,7 +230,7 @@ def _checkpoint(path, cfg, algo, collector, loc, scale, batch, frames, time_s):
         # state is this tensordict) and the env generator; TorchRL's collector
         # state_dict does not carry them, so an exact resume needs them here.
         "carrier": carrier.clone() if carrier is not None else None,
-        "env_rng": collector.env.base_env.rng.get_state() if hasattr(collector, "env") else None,
+        "env_rng": collector.env.base_env.rng_state() if hasattr(collector, "env") else None,
         "actor": algo.actor.state_dict(),
     }, path)
 
@@ -234,7 +239,7 @@ def _restore_collector(collector, state):
     if state.get("carrier") is None or not hasattr(collector, "_carrier"):
         return  # multi-process collectors restart their episodes (documented)
     collector._carrier.update_(state["carrier"].exclude("collector"))
-    collector.env.base_env.rng.set_state(state["env_rng"])
+    collector.env.base_env.set_rng_state(state["env_rng"])
 
 
 def _tensorboard(out: Path):
@@ -247,7 +252,16 @@ def _read_rows(path: Path) -> list[dict]:
     if not path.is_file():
         return []
     with path.open() as f:
-        return [{k: (float(v) if v not in ("", "nan") else math.nan) for k, v in r.items()} for r in csv.DictReader(f)]
+        return [{k: _parse(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def _parse(v: str):
+    if v in ("", "nan"):
+        return math.nan
+    try:
+        return int(v)
+    except ValueError:
+        return float(v)
 
 
 def _columns(rows) -> list[str]:
@@ -285,7 +299,7 @@ def load_run(run_dir: Path):
     ckpt = run_dir / "checkpoints" / "last.pt"
     if not ckpt.is_file():
         raise RunDirError(f"run directory {run_dir} has no checkpoint (checkpoints/last.pt)")
-    state = torch.load(ckpt, weights_only=False)
+    state = torch.load(ckpt, weights_only=False, map_location="cpu")
     env = build_env(cfg, 1, cfg.seed, state["obs_loc"], state["obs_scale"], train=False)
     algo = make_algorithm(cfg, env.base_env.observation_dim, env.action_spec)
     algo.actor.load_state_dict(state["actor"])

@@ -126,3 +126,20 @@ def test_ray_backend_on_a_local_ray_instance(tmp_path):
 
         ray.shutdown()
     assert m["frames"] >= 4096 and m["episodes"] == 10
+
+
+def test_resume_keeps_the_saved_budget_and_refuses_a_smaller_one(tmp_path):
+    cfg = TrainConfig(algo="ppo", frames=1024, num_envs=32, eval_episodes=5, ppo=PPOConfig(steps_per_env=16, minibatch=256, epochs=1))
+    train(cfg, tmp_path / "r", progress=False)
+    m = train(TrainConfig(), tmp_path / "r", resume=True, progress=False)  # frames=None: keep the run's 1024
+    assert m["frames"] == 1024
+    with pytest.raises(RunDirError, match="below"):
+        train(TrainConfig(frames=512), tmp_path / "r", resume=True, progress=False)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-CUDA message")
+def test_cuda_request_without_cuda_is_a_clear_error():
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        EnvConfig(device="cuda").make(4, 0)
+    with pytest.raises(ValueError, match="not a torch device"):
+        EnvConfig(device="gpu0").make(4, 0)

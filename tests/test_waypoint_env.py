@@ -235,3 +235,36 @@ def test_reset_and_step_outputs_share_no_storage():
         assert nxt[key].data_ptr() != td[key].data_ptr(), key
     td["d_min"].add_(1.0)
     assert not torch.equal(td["d0"], td["d_min"])
+
+
+def test_a_diverged_state_terminates_with_finite_outputs():
+    env = envs.make("waypoint", batch_size=[3], seed=0)
+    td = env.reset()
+    td["state"][1, 4] = float("nan")
+    td["state"][2, 0] = float("inf")
+    td["action"] = torch.zeros(3, 4)
+    out = env.step(td)["next"]
+    assert torch.isfinite(out["observation"]).all() and torch.isfinite(out["reward"]).all()
+    assert out["terminated"][1:].all() and not out["terminated"][0].item()
+    assert (out["reward"][1:] == -1000.0).all()
+
+
+def test_disturbances_do_not_depend_on_when_other_episodes_end():
+    # the dynamics noise has its own generator drawn for the whole batch each step,
+    # so two controllers with the same seed meet the same disturbances
+    seen = []
+    for scale in (0.0, 1.0):
+        env = envs.make("waypoint", batch_size=[32], seed=5)
+        draws = []
+        step = env.model.step
+
+        def spy(state, action, params, noise, step=step, draws=draws):
+            draws.append(noise.clone())
+            return step(state, action, params, noise)
+
+        object.__setattr__(env.model, "step", spy)
+        torch.manual_seed(1)
+        env.rollout(40, policy=lambda td: td.set("action", scale * (torch.rand(32, 4) * 2 - 1)),
+                    break_when_any_done=False)
+        seen.append(torch.stack(draws))
+    assert torch.equal(seen[0], seen[1])

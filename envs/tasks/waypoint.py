@@ -34,7 +34,8 @@ Termination / truncation (kept apart)
     ``success`` is also reported on its own, with ``success_position``
     (position condition only, as the report's code tested). A non-finite
     state (diverged physics; not seen with sanitised actions) terminates as a
-    failure with reward −1000 rather than propagating NaN into learning.
+    failure with reward −1000 and a zero observation rather than propagating
+    NaN into learning.
 
 Reward (``reward=``, see :data:`REWARDS`), d the distance, e the wrapped heading error
     ``l2`` (report eq. 2): ``−d² − 0.1e² + 1000·success``.
@@ -278,8 +279,22 @@ class WaypointEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None):
+        # Two streams: episode sampling (resets) and the dynamics noise. The noise
+        # stream is drawn for the whole batch every step, so with the same seed
+        # every controller meets the same disturbances, however its episodes end.
+        seed = int(seed) if seed is not None else 0
         self.rng = torch.Generator(device=self.device)
-        self.rng.manual_seed(int(seed) if seed is not None else 0)
+        self.rng.manual_seed(seed)
+        self.noise_rng = torch.Generator(device=self.device)
+        self.noise_rng.manual_seed((seed * 0x9E3779B1 + 0x632BE5AB) % (2**63))
+
+    def rng_state(self) -> dict:
+        """Both generator states (for exact checkpoint/resume)."""
+        return {"reset": self.rng.get_state(), "noise": self.noise_rng.get_state()}
+
+    def set_rng_state(self, state: dict) -> None:
+        self.rng.set_state(state["reset"])
+        self.noise_rng.set_state(state["noise"])
 
     # -------------------------------------------------------------- helpers
     def _uniform(self, lo: float, hi: float, shape=()) -> torch.Tensor:
@@ -357,7 +372,9 @@ class WaypointEnv(EnvBase):
         )
         if self.time_penalty:
             reward = reward - self.time_penalty
-        reward = torch.nan_to_num(reward, nan=-1000.0).unsqueeze(-1)
+        # a diverged element: finite placeholders, the failure reward, terminated (above)
+        reward = torch.where(nonfinite, torch.full_like(reward, -1000.0), reward).unsqueeze(-1)
+        obs = torch.where(nonfinite.unsqueeze(-1), torch.zeros_like(obs), obs)
         return (state, obs, torch.minimum(d_min, d), step_count, success.unsqueeze(-1),
                 at_position.unsqueeze(-1), reward, terminated, truncated)
 
@@ -368,7 +385,7 @@ class WaypointEnv(EnvBase):
         state = tensordict["state"]
         noise = None
         if m.noise_dim:
-            noise = torch.randn((*self.batch_size, m.noise_dim), generator=self.rng, device=self.device, dtype=state.dtype)
+            noise = torch.randn((*self.batch_size, m.noise_dim), generator=self.noise_rng, device=self.device, dtype=state.dtype)
         params = tensordict["params"]
         (state, obs, d_min, step_count, success, at_position, reward, terminated, truncated) = self._transition(
             state, tensordict["goal"], tensordict["d0"], tensordict["d_min"],
