@@ -133,7 +133,6 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
         # the saved config wins; only the frame budget may be changed (--frames), never below what is done
         saved = load_config(out / "config.json")
         cfg = dataclasses.replace(saved, frames=cfg.frames if cfg.frames is not None else saved.frames).validate()
-        save_config(cfg, out / "config.json")
     else:
         cfg = cfg.validate()
         if ckpt_path.exists():
@@ -162,6 +161,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
         batch, frames, elapsed = state["batch"], state["frames"], state["time_s"]
         if cfg.frames < frames:
             raise RunDirError(f"--resume: --frames {cfg.frames} is below the {frames} frames already trained")
+        save_config(cfg, out / "config.json")  # the (possibly raised) budget
     collector = _make_collector(cfg, env_fn, algo.collect_policy, cfg.frames - frames)
     if state is not None:
         _restore_collector(collector, state)
@@ -174,6 +174,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     bar = tqdm(total=cfg.frames, initial=frames, unit="frames", unit_scale=True, disable=not progress,
                desc=f"{cfg.algo} {cfg.env.model} {cfg.env.preset}")
     start = time.perf_counter() - elapsed
+
     def sync_weights():
         # Ray workers hold copies: hand the learner's policy over explicitly
         if cfg.backend == "ray":
@@ -195,10 +196,9 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
                    **_batch_stats(data, cfg.reward_scale), **{(f"loss/{k[5:]}" if k.startswith("loss_") else f"opt/{k}"): v for k, v in logs.items()}}
             rows.append(row)
             _append_row(csv_path, row)
-            if tb is not None:
-                for k, v in row.items():
-                    if k not in ("batch", "frames") and isinstance(v, (int, float)) and math.isfinite(v):
-                        tb.log_scalar(k, v, step=frames)
+            for k, v in row.items():
+                if k not in ("batch", "frames") and isinstance(v, (int, float)) and math.isfinite(v):
+                    tb.log_scalar(k, v, step=frames)
             bar.update(data.numel())
             sr = row["train/success_rate"]
             bar.set_postfix(success=f"{sr:.3f}" if math.isfinite(sr) else "-", fps=row["fps"])
