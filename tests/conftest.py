@@ -1,16 +1,4 @@
-import pytest
 import torch
 
+# one thread on purpose: torch's default count is 5-25x slower for this work on 2 cores
 torch.set_num_threads(1)
-
-
-def pytest_collection_modifyitems(config, items):
-    pass
-
-
-@pytest.fixture(params=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-def device(request):
-    return request.param
-
-
-requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
