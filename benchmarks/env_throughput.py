@@ -78,7 +78,7 @@ def report_style_loop(seconds: float) -> float:
             d = float(np.linalg.norm(offset[:3]))
             reward = math.exp(-d**2) + math.exp(-offset[3] ** 2)
             terminated = d < 0.1 or abs(s["x"]) > 15 or abs(s["y"]) > 15 or abs(s["z"]) > 10
-            info = {"distance": d, "reward": reward, "obs": obs}
+            info = {"distance": d, "reward": reward, "obs": obs}  # noqa: F841 (the per-step info dict the report env builds)
             steps += 1
             if terminated:
                 reset()
