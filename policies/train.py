@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 from .algorithms import make_algorithm
 from .configs import TrainConfig, load_config, save_config
 
-__all__ = ["train", "build_env", "load_run", "METRICS", "RunDirError"]
+__all__ = ["train", "build_env", "load_run", "read_progress", "METRICS", "RunDirError"]
 
 #: columns of progress.csv (and TensorBoard scalar names), in order
 METRICS = (
@@ -167,7 +167,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
         _restore_collector(collector, state)
         torch.set_rng_state(state["rng"]["torch"])
     csv_path = out / "progress.csv"
-    rows = _read_rows(csv_path)[:batch] if resume else []
+    rows = read_progress(csv_path)[:batch] if resume else []
     _write_rows(csv_path, rows)
     tb = _tensorboard(out)
 
@@ -248,7 +248,8 @@ def _tensorboard(out: Path):
     return TensorboardLogger(exp_name="tb", log_dir=str(out))
 
 
-def _read_rows(path: Path) -> list[dict]:
+def read_progress(path: Path) -> list[dict]:
+    """Rows of a run's progress.csv (ints stay ints, empty cells are NaN)."""
     if not path.is_file():
         return []
     with path.open() as f:
@@ -284,7 +285,7 @@ def _append_row(path: Path, row: dict) -> None:
     with path.open() as f:
         header = f.readline().strip().split(",")
     if any(k not in header for k in row):
-        _write_rows(path, _read_rows(path) + [row])
+        _write_rows(path, read_progress(path) + [row])
         return
     with path.open("a", newline="") as f:
         csv.DictWriter(f, fieldnames=header, restval="").writerow(row)

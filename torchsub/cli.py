@@ -202,7 +202,7 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
 
     from policies.evaluate import run_episodes
     from policies.plots import plot_learning_curve, plot_waypoint_trajectories
-    from policies.train import _read_rows, build_env, load_run
+    from policies.train import build_env, load_run, read_progress
 
     torch.set_num_threads(1)
     if episodes < 1:
@@ -213,7 +213,7 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
         rollout = run_episodes(env, actor)
     paths = {"trajectories": str(plot_waypoint_trajectories(rollout, env.base_env.model, run / "trajectories.png",
                                                             max_episodes=episodes, title=f"{cfg.algo} on {cfg.env.model} ({cfg.env.preset})"))}
-    rows = _read_rows(run / "progress.csv")
+    rows = read_progress(run / "progress.csv")
     if rows:
         paths["learning_curve"] = str(plot_learning_curve(rows, run / "learning_curve.png", title=f"{cfg.algo} on {cfg.env.model} ({cfg.env.preset})"))
     print(json.dumps(paths, indent=2))
