@@ -45,10 +45,8 @@ def test_train_eval_plot_end_to_end(tmp_path, algo):
     assert (run / "trajectories.png").stat().st_size > 10_000 and paths["trajectories"].endswith("trajectories.png")
 
 
-def test_ppo_learns_the_report_code_task_on_a_small_budget(tmp_path):
-    cfg = TrainConfig(algo="ppo", frames=400_000, num_envs=512, eval_episodes=500, seed=0,
-                      env=EnvConfig(preset="report_code"))
-    m = train(cfg, tmp_path / "run", progress=False)
+def test_ppo_learns_the_report_code_task_on_a_small_budget(ppo_run):
+    _, m = ppo_run  # 400 k frames, 512 envs, seed 0 (tests/conftest.py)
     assert m["success_rate"] >= 0.9, m  # 1.0 at 1 M frames (README); 400 k is enough for 90 %
     assert m["mean_length"] < 30
 

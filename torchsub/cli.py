@@ -26,6 +26,8 @@ from typing import Annotated, Literal, Optional  # noqa: E402
 
 import tyro  # noqa: E402
 
+from deploy import DeployError  # noqa: E402
+from deploy.runner import RunnerConfig  # noqa: E402
 from policies.configs import EnvConfig, TrainConfig  # noqa: E402
 
 
@@ -145,7 +147,7 @@ def eval_cmd(
     """Evaluate a run's deterministic policy over N episodes (one batch); baselines on the same episodes.
 
     Args:
-        run: a run directory written by `torchsub train`.
+        run: a run directory written by `torchsub train`, or a policy file written by `torchsub export` (.pt or its .json).
         episodes: number of evaluation episodes.
         seed: env seed: the same seed gives the same goals (and disturbances) to every controller.
         baselines: classic controllers to evaluate on the same episodes.
@@ -158,26 +160,33 @@ def eval_cmd(
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from policies.evaluate import episode_metrics, run_episodes
-    from policies.train import RunDirError, build_env, load_run
+    from policies.train import build_env, load_run
 
     _threads(threads)
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
-    if run.is_file():
-        raise RunDirError(f"{run} is a file: evaluating exported policy files arrives with the deployment issue; pass a run directory")
-    cfg, actor, loc, scale = load_run(run)
-    if preset is not None:
-        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, preset=preset))
     start = time.perf_counter()
-    env = build_env(cfg, episodes, seed, loc, scale, train=False)
+    if run.is_file():  # an exported policy: normalisation is inside it, the env is the manifest's
+        env_cfg, policy, manifest = _exported_policy(run)
+        if preset is not None:
+            env_cfg = dataclasses.replace(env_cfg, preset=preset)
+        env = env_cfg.make(episodes, seed)
+        label = f"{manifest['algo']} (exported {run})"
+    else:
+        cfg, policy, loc, scale = load_run(run)
+        if preset is not None:
+            cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, preset=preset))
+        env_cfg = cfg.env
+        env = build_env(cfg, episodes, seed, loc, scale, train=False)
+        label = f"{cfg.algo} ({run})"
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        result = episode_metrics(run_episodes(env, actor))
-    result.update(policy=f"{cfg.algo} ({run})", deterministic=True, model=cfg.env.model, preset=cfg.env.preset, seed=seed,
+        result = episode_metrics(run_episodes(env, policy))
+    result.update(policy=label, deterministic=True, model=env_cfg.model, preset=env_cfg.preset, seed=seed,
                   wall_time_s=round(time.perf_counter() - start, 3))
     if baselines:
         result["baselines"] = {}
         for name in baselines:
-            benv = cfg.env.make(episodes, seed)  # same seed: same goals and disturbance draws
+            benv = env_cfg.make(episodes, seed)  # same seed: same goals and disturbance draws
             result["baselines"][name] = episode_metrics(run_episodes(benv, _baseline_policy(name, benv)))
     if json_output:
         print(json.dumps(result, indent=2))
@@ -189,11 +198,25 @@ def eval_cmd(
                   f" over {m['episodes']} episodes")
 
 
+def _exported_policy(path: Path):
+    """(EnvConfig, TensorDictModule, manifest) of an exported policy file."""
+    from tensordict.nn import TensorDictModule
+
+    from deploy.export import load_policy
+
+    module, manifest = load_policy(path)
+    try:
+        env_cfg = EnvConfig(**manifest["env_config"])
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: manifest has no usable env_config ({exc})") from None
+    return env_cfg, TensorDictModule(module, in_keys=["observation"], out_keys=["action"]), manifest
+
+
 def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12345) -> None:
-    """Render evaluation trajectories (3-D path, goal, heading) and the learning curve of a run as PNG.
+    """Render a run's evaluation trajectories (3-D path, goal, heading) and learning curve, or a flight log, as PNG.
 
     Args:
-        run: a run directory written by `torchsub train`.
+        run: a run directory written by `torchsub train`, or a flight log (.csv) written by `torchsub deploy --log`.
         episodes: evaluation episodes to draw.
         seed: env seed of those episodes.
     """
@@ -205,6 +228,11 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
     from policies.train import build_env, load_run, read_progress
 
     torch.set_num_threads(1)
+    if run.is_file():  # a flight log written by `torchsub deploy --log`
+        from deploy.flightlog import plot_flight_log
+
+        print(json.dumps({"flight": str(plot_flight_log(run))}, indent=2))
+        return
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     cfg, actor, loc, scale = load_run(run)
@@ -219,6 +247,141 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
     print(json.dumps(paths, indent=2))
 
 
+def export_cmd(run: tyro.conf.Positional[Path], out: Path, onnx: bool = True, threads: int = 1) -> None:
+    """Export a run's policy as TorchScript (+ ONNX) with a JSON manifest beside it; print the manifest summary.
+
+    Args:
+        run: a run directory written by `torchsub train`.
+        out: the TorchScript file to write (.pt); the manifest goes to the same name with .json, ONNX to .onnx.
+        onnx: also write ONNX (needs the 'onnx' extra); --no-onnx skips it.
+        threads: torch CPU threads.
+    """
+    from deploy.export import export_run, load_policy, policy_latency
+
+    _threads(threads)
+    manifest = export_run(run, out, onnx=onnx)
+    module, _ = load_policy(out)
+    print(json.dumps({
+        "files": {k: str(out.with_name(v["path"])) for k, v in manifest["files"].items()},
+        "manifest": str(out.with_suffix(".json")), "model": manifest["model"], "task": manifest["task"],
+        "observation": manifest["observation"]["names"], "action": manifest["action"]["axes"],
+        "control_rate_hz": manifest["control_rate_hz"], "check": manifest["check"],
+        "onnx_max_abs_diff": manifest["files"].get("onnx", {}).get("max_abs_diff_vs_torchscript"),
+        "latency_cpu_1_thread": policy_latency(module, manifest["observation"]["size"]),
+    }, indent=2))
+
+
+def deploy_cmd(
+    policy: tyro.conf.Positional[Path],
+    cfg: Annotated[RunnerConfig, tyro.conf.OmitArgPrefixes] = RunnerConfig(),
+    goal: Optional[tuple[float, float, float, float]] = None,
+    waypoints: Optional[Path] = None,
+) -> None:
+    """Fly an exported policy on ArduSub (or the test vehicle) over MAVLink; print the run summary JSON.
+
+    Args:
+        policy: an exported policy (.pt, or its .json manifest).
+        cfg: connection, rates, mode, arming, failsafe timeouts, log.
+        goal: one goal: north east down (m) yaw (rad), NED from the vehicle's home.
+        waypoints: a file of goals, one 'north east down yaw' per line.
+    """
+    import signal
+
+    import torch
+
+    from deploy.runner import Runner, read_goals
+
+    torch.set_num_threads(1)
+    if (goal is None) == (waypoints is None):
+        raise DeployError("give exactly one of --goal N E D YAW or --waypoints FILE")
+    goals = [goal] if goal is not None else read_goals(waypoints)
+    runner = Runner(policy, goals, cfg)
+    signal.signal(signal.SIGTERM, lambda *_: runner.stop())
+    print(json.dumps(runner.run(), indent=2))
+
+
+def sitl_bridge_cmd(
+    host: str = "127.0.0.1",
+    port: int = 9002,
+    frame: Literal["vectored", "vectored_6dof"] = "vectored",
+    parameters: Literal["von_benzon_2022", "wu_2018"] = "von_benzon_2022",
+    thrust_curve: Literal["von_benzon_2022", "ardusub_sitl"] = "von_benzon_2022",
+    current: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    start_depth: float = 0.0,
+    duration: Optional[float] = None,
+) -> None:
+    """Serve ArduPilot SITL's JSON physics protocol with the 6-DOF BlueROV2 (run `ardusub --model JSON` beside it).
+
+    Args:
+        host: address to listen on (loopback by default).
+        port: UDP port (SITL sends to 9002, +10 per instance).
+        frame: ArduSub frame: 'vectored' (FRAME_CONFIG 1, 6 motors) or 'vectored_6dof' (Heavy, 8).
+        parameters: 6-DOF parameter set.
+        thrust_curve: T200 curve of the thrusters.
+        current: ocean current, NED (m/s).
+        start_depth: start (and reset) depth (m, down +).
+        duration: stop after this many seconds (default: until Ctrl-C).
+    """
+    import torch
+
+    from deploy.sitl_bridge import SitlBridge
+
+    torch.set_num_threads(1)
+    bridge = SitlBridge(host, port, frame=frame, parameters=parameters, thrust_curve=thrust_curve, current=current,
+                        start_position_ned=(0.0, 0.0, start_depth))
+    print(f"sitl-bridge: listening on udp {bridge.address[0]}:{bridge.address[1]} ({frame}); Ctrl-C to stop", file=sys.stderr)
+    try:
+        stats = bridge.serve(duration)
+    except KeyboardInterrupt:
+        stats = dict(bridge.stats)
+    finally:
+        bridge.sock.close()
+    print(json.dumps(stats, indent=2))
+
+
+def test_vehicle_cmd(
+    host: str = "127.0.0.1",
+    port: int = 14550,
+    model: Literal["bluerov2_4dof", "bluerov2_6dof"] = "bluerov2_4dof",
+    frame: Optional[Literal["vectored", "vectored_6dof"]] = None,
+    disturbance: Optional[bool] = None,
+    start_depth: float = 0.0,
+    duration: Optional[float] = None,
+    seed: int = 0,
+) -> None:
+    """Run the MAVLink test vehicle (NOT ArduSub: see deploy/loopback.py) on our physics, as a UDP server.
+
+    Args:
+        host: address of its UDP server socket (loopback by default).
+        port: its UDP port; connect the runner with --connect udpout:HOST:PORT.
+        model: vehicle model.
+        frame: 6-DOF only: thruster frame.
+        disturbance: 4-DOF only: the identified disturbance (default on).
+        start_depth: start depth (m, down +).
+        duration: stop after this many seconds (default: until Ctrl-C).
+        seed: seed of the disturbance noise.
+    """
+    import torch
+
+    from deploy.loopback import LoopbackVehicle
+
+    torch.set_num_threads(1)
+    options = EnvConfig(model=model, frame=frame, disturbance=disturbance).model_options()
+    vehicle = LoopbackVehicle(host, port, model=model, model_options=options, seed=seed,
+                              start_position_ned=(0.0, 0.0, start_depth)).start()
+    print(f"test-vehicle: {model} on udp {vehicle.address[0]}:{vehicle.address[1]}; Ctrl-C to stop", file=sys.stderr)
+    try:
+        end = None if duration is None else time.monotonic() + duration
+        while end is None or time.monotonic() < end:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        vehicle.stop()
+    print(json.dumps({"events": [vars(e) for e in vehicle.events], "rejected": vehicle.rejected,
+                      "bad_packets": vehicle.bad_packets, "position_ned": vehicle.navigation()["position_ned"]}, indent=2))
+
+
 def main(argv: list[str] | None = None) -> None:
     commands = {
         "envs": envs_cmd,
@@ -226,10 +389,14 @@ def main(argv: list[str] | None = None) -> None:
         "train": train_cmd,
         "eval": eval_cmd,
         "plot": plot_cmd,
+        "export": export_cmd,
+        "deploy": deploy_cmd,
+        "sitl-bridge": sitl_bridge_cmd,
+        "test-vehicle": test_vehicle_cmd,
     }
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="torchsub")
-    except (ValueError, FileNotFoundError) as exc:  # bad values, missing runs: one clear line, not a traceback
+    except (ValueError, FileNotFoundError, DeployError) as exc:  # bad values, missing runs: one clear line, not a traceback
         print(f"torchsub: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
 

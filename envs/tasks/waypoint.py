@@ -75,7 +75,7 @@ from torchrl.envs import EnvBase
 from ..gnc import ssa
 from ..vehicles.base import VehicleModel, sanitize_action
 
-__all__ = ["WaypointEnv", "WaypointPreset", "PRESETS", "REWARDS"]
+__all__ = ["WaypointEnv", "WaypointPreset", "PRESETS", "REWARDS", "observe"]
 
 
 @dataclass(frozen=True)
@@ -136,6 +136,28 @@ REWARDS: dict[str, RewardFn] = {
     "progress": reward_progress,
     "report_code": reward_report_code,
 }
+
+
+def observe(model: VehicleModel, state: torch.Tensor, goal: torch.Tensor, offset_frame: str = "body"):
+    """The task's observation ``[..., 4 + k]`` and the wrapped heading error ``[...]``.
+
+    ``state [..., state_dim]`` of ``model``, ``goal [..., 4]`` = ``[x, y, z, ψ]``
+    in the model's frame (see the module docstring for the layout). The one
+    definition of the observation: the env and the MAVLink runner
+    (:mod:`deploy.runner`) both call it, so a deployed policy sees exactly
+    what it was trained on.
+    """
+    offset = goal[..., :3] - model.position(state)
+    yaw = model.yaw(state)
+    if offset_frame == "body":
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        ox, oy = offset[..., 0], offset[..., 1]
+        offset = torch.stack((c * ox + s * oy, -s * ox + c * oy, offset[..., 2]), -1)
+    elif offset_frame != "world":
+        raise ValueError(f"offset_frame must be 'body' or 'world', got {offset_frame!r}")
+    heading_err = ssa(goal[..., 3] - yaw)
+    obs = torch.cat((offset, heading_err.unsqueeze(-1), model.motion_features(state)), -1)
+    return obs, heading_err
 
 
 def _choice(name: str, value: str, known) -> str:
@@ -302,16 +324,7 @@ class WaypointEnv(EnvBase):
         return lo + (hi - lo) * u
 
     def _observe(self, state, goal):
-        m = self.model
-        offset = goal[..., :3] - m.position(state)
-        yaw = m.yaw(state)
-        if self.offset_frame == "body":
-            c, s = torch.cos(yaw), torch.sin(yaw)
-            ox, oy = offset[..., 0], offset[..., 1]
-            offset = torch.stack((c * ox + s * oy, -s * ox + c * oy, offset[..., 2]), -1)
-        heading_err = ssa(goal[..., 3] - yaw)
-        obs = torch.cat((offset, heading_err.unsqueeze(-1), m.motion_features(state)), -1)
-        return obs, heading_err
+        return observe(self.model, state, goal, self.offset_frame)
 
     def _distance(self, state, goal):
         return (goal[..., :3] - self.model.position(state)).norm(dim=-1)

@@ -73,6 +73,22 @@ class VehicleModel(abc.ABC):
     ) -> torch.Tensor:
         """Advance ``dt`` seconds under ``action`` (already finite and in ``[-1, 1]``)."""
 
+    @abc.abstractmethod
+    def state_from_navigation(
+        self, position_ned: torch.Tensor, velocity_ned: torch.Tensor, euler: torch.Tensor, body_rates: torch.Tensor
+    ) -> torch.Tensor:
+        """The model's state from a navigation solution (what an autopilot reports).
+
+        Args (all ``[..., 3]``): position (m, NED from home), velocity (m/s,
+        NED), ``[roll, pitch, yaw]`` (rad, ZYX Euler angles body->NED) and body
+        angular rates ``[p, q, r]`` (rad/s) — MAVLink ``LOCAL_POSITION_NED``
+        and ``ATTITUDE``. The inverse of :meth:`navigation`.
+        """
+
+    @abc.abstractmethod
+    def navigation(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``{"position_ned", "velocity_ned", "euler", "body_rates"}`` (each ``[..., 3]``) of a state."""
+
     def kernel(self):
         """The model's pure step kernel, through ``torch.compile`` if ``self.compile``.
 

@@ -138,6 +138,30 @@ class BlueROV2_4DOF(VehicleModel):
     def motion_features(self, state):
         return state[..., 4:8]
 
+    # The report's frame against NED: x, y and θ are NED north, east and heading
+    # (its kinematics are those of a NED heading, and positive sway/yaw commands
+    # go starboard/clockwise as ArduSub's do); its z runs along a positive heave
+    # command, which this project maps to ArduSub's throttle (+ up), so z is
+    # *up*: z = −z_NED, vz = −w. Roll and pitch are not modelled (held level).
+    def state_from_navigation(self, position_ned, velocity_ned, euler, body_rates):
+        yaw = euler[..., 2]
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        vn, ve, vd = velocity_ned.unbind(-1)
+        body = torch.stack((c * vn + s * ve, -s * vn + c * ve, -vd, body_rates[..., 2]), -1)
+        pos = torch.stack((position_ned[..., 0], position_ned[..., 1], -position_ned[..., 2]), -1)
+        return torch.cat((pos, yaw.unsqueeze(-1), body), -1)
+
+    def navigation(self, state):
+        x, y, z, th, vx, vy, vz, om = state.unbind(-1)
+        c, s = torch.cos(th), torch.sin(th)
+        zero = torch.zeros_like(x)
+        return {
+            "position_ned": torch.stack((x, y, -z), -1),
+            "velocity_ned": torch.stack((vx * c - vy * s, vx * s + vy * c, -vz), -1),
+            "euler": torch.stack((zero, zero, th), -1),
+            "body_rates": torch.stack((zero, zero, om), -1),
+        }
+
     def step(self, state, action, params, noise=None):
         if self.disturbance and noise is None:
             raise ValueError("bluerov2_4dof: disturbance=True needs `noise` ([..., 4] standard normal)")

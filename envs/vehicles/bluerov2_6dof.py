@@ -206,6 +206,15 @@ class BlueROV2_6DOF(VehicleModel):
         w, x, y, z = state[..., 3:7].unbind(-1)
         return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
+    def state_from_navigation(self, position_ned, velocity_ned, euler, body_rates):
+        q = euler_to_quat(euler)
+        return torch.cat((position_ned, q, quat_rotate_inverse(q, velocity_ned), body_rates), -1)
+
+    def navigation(self, state):
+        q = state[..., 3:7]
+        return {"position_ned": state[..., 0:3], "velocity_ned": quat_rotate(q, state[..., 7:10]),
+                "euler": quat_to_euler(q), "body_rates": state[..., 10:13]}
+
     def motion_features(self, state):
         q = state[..., 3:7]
         e3 = torch.zeros_like(q[..., 1:])

@@ -1,0 +1,414 @@
+"""A MAVLink test vehicle on loopback, on this project's physics. **It is not ArduSub.**
+
+It answers, for what :mod:`deploy.runner` uses, the way ArduSub 4.x does
+(``shared/ARDUSUB.md``), so that the runner can be tested, and tried by users
+without an ArduPilot build, over a real UDP socket:
+
+* ``HEARTBEAT`` at 1 Hz: type 12 (submarine), autopilot 3 (ArduPilot),
+  ``custom_mode`` = ArduSub's mode number, armed flag in ``base_mode``.
+* Telemetry at ArduSub's default stream rates, each changeable with
+  ``MAV_CMD_SET_MESSAGE_INTERVAL``: ``ATTITUDE`` 10 Hz, ``LOCAL_POSITION_NED``
+  3 Hz, ``VFR_HUD`` 10 Hz, ``SCALED_PRESSURE2`` (Bar30) 2 Hz, ``SYS_STATUS``
+  2 Hz. Depth is positive down in ``LOCAL_POSITION_NED``, negative in
+  ``VFR_HUD.alt``.
+* ``MAV_CMD_DO_SET_MODE`` / ``SET_MODE`` (MANUAL 19, STABILIZE 0, ACRO 1,
+  ALT_HOLD 2 accepted; modes that need a position estimate are denied),
+  ``MAV_CMD_COMPONENT_ARM_DISARM``, each with a ``COMMAND_ACK``;
+  ``PARAM_REQUEST_READ`` / ``PARAM_SET`` for the parameters in
+  :data:`PARAMS`.
+* ``MANUAL_CONTROL`` accepted only from the GCS system id (``MAV_GCS_SYSID``,
+  255) with ``target`` = this vehicle, scaled as ArduSub does
+  (:func:`deploy.ardusub.decode_manual_control`, ``JS_GAIN`` default 0.5);
+  others are counted in :attr:`rejected`. A command is held for
+  ``RC_OVERRIDE_TIME`` (3 s), then neutral.
+* Failsafes: pilot input (no accepted ``MANUAL_CONTROL`` for
+  ``FS_PILOT_TIMEOUT`` = 3 s while armed -> neutral and disarm, as
+  ``FS_PILOT_INPUT = 2``), GCS (no heartbeat from sysid 255 for
+  ``FS_GCS_TIMEOUT`` = 5 s once one was seen -> disarm, ``FS_GCS_ENABLE = 2``).
+
+What it does **not** do: ArduSub's attitude, depth and position controllers
+(every accepted mode passes the pilot axes to the mixer as MANUAL does; with
+the 4-DOF model roll and pitch do not exist), the EKF (telemetry is the true
+state, at once), arming checks, missions, GUIDED targets, and everything else.
+
+Transport: a UDP server socket (like a BlueOS / mavlink-router UDP server
+endpoint): every address that sends it a valid MAVLink packet becomes a peer
+and receives the telemetry; ``peers=`` adds fixed ones (like SITL's output to
+a GCS on 14550). One parser per peer; malformed bytes are counted, never
+fatal. Physics: any model of :mod:`envs` in pilot-axis mode, stepped at its
+``dt`` in real time on a background thread.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+import torch
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from ._service import BackgroundServer
+from .ardusub import (
+    GCS_SYSID, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_SUBMARINE, MODE_NAMES, MODES, NEUTRAL, PILOT_AXIS,
+    decode_manual_control,
+)
+
+__all__ = ["LoopbackVehicle", "PARAMS", "DEFAULT_RATES_HZ"]
+
+M = mavlink2
+#: ArduSub default stream rates (Hz) of the messages this vehicle sends
+DEFAULT_RATES_HZ = {
+    M.MAVLINK_MSG_ID_ATTITUDE: 10.0, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 3.0, M.MAVLINK_MSG_ID_VFR_HUD: 10.0,
+    M.MAVLINK_MSG_ID_SCALED_PRESSURE2: 2.0, M.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+}
+#: parameters it answers for, with ArduSub's defaults
+PARAMS = {
+    "JS_GAIN": 0.5, "JS_THR_GAIN": 1.0, "FS_PILOT_INPUT": 2.0, "FS_PILOT_TIMEOUT": 3.0, "FS_GCS_ENABLE": 2.0,
+    "FS_GCS_TIMEOUT": 5.0, "MAV_GCS_SYSID": float(GCS_SYSID), "RC_OVERRIDE_TIME": 3.0,
+}
+_ACCEPTED_MODES = {MODES["MANUAL"], MODES["STABILIZE"], MODES["ACRO"], MODES["ALT_HOLD"]}
+_PARAM_LIMITS = {"JS_GAIN": (0.25, 1.0), "JS_THR_GAIN": (0.5, 4.0), "FS_PILOT_TIMEOUT": (0.1, 3.0),
+                 "FS_GCS_TIMEOUT": (0.5, 120.0), "RC_OVERRIDE_TIME": (0.0, 120.0)}
+RHO_G = 1025.0 * 9.81  # Pa per metre of sea water
+SURFACE_PA = 101325.0
+
+
+@dataclass
+class _Peer:
+    parser: M.MAVLink
+    last_seen: float
+
+
+@dataclass
+class Event:
+    t: float  # s since start (monotonic)
+    kind: str
+    detail: str = ""
+
+
+@dataclass
+class Command:
+    t: float
+    src_system: int
+    accepted: bool
+    axes: dict = field(default_factory=dict)
+    reason: str = ""
+
+
+class LoopbackVehicle(BackgroundServer):
+    """A MAVLink vehicle for tests (module docstring: what it does and does not do).
+
+    Args:
+        host, port: address of its UDP server socket (port 0: pick a free one;
+            read :attr:`address`). Loopback by default; binding elsewhere is
+            the caller's choice.
+        peers: fixed addresses to send telemetry to from the start.
+        model: a model name of :mod:`envs` (pilot-axis actions).
+        model_options: options of that model (e.g. ``{"disturbance": False}``).
+        sysid: this vehicle's ``MAV_SYSID``.
+        params: overrides of :data:`PARAMS` (e.g. ``{"FS_PILOT_TIMEOUT": 1}``).
+        start_position_ned, start_yaw: start pose (m, rad).
+        seed: seed of the model's disturbance noise.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, peers=(), model: str = "bluerov2_4dof",
+                 model_options: dict | None = None, sysid: int = 1, params: dict | None = None,
+                 start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0, seed: int = 0):
+        import envs
+
+        self.model = envs.make_model(model, **(model_options or {}))
+        if getattr(self.model, "action_mode", "pilot") != "pilot":
+            raise ValueError("LoopbackVehicle needs a model in pilot-axis mode (MANUAL_CONTROL drives pilot axes)")
+        self.axes = [PILOT_AXIS[a] for a in self.model.action_names]
+        unknown = set(params or {}) - set(PARAMS)
+        if unknown:
+            raise ValueError(f"unknown vehicle parameter(s) {sorted(unknown)}; known: {sorted(PARAMS)}")
+        self.params = {**PARAMS, **(params or {})}
+        self.sysid = sysid
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.setblocking(False)
+        self.address = self.sock.getsockname()
+        self._mav = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self._peers: dict[tuple, _Peer] = {tuple(p): _Peer(self._new_parser(), 0.0) for p in peers}
+        self._params_td = self.model.default_params([1], dtype=torch.float64)
+        self._gen = torch.Generator().manual_seed(seed)
+        pos = torch.tensor([list(start_position_ned)], dtype=torch.float64)
+        zero = torch.zeros(1, 3, dtype=torch.float64)
+        euler = torch.tensor([[0.0, 0.0, start_yaw]], dtype=torch.float64)
+        self.state = self.model.state_from_navigation(pos, zero, euler, zero)
+        self.armed = False
+        self.mode = MODES["MANUAL"]  # ArduSub boots in MANUAL
+        self.pilot = dict(NEUTRAL)
+        self.rates = dict(DEFAULT_RATES_HZ)
+        self.events: list[Event] = []
+        self.commands: list[Command] = []
+        self.rejected: dict[str, int] = {}
+        self.bad_packets = 0
+        self.downlink = True  # tests: False stops every message to peers (a cut tether, one way)
+        self.uplink = True  # tests: False drops everything received
+        self.nan_messages: set[str] = set()  # tests: message types sent with NaN fields
+        self._t0 = time.monotonic()
+        self._last_cmd = -math.inf
+        self._last_gcs_hb = None
+        self._armed_at = 0.0
+        self._due: dict[int, float] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.physics_steps = 0
+
+    # ------------------------------------------------------------ lifecycle
+    def _new_parser(self):
+        p = M.MAVLink(None)
+        p.robust_parsing = True
+        return p
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+
+    def _event(self, kind: str, detail: str = "") -> None:
+        self.events.append(Event(round(self.now(), 4), kind, detail))
+
+    # ------------------------------------------------------------ state
+    def navigation(self) -> dict:
+        """True pose and velocity now: ``{"position_ned", "velocity_ned", "euler", "body_rates"}`` (lists)."""
+        with self._lock:
+            nav = self.model.navigation(self.state)
+        return {k: v[0].tolist() for k, v in nav.items()}
+
+    def send_raw(self, data: bytes) -> None:
+        """Send raw bytes to every peer (tests: malformed packets)."""
+        for addr in list(self._peers):
+            self.sock.sendto(data, addr)
+
+    # ------------------------------------------------------------ loop
+    def _serve(self) -> None:
+        dt = self.model.dt
+        next_phys = self.now()
+        next_hb = self.now()
+        while not self._stop.is_set():
+            self._receive()
+            now = self.now()
+            if now >= next_phys:
+                self._physics()
+                next_phys += dt
+                if now - next_phys > 1.0:  # far behind (a paused process): resynchronise
+                    next_phys = now + dt
+            self._failsafes(now)
+            if now >= next_hb:
+                self._send(self._heartbeat())
+                next_hb += 1.0
+            self._telemetry(now)
+            time.sleep(0.001)  # a 1 kHz service loop: telemetry and physics timing within ~1 ms
+
+    def _receive(self) -> None:
+        for _ in range(256):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable from a vanished peer
+                continue
+            if not self.uplink:
+                continue
+            peer = self._peers.get(addr)
+            parser = peer.parser if peer is not None else self._new_parser()
+            try:
+                msgs = parser.parse_buffer(data) or []
+            except Exception:  # pymavlink raises on some corrupt frames even with robust parsing
+                self.bad_packets += 1
+                continue
+            for msg in msgs:
+                if msg.get_type() == "BAD_DATA":
+                    self.bad_packets += 1
+                    continue
+                if peer is None:
+                    peer = self._peers[addr] = _Peer(parser, 0.0)
+                    self._event("peer", f"{addr[0]}:{addr[1]}")
+                    self._send(self._heartbeat())  # a new peer hears at once who we are
+                peer.last_seen = self.now()
+                self._handle(msg)
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        src = msg.get_srcSystem()
+        if kind == "HEARTBEAT":
+            if src == int(self.params["MAV_GCS_SYSID"]):
+                self._last_gcs_hb = self.now()
+        elif kind == "MANUAL_CONTROL":
+            self._manual_control(msg)
+        elif kind == "COMMAND_LONG":
+            if msg.target_system in (0, self.sysid):
+                self._command(msg)
+        elif kind == "SET_MODE":
+            if msg.target_system == self.sysid:
+                self._set_mode(int(msg.custom_mode))
+        elif kind in ("PARAM_REQUEST_READ", "PARAM_SET"):
+            if msg.target_system == self.sysid:
+                self._param(msg)
+
+    def _manual_control(self, msg) -> None:
+        src = msg.get_srcSystem()
+        gcs = int(self.params["MAV_GCS_SYSID"])
+        reason = ""
+        if src != gcs:
+            reason = f"sysid {src} is not MAV_GCS_SYSID {gcs}"
+        elif msg.target != self.sysid:
+            reason = f"target {msg.target} is not this vehicle ({self.sysid})"
+        if reason:
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            self.commands.append(Command(round(self.now(), 4), src, False, reason=reason))
+            return
+        axes, _ = decode_manual_control(msg.x, msg.y, msg.z, msg.r, msg.s, msg.t, msg.enabled_extensions,
+                                        js_gain=self.params["JS_GAIN"], thr_gain=self.params["JS_THR_GAIN"])
+        with self._lock:
+            self.pilot = axes
+            self._last_cmd = self.now()
+        self.commands.append(Command(round(self.now(), 4), src, True, axes))
+
+    def _ack(self, command: int, result: int) -> None:
+        self._send(self._mav.command_ack_encode(command, result))
+
+    def _command(self, msg) -> None:
+        c = msg.command
+        if c == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            if msg.param1 == 1:
+                self._arm(True, "command")
+            elif msg.param1 == 0:
+                self._arm(False, "command")
+            self._ack(c, M.MAV_RESULT_ACCEPTED)
+        elif c == M.MAV_CMD_DO_SET_MODE:
+            ok = self._set_mode(int(msg.param2))
+            self._ack(c, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED)
+        elif c == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval = int(msg.param1), msg.param2
+            if msg_id not in DEFAULT_RATES_HZ:
+                self._ack(c, M.MAV_RESULT_FAILED)
+                return
+            if interval == 0:
+                self.rates[msg_id] = DEFAULT_RATES_HZ[msg_id]
+            elif interval < 0:
+                self.rates[msg_id] = 0.0
+            else:
+                self.rates[msg_id] = min(1e6 / interval, 400.0)
+            self._due.pop(msg_id, None)
+            self._ack(c, M.MAV_RESULT_ACCEPTED)
+        else:
+            self._ack(c, M.MAV_RESULT_UNSUPPORTED)
+
+    def _arm(self, arm: bool, reason: str) -> None:
+        with self._lock:
+            if arm == self.armed:
+                return
+            self.armed = arm
+            self.pilot = dict(NEUTRAL)
+            if arm:
+                self._armed_at = self.now()
+        self._event("arm" if arm else "disarm", reason)
+        self._send(self._heartbeat())
+
+    def _set_mode(self, mode: int) -> bool:
+        if mode not in _ACCEPTED_MODES:
+            self._event("mode_denied", MODE_NAMES.get(mode, str(mode)))
+            return False
+        self.mode = mode
+        self._event("mode", MODE_NAMES[mode])
+        self._send(self._heartbeat())
+        return True
+
+    def _param(self, msg) -> None:
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+        name = name.rstrip("\x00")
+        if msg.get_type() == "PARAM_REQUEST_READ" and not name and 0 <= msg.param_index < len(PARAMS):
+            name = list(PARAMS)[msg.param_index]
+        if name not in self.params:
+            return  # ArduPilot stays silent for an unknown parameter
+        if msg.get_type() == "PARAM_SET":
+            value = float(msg.param_value)
+            lo, hi = _PARAM_LIMITS.get(name, (-math.inf, math.inf))
+            if math.isfinite(value):
+                self.params[name] = min(max(value, lo), hi)
+                self._event("param", f"{name}={self.params[name]}")
+        self._send(self._mav.param_value_encode(name.encode(), self.params[name], M.MAV_PARAM_TYPE_REAL32,
+                                                len(PARAMS), list(PARAMS).index(name)))
+
+    # ------------------------------------------------------------ physics, failsafes
+    def _physics(self) -> None:
+        now = self.now()
+        with self._lock:
+            held = now - self._last_cmd <= self.params["RC_OVERRIDE_TIME"]
+            axes = self.pilot if (self.armed and held) else NEUTRAL
+            action = torch.tensor([[axes[a] for a in self.axes]], dtype=torch.float64)
+            noise = None
+            if self.model.noise_dim:
+                noise = torch.randn((1, self.model.noise_dim), generator=self._gen, dtype=torch.float64)
+            self.state = self.model.step(self.state, action, self._params_td, noise)
+            self.physics_steps += 1
+
+    def _failsafes(self, now: float) -> None:
+        if not self.armed:
+            return
+        last_input = max(self._last_cmd, self._armed_at)
+        if self.params["FS_PILOT_INPUT"] and now - last_input > self.params["FS_PILOT_TIMEOUT"]:
+            self._arm(False, "failsafe: pilot input")
+            return
+        if (self.params["FS_GCS_ENABLE"] and self._last_gcs_hb is not None
+                and now - self._last_gcs_hb > self.params["FS_GCS_TIMEOUT"]):
+            self._arm(False, "failsafe: GCS heartbeat")
+
+    # ------------------------------------------------------------ telemetry
+    def _send(self, msg) -> None:
+        if not self.downlink:
+            return
+        data = msg.pack(self._mav)
+        for addr in list(self._peers):
+            try:
+                self.sock.sendto(data, addr)
+            except OSError:
+                pass  # a peer that went away; UDP has no connection to lose
+
+    def _heartbeat(self):
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
+        return self._mav.heartbeat_encode(MAV_TYPE_SUBMARINE, MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, status)
+
+    def _telemetry(self, now: float) -> None:
+        nav = None
+        for msg_id, rate in self.rates.items():
+            if rate <= 0:
+                continue
+            due = self._due.get(msg_id, now)
+            if now < due:
+                continue
+            self._due[msg_id] = max(due + 1.0 / rate, now - 1.0 / rate)
+            nav = nav or self.navigation()
+            self._send(self._telemetry_message(msg_id, nav, now))
+
+    def _telemetry_message(self, msg_id: int, nav: dict, now: float):
+        t_ms = int(now * 1000) & 0xFFFFFFFF
+        (x, y, z), (vx, vy, vz) = nav["position_ned"], nav["velocity_ned"]
+        roll, pitch, yaw = nav["euler"]
+        p, q, r = nav["body_rates"]
+        nan = math.nan
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
+            vals = [roll, pitch, math.remainder(yaw, 2 * math.pi), p, q, r]
+            if "ATTITUDE" in self.nan_messages:
+                vals[0] = nan
+            return self._mav.attitude_encode(t_ms, *vals)
+        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            vals = [x, y, z, vx, vy, vz]
+            if "LOCAL_POSITION_NED" in self.nan_messages:
+                vals[0] = nan
+            return self._mav.local_position_ned_encode(t_ms, *vals)
+        if msg_id == M.MAVLINK_MSG_ID_VFR_HUD:
+            heading = int(math.degrees(yaw)) % 360
+            return self._mav.vfr_hud_encode(math.hypot(vx, vy), math.hypot(vx, vy), heading, 0, -z, -vz)
+        if msg_id == M.MAVLINK_MSG_ID_SCALED_PRESSURE2:
+            return self._mav.scaled_pressure2_encode(t_ms, (SURFACE_PA + RHO_G * max(z, 0.0)) / 100.0, 0.0, 1500)
+        # SYS_STATUS: a healthy 16 V battery (mV), no sensors flagged
+        return self._mav.sys_status_encode(0, 0, 0, 0, 16000, -1, -1, 0, 0, 0, 0, 0, 0)

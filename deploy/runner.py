@@ -1,0 +1,525 @@
+"""Fly an exported policy on ArduSub over MAVLink (``torchsub deploy``).
+
+The runner is a MAVLink GCS (system id 255, component 191 = onboard
+computer; ArduSub ignores pilot input from any other system id):
+
+1. connects (any pymavlink URL: ``udpout:HOST:PORT``, ``udpin:0.0.0.0:14550``,
+   ``tcp:HOST:5760``, ``/dev/ttyACM0``), sends its heartbeat at 1 Hz and
+   waits for a submarine's heartbeat (type 12, ArduPilot); refuses others;
+2. asks for ``ATTITUDE`` and ``LOCAL_POSITION_NED`` at ``telemetry_hz``
+   (``MAV_CMD_SET_MESSAGE_INTERVAL``), reads ``JS_GAIN`` (warns below 1: a
+   full ±1000 stick then gives only that fraction of thrust) or sets it
+   (``set_js_gain``), sets the mode (default MANUAL: pilot axes straight to
+   the mixer, what the policy was trained on) and arms on request;
+3. runs the policy at its control rate on a monotonic fixed-rate loop: each
+   cycle drains telemetry, builds the model state from the navigation
+   solution (:meth:`envs.vehicles.base.VehicleModel.state_from_navigation`),
+   the observation with the task's own function
+   (:func:`envs.tasks.waypoint.observe`), runs the policy, and sends
+   ``MANUAL_CONTROL`` (:func:`deploy.ardusub.encode_manual_control`);
+4. advances to the next goal when the current one is reached (the task's
+   success thresholds), logs every cycle to a CSV (:mod:`deploy.flightlog`).
+
+Failsafes (all tested against :class:`deploy.loopback.LoopbackVehicle`):
+
+* telemetry older than ``telemetry_timeout_s`` (either message) or no vehicle
+  heartbeat for ``heartbeat_timeout_s`` -> the *next* cycle sends neutral
+  (so within one control period of the timeout); still stale after
+  ``disarm_after_s`` -> disarm command, repeated each second;
+* a telemetry message with a non-finite field is dropped and counted (it
+  never reaches the policy); malformed bytes are counted and skipped;
+* a non-finite policy output -> neutral for that cycle; out of [-1, 1] ->
+  clamped; both counted and flagged in the log;
+* a policy/manifest that does not fit (task, action mode, axes, obs size),
+  a vehicle that is not a submarine, a mode or arm request the vehicle
+  refuses -> :class:`DeployError` at start, before any command is sent;
+* Ctrl-C (and :meth:`Runner.stop`) -> neutral, disarm, close.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from . import DeployError
+from .ardusub import GCS_SYSID, MAV_TYPE_SUBMARINE, MODES, NEUTRAL, PILOT_AXIS, RUNNER_COMPID, encode_manual_control
+from .export import PolicyFileError, load_policy
+from .flightlog import FlightLog
+
+__all__ = ["Runner", "RunnerConfig", "DeployError", "safe_action", "read_goals"]
+
+
+@dataclass
+class RunnerConfig:
+    """Options of :class:`Runner` (the CLI's ``torchsub deploy`` flags)."""
+
+    connect: str = "udpout:127.0.0.1:14550"
+    """pymavlink connection URL"""
+    rate_hz: float | None = None
+    """control rate; default the policy's (its training control period)"""
+    mode: str = "MANUAL"
+    """ArduSub mode to set (MANUAL: pilot axes straight to the mixer, as trained)"""
+    arm: bool = False
+    """arm the vehicle before flying (otherwise wait for it to be armed)"""
+    disarm_on_exit: bool = True
+    """send disarm when the run ends (Ctrl-C, duration, last goal with exit_on_arrival)"""
+    set_js_gain: float | None = None
+    """set JS_GAIN to this (1.0 gives the policy full authority); default: read it and warn below 1"""
+    telemetry_hz: float = 20.0
+    """rate asked for ATTITUDE and LOCAL_POSITION_NED"""
+    telemetry_timeout_s: float = 0.3
+    """older telemetry is stale: neutral command"""
+    heartbeat_timeout_s: float = 3.0
+    """no vehicle heartbeat this long: neutral command"""
+    disarm_after_s: float = 2.0
+    """stale this long: disarm"""
+    connect_timeout_s: float = 30.0
+    """wait this long for the vehicle heartbeat, acks and the first telemetry"""
+    duration_s: float | None = None
+    """stop after this long (default: until the last goal is reached, or Ctrl-C)"""
+    exit_on_arrival: bool = True
+    """stop when the last goal is reached"""
+    hold_s: float = 0.0
+    """stay at each goal this long (s) before advancing"""
+    log: Path | None = None
+    """CSV flight log (every cycle); default none"""
+
+    def validate(self) -> "RunnerConfig":
+        for name, lo, hi in (("telemetry_hz", 0.2, 400.0), ("telemetry_timeout_s", 0.01, 60.0),
+                             ("heartbeat_timeout_s", 0.1, 60.0), ("disarm_after_s", 0.0, 600.0),
+                             ("connect_timeout_s", 0.1, 3600.0), ("hold_s", 0.0, 3600.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+                raise DeployError(f"{name} must be in [{lo}, {hi}], got {v!r}")
+        if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and 0.5 <= self.rate_hz <= 200):
+            raise DeployError(f"rate_hz must be in [0.5, 200], got {self.rate_hz!r}")
+        if self.set_js_gain is not None and not (0.25 <= self.set_js_gain <= 1.0):
+            raise DeployError(f"set_js_gain must be in [0.25, 1.0] (ArduSub's JS_GAIN range), got {self.set_js_gain!r}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise DeployError(f"duration_s must be positive, got {self.duration_s!r}")
+        if self.mode.upper() not in MODES:
+            raise DeployError(f"unknown mode {self.mode!r}; ArduSub modes: {sorted(MODES)}")
+        return self
+
+
+def safe_action(raw: torch.Tensor) -> tuple[list[float], str]:
+    """The policy output made safe to send: ``(values, flag)``.
+
+    Non-finite anywhere -> all neutral (0), flag ``"nonfinite"``; outside
+    [-1, 1] -> clamped, flag ``"clamped"``; otherwise flag ``""``.
+    """
+    values = [float(v) for v in raw.reshape(-1).tolist()]
+    if not all(math.isfinite(v) for v in values):
+        return [0.0] * len(values), "nonfinite"
+    if any(abs(v) > 1.0 for v in values):
+        return [min(max(v, -1.0), 1.0) for v in values], "clamped"
+    return values, ""
+
+
+def read_goals(path: Path) -> list[tuple[float, float, float, float]]:
+    """Goals from a text file: one ``north east down yaw`` (m, m, m, rad) per line.
+
+    Blank lines and ``#`` comments are skipped; commas count as spaces.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DeployError(f"waypoint file {path} does not exist")
+    goals = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].replace(",", " ").strip()
+        if not line:
+            continue
+        try:
+            vals = [float(v) for v in line.split()]
+        except ValueError:
+            raise DeployError(f"{path}:{i}: expected 'north east down yaw' numbers, got {line!r}") from None
+        if len(vals) not in (3, 4) or not all(math.isfinite(v) for v in vals):
+            raise DeployError(f"{path}:{i}: expected 3 or 4 finite numbers (north east down [yaw]), got {line!r}")
+        goals.append(tuple(vals + [0.0] * (4 - len(vals))))
+    if not goals:
+        raise DeployError(f"{path} holds no waypoints")
+    return goals
+
+
+class Runner:
+    """Fly ``policy`` (an exported ``.pt`` or its ``.json``) through ``goals`` (NED m, yaw rad).
+
+    ``run()`` blocks until done and returns a summary dict; ``stop()`` (from
+    another thread) or Ctrl-C ends it safely.
+    """
+
+    def __init__(self, policy: Path | str, goals: Sequence[Sequence[float]], cfg: RunnerConfig = RunnerConfig()):
+        import envs
+        from envs.tasks.waypoint import PRESETS, observe
+
+        self.cfg = cfg.validate()
+        try:
+            self.policy, self.manifest = load_policy(Path(policy))
+        except PolicyFileError as exc:
+            raise DeployError(str(exc)) from None
+        man = self.manifest
+        if man.get("task") != "waypoint":
+            raise DeployError(f"policy was trained for task {man.get('task')!r}; the runner flies 'waypoint' policies")
+        if man.get("action_mode", "pilot") != "pilot":
+            raise DeployError("policy commands raw thrusters (action_mode 'thrusters'); MANUAL_CONTROL carries pilot "
+                              "axes only: fly it through the SITL bridge's servo path instead")
+        try:
+            self.model = envs.make_model(man["model"], **man.get("model_options", {}))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise DeployError(f"policy manifest names a model this install cannot build: {exc}") from None
+        axes = man["action"]["axes"]
+        if list(axes) != list(self.model.action_names):
+            raise DeployError(f"manifest action axes {axes} are not model {self.model.name}'s {list(self.model.action_names)}")
+        unknown = [a for a in axes if a not in PILOT_AXIS]
+        if unknown:
+            raise DeployError(f"action axes {unknown} have no ArduSub pilot axis")
+        self.pilot_axes = [PILOT_AXIS[a] for a in axes]
+        if {"roll", "pitch"} & set(self.pilot_axes) and self.cfg.mode.upper() != "MANUAL":
+            raise DeployError("a policy with roll/pitch axes needs MANUAL mode (in STABILIZE those sticks are attitude targets)")
+        self._observe = observe
+        self.offset_frame = man.get("offset_frame", "body")
+        probe = self.model.initial_state(torch.zeros(1, 3), torch.zeros(1))
+        n_obs = observe(self.model, probe, torch.zeros(1, 4), self.offset_frame)[0].shape[-1]
+        if n_obs != man["observation"]["size"]:
+            raise DeployError(f"policy expects {man['observation']['size']} observations, the task gives {n_obs} for {self.model.name}")
+        if not goals:
+            raise DeployError("no goals: pass --goal N E D YAW or --waypoints FILE")
+        self.goals_ned = [tuple(float(v) for v in g) for g in goals]
+        for g in self.goals_ned:
+            if len(g) != 4 or not all(math.isfinite(v) for v in g):
+                raise DeployError(f"a goal is 4 finite numbers (north, east, down m; yaw rad), got {g}")
+        self.goals = [self._goal_in_model_frame(g) for g in self.goals_ned]
+        self.rate_hz = self.cfg.rate_hz or float(man["control_rate_hz"])
+        self.success_distance = float(man["success_distance_m"])
+        self.success_heading = float(man["success_heading_rad"])
+        preset = PRESETS.get(man.get("preset", ""))
+        self.max_goal_step = preset.goal_radius[1] if preset else math.inf
+        self._stop = threading.Event()
+        self.warnings: list[str] = []
+        self.reached: list[dict] = []
+        self.mav = None
+
+    # ------------------------------------------------------------ helpers
+    def _goal_in_model_frame(self, goal) -> torch.Tensor:
+        pos = torch.tensor([goal[:3]], dtype=torch.float32)
+        zero = torch.zeros(1, 3)
+        s = self.model.state_from_navigation(pos, zero, torch.tensor([[0.0, 0.0, goal[3]]]), zero)
+        return torch.cat((self.model.position(s), torch.tensor([[goal[3]]])), -1)
+
+    def stop(self) -> None:
+        """Ask the loop to end (safe shutdown follows)."""
+        self._stop.set()
+
+    def _warn(self, text: str) -> None:
+        self.warnings.append(text)
+        if self.log is not None:
+            self.log.event(time.monotonic() - self.t0, "warning", text)
+
+    # ------------------------------------------------------------ MAVLink
+    def _connect(self):
+        from pymavlink import mavutil
+
+        try:
+            self.mav = mavutil.mavlink_connection(self.cfg.connect, source_system=GCS_SYSID, source_component=RUNNER_COMPID,
+                                                  dialect="ardupilotmega", autoreconnect=True)
+        except Exception as exc:  # pymavlink raises many kinds for a bad URL or device
+            raise DeployError(f"cannot open MAVLink connection {self.cfg.connect!r}: {exc}") from None
+        self.mav.robust_parsing = True
+        if hasattr(self.mav, "mav"):
+            self.mav.mav.robust_parsing = True
+
+    def _send_heartbeat(self) -> None:
+        from pymavlink import mavutil
+
+        self.mav.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        self._last_hb_sent = time.monotonic()
+
+    def _recv_all(self) -> None:
+        """Drain every pending message into the telemetry state."""
+        for _ in range(1000):
+            try:
+                msg = self.mav.recv_match(blocking=False)
+            except Exception:  # corrupt input pymavlink could not resynchronise on
+                self.counts["bad_data"] += 1
+                continue
+            if msg is None:
+                return
+            self._on_message(msg)
+
+    def _on_message(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.counts["bad_data"] += 1
+            return
+        src = msg.get_srcSystem()
+        now = time.monotonic()
+        if kind == "HEARTBEAT":
+            if msg.type == 6 and (src, msg.get_srcComponent()) != (GCS_SYSID, RUNNER_COMPID):  # MAV_TYPE_GCS
+                key = f"another GCS on the link (sysid {src}, component {msg.get_srcComponent()})"
+                if key not in self.warnings:
+                    self._warn(key)
+                return
+            if self.target is None:
+                if msg.type == MAV_TYPE_SUBMARINE and msg.autopilot == 3:
+                    self.target = (src, msg.get_srcComponent())
+                elif msg.type not in (6, 18, 26, 27):  # GCS, onboard controller, gimbal, ADSB: not vehicles
+                    self.non_sub.add(int(msg.type))
+                    return
+                else:
+                    return
+            if src != self.target[0] or msg.type != MAV_TYPE_SUBMARINE:
+                return
+            self.tel["t_heartbeat"] = now
+            self.tel["armed"] = bool(msg.base_mode & 128)
+            self.tel["mode"] = int(msg.custom_mode)
+            return
+        if self.target is None or src != self.target[0]:
+            return
+        if kind in ("ATTITUDE", "LOCAL_POSITION_NED"):
+            fields = ((msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed) if kind == "ATTITUDE"
+                      else (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
+            if not all(math.isfinite(v) for v in fields):
+                self.counts["nonfinite_telemetry"] += 1
+                return
+            if kind == "ATTITUDE":
+                self.tel["euler"], self.tel["rates"], self.tel["t_attitude"] = list(fields[:3]), list(fields[3:]), now
+            else:
+                self.tel["position"], self.tel["velocity"], self.tel["t_position"] = list(fields[:3]), list(fields[3:]), now
+        elif kind == "COMMAND_ACK":
+            self.acks[int(msg.command)] = int(msg.result)
+        elif kind == "PARAM_VALUE":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            self.params[name.rstrip("\x00")] = float(msg.param_value)
+
+    def _wait(self, what: str, cond, timeout: float | None = None) -> None:
+        deadline = time.monotonic() + (timeout or self.cfg.connect_timeout_s)
+        while not cond():
+            if self._stop.is_set():
+                raise KeyboardInterrupt
+            if time.monotonic() > deadline:
+                raise DeployError(f"timed out after {timeout or self.cfg.connect_timeout_s:.1f} s waiting for {what}")
+            if time.monotonic() - self._last_hb_sent >= 1.0:
+                self._send_heartbeat()
+            self._recv_all()
+            time.sleep(0.005)
+
+    def _command(self, command: int, *params: float, what: str) -> None:
+        self.acks.pop(command, None)
+        p = list(params) + [0.0] * (7 - len(params))
+        self.mav.mav.command_long_send(self.target[0], self.target[1], command, 0, *p)
+        self._wait(f"COMMAND_ACK of {what}", lambda: command in self.acks, timeout=min(5.0, self.cfg.connect_timeout_s))
+        if self.acks[command] != 0:  # MAV_RESULT_ACCEPTED
+            raise DeployError(f"vehicle refused {what} (MAV_RESULT {self.acks[command]})")
+
+    def _set_param(self, name: str, value: float) -> None:
+        from pymavlink import mavutil
+
+        self.params.pop(name, None)
+        self.mav.mav.param_set_send(self.target[0], self.target[1], name.encode(), value, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        self._wait(f"PARAM_VALUE {name}", lambda: name in self.params, timeout=min(5.0, self.cfg.connect_timeout_s))
+        if abs(self.params[name] - value) > 1e-4:
+            raise DeployError(f"vehicle kept {name} = {self.params[name]} (asked {value})")
+
+    def _send_pilot(self, axes: dict) -> dict:
+        fields = encode_manual_control(axes)
+        self.mav.mav.manual_control_send(self.target[0], fields["x"], fields["y"], fields["z"], fields["r"], 0, 0,
+                                         fields["enabled_extensions"], fields["s"], fields["t"])
+        return fields
+
+    def _disarm(self) -> None:
+        from pymavlink import mavutil
+
+        self.mav.mav.command_long_send(self.target[0], self.target[1], mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                       0, 0, 0, 0, 0, 0, 0, 0)
+
+    # ------------------------------------------------------------ set-up
+    def _setup(self) -> None:
+        from pymavlink import mavutil
+
+        L = mavutil.mavlink
+        self._wait("a vehicle heartbeat", lambda: self.target is not None or bool(self.non_sub))
+        if self.target is None:
+            raise DeployError(f"the vehicle at {self.cfg.connect} is MAV_TYPE {sorted(self.non_sub)}, not a submarine (12)")
+        interval = int(1e6 / self.cfg.telemetry_hz)
+        for msg_id, name in ((L.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE"), (L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED")):
+            try:
+                self._command(L.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"{name} at {self.cfg.telemetry_hz} Hz")
+            except DeployError as exc:
+                self._warn(f"{exc}; flying on the default stream rate")
+        if self.cfg.set_js_gain is not None:
+            self._set_param("JS_GAIN", self.cfg.set_js_gain)
+        else:
+            self.mav.mav.param_request_read_send(self.target[0], self.target[1], b"JS_GAIN", -1)
+            try:
+                self._wait("PARAM_VALUE JS_GAIN", lambda: "JS_GAIN" in self.params, timeout=min(3.0, self.cfg.connect_timeout_s))
+            except DeployError:
+                self._warn("JS_GAIN unknown (no PARAM_VALUE): full policy commands may give only part of the thrust")
+        gain = self.params.get("JS_GAIN")
+        if gain is not None and gain < 0.999:
+            self._warn(f"JS_GAIN = {gain:g}: a full policy command gives {gain:.0%} of the thrust it was trained with "
+                       "(pass --set-js-gain 1.0)")
+        mode = MODES[self.cfg.mode.upper()]
+        self._command(L.MAV_CMD_DO_SET_MODE, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, what=f"mode {self.cfg.mode.upper()}")
+        self._wait(f"heartbeat in mode {self.cfg.mode.upper()}", lambda: self.tel.get("mode") == mode, timeout=5.0)
+        self._wait("ATTITUDE and LOCAL_POSITION_NED telemetry (LOCAL_POSITION_NED needs the vehicle's position "
+                   "estimate: an EKF origin and a position source such as USBL/UGPS)",
+                   lambda: "t_position" in self.tel and "t_attitude" in self.tel)
+        if self.cfg.arm:
+            self._command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
+            self._wait("an armed heartbeat", lambda: self.tel.get("armed") is True, timeout=5.0)
+            self._armed_by_us = True
+
+    # ------------------------------------------------------------ loop
+    def _state(self) -> torch.Tensor:
+        t = self.tel
+        f = [torch.tensor([v], dtype=torch.float32) for v in (t["position"], t["velocity"], t["euler"], t["rates"])]
+        return self.model.state_from_navigation(*f)
+
+    def run(self) -> dict:
+        """Connect, set up, fly, shut down safely; return the summary."""
+        self.t0 = time.monotonic()
+        self.log = FlightLog(self.cfg.log, self.manifest, self.goals_ned) if self.cfg.log else None
+        self.target = None
+        self.non_sub: set[int] = set()
+        self.tel: dict = {}
+        self.acks: dict[int, int] = {}
+        self.params: dict[str, float] = {}
+        self.counts = {"bad_data": 0, "nonfinite_telemetry": 0, "nonfinite_action": 0, "clamped_action": 0,
+                       "stale_cycles": 0, "overruns": 0, "disarm_sent": 0}
+        self._armed_by_us = False
+        self._last_hb_sent = -math.inf
+        summary: dict = {"connect": self.cfg.connect, "policy_model": self.model.name, "rate_hz": self.rate_hz}
+        self._connect()
+        interrupted = False
+        try:
+            self._setup()
+            summary.update(self._fly())
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            if self.target is not None:
+                self._shutdown()
+            if self.log is not None:
+                self.log.close()
+            self.mav.close()
+        summary.update(counts=self.counts, warnings=self.warnings, interrupted=interrupted, armed_at_end=self.tel.get("armed"),
+                       wall_time_s=round(time.monotonic() - self.t0, 3))
+        return summary
+
+    def _fly(self) -> dict:
+        from envs.gnc import ssa
+
+        period = 1.0 / self.rate_hz
+        goal_i, arrived_at = 0, None
+        reached = self.reached = []  # live: other threads may watch it
+        stale_since = None
+        last_disarm = -math.inf
+        starts, compute = [], []
+        start = time.monotonic()
+        next_t = start
+        pos0 = self.tel["position"]
+        for i, g in enumerate(self.goals_ned):
+            step = math.dist(g[:3], pos0 if i == 0 else self.goals_ned[i - 1][:3])
+            if step > self.max_goal_step + 1e-9:
+                self._warn(f"goal {i} is {step:.2f} m from the previous point; policy trained on goals within "
+                           f"{self.max_goal_step:g} m ({self.manifest.get('preset')}): chain closer waypoints")
+        cycle, done = 0, False
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self.cfg.duration_s is not None and now - start >= self.cfg.duration_s:
+                break
+            starts.append(now)
+            c0 = time.perf_counter()
+            self._recv_all()
+            t = self.tel
+            stale = (now - t["t_position"] > self.cfg.telemetry_timeout_s or now - t["t_attitude"] > self.cfg.telemetry_timeout_s
+                     or now - t.get("t_heartbeat", -math.inf) > self.cfg.heartbeat_timeout_s)
+            obs = action = None
+            flag = ""
+            if stale:
+                self.counts["stale_cycles"] += 1
+                stale_since = now if stale_since is None else stale_since
+                axes, flag = dict(NEUTRAL), "stale"
+                if now - stale_since >= self.cfg.disarm_after_s and now - last_disarm >= 1.0:
+                    self._disarm()
+                    self.counts["disarm_sent"] += 1
+                    last_disarm = now
+                    flag = "stale_disarm"
+            else:
+                stale_since = None
+                state = self._state()
+                goal = self.goals[goal_i]
+                obs, heading_err = self._observe(self.model, state, goal, self.offset_frame)
+                with torch.no_grad():
+                    raw = self.policy(obs)
+                action, flag = safe_action(raw)
+                if flag == "nonfinite":
+                    self.counts["nonfinite_action"] += 1
+                elif flag == "clamped":
+                    self.counts["clamped_action"] += 1
+                axes = dict(NEUTRAL)
+                axes.update(zip(self.pilot_axes, action))
+                d = float((goal[0, :3] - self.model.position(state)[0]).norm())
+                if d < self.success_distance and abs(float(ssa(heading_err))) < self.success_heading:
+                    arrived_at = now if arrived_at is None else arrived_at
+                    if now - arrived_at >= self.cfg.hold_s:
+                        reached.append({"goal": goal_i, "t_s": round(now - start, 3)})
+                        if self.log is not None:
+                            self.log.event(now - self.t0, "goal_reached", str(goal_i))
+                        arrived_at = None
+                        if goal_i + 1 < len(self.goals):
+                            goal_i += 1
+                        elif self.cfg.exit_on_arrival:
+                            axes, flag, done = dict(NEUTRAL), "arrived", True
+                else:
+                    arrived_at = None
+            fields = self._send_pilot(axes)
+            if now - self._last_hb_sent >= 1.0:
+                self._send_heartbeat()
+            compute.append(time.perf_counter() - c0)
+            if self.log is not None:
+                self.log.cycle(now - self.t0, cycle, t, goal_i, obs, action, fields, flag, compute[-1])
+            cycle += 1
+            if done:
+                break
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # more than a period late: count it, do not try to catch up in a burst
+                self.counts["overruns"] += 1
+                next_t = time.monotonic()
+            elif delay > 0:
+                time.sleep(delay)
+        periods = sorted(b - a for a, b in zip(starts, starts[1:]))
+        out = {"cycles": cycle, "goals": len(self.goals), "goals_reached": reached,
+               "final_position_ned": self.tel.get("position")}
+        if periods:
+            jitter = sorted(abs(p - period) * 1e3 for p in periods)
+            out["period_ms"] = {"nominal": round(period * 1e3, 3), "median": round(periods[len(periods) // 2] * 1e3, 3),
+                                "jitter_median": round(jitter[len(jitter) // 2], 3),
+                                "jitter_p99": round(jitter[min(len(jitter) - 1, math.ceil(0.99 * len(jitter)) - 1)], 3)}
+            cs = sorted(compute)
+            out["cycle_compute_ms"] = {"median": round(cs[len(cs) // 2] * 1e3, 3), "p99": round(cs[min(len(cs) - 1, math.ceil(0.99 * len(cs)) - 1)] * 1e3, 3)}
+        return out
+
+    def _shutdown(self) -> None:
+        """Neutral, disarm (if configured), a last heartbeat: best effort, never raises."""
+        try:
+            for _ in range(3):
+                self._send_pilot(NEUTRAL)
+            if self.cfg.disarm_on_exit:
+                self._disarm()
+                self.counts["disarm_sent"] += 1
+                deadline = time.monotonic() + 1.0
+                while time.monotonic() < deadline and self.tel.get("armed"):
+                    self._recv_all()
+                    time.sleep(0.01)
+        except Exception as exc:  # the link may already be gone; nothing more can be sent
+            self.warnings.append(f"shutdown: {exc}")
+
+

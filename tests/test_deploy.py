@@ -1,0 +1,376 @@
+"""Deployment: export, the MAVLink runner against the loopback test vehicle, failsafes, bad input."""
+
+import json
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import torch
+from pymavlink import mavutil
+
+from deploy import DeployError
+from deploy.ardusub import decode_manual_control, encode_manual_control
+from deploy.export import ExportedPolicy, PolicyFileError, export_run, load_policy
+from deploy.flightlog import plot_flight_log, read_flight_log
+from deploy.loopback import LoopbackVehicle
+from deploy.runner import Runner, RunnerConfig, read_goals, safe_action
+
+EXE = shutil.which("torchsub")
+GOAL = (0.6, 0.3, 0.2, 0.3)  # N, E, D (m), yaw (rad): inside the report_code goal ball
+
+
+@pytest.fixture(scope="module")
+def exported(ppo_run, tmp_path_factory):
+    run, _ = ppo_run
+    out = tmp_path_factory.mktemp("export") / "policy.pt"
+    manifest = export_run(run, out)
+    return run, out, manifest
+
+
+def _neutral_axes(axes):
+    return all(abs(v) < 1e-9 for v in axes.values())
+
+
+# ------------------------------------------------------------------ export
+def test_export_matches_the_torchrl_actor_on_1000_observations(exported):
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from policies.train import load_run
+
+    run, out, manifest = exported
+    assert manifest["check"]["samples"] == 1000 and manifest["check"]["max_abs_diff_vs_actor"] <= 1e-6
+    module, man = load_policy(out)
+    _, actor, loc, scale = load_run(run)
+    obs = loc + 3 * scale * torch.randn(1000, loc.numel(), generator=torch.Generator().manual_seed(1))
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        ref = actor(TensorDict({"observation": (obs - loc) / scale}, [1000]))["action"]
+        got = module(obs)
+    assert (got - ref).abs().max() <= 1e-6  # stated tolerance: 1e-6 (float32, same ops)
+    assert man["observation"]["names"][:4] == ["off_x", "off_y", "off_z", "off_yaw"]
+    assert man["observation"]["units"][:4] == ["m", "m", "m", "rad"]
+    assert man["action"]["pilot_axes"] == ["forward", "lateral", "throttle", "yaw"]
+    assert man["control_rate_hz"] == 10.0 and man["model"] == "bluerov2_4dof" and man["task"] == "waypoint"
+    # the sidecar manifest names the file and its hash
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["files"]["torchscript"]["path"] == "policy.pt" and len(side["files"]["torchscript"]["sha256"]) == 64
+
+
+def test_onnx_export_agrees_with_torchscript(exported):
+    ort = pytest.importorskip("onnxruntime")
+    _, out, manifest = exported
+    assert manifest["files"]["onnx"]["max_abs_diff_vs_torchscript"] <= 1e-5
+    module, man = load_policy(out)
+    sess = ort.InferenceSession(str(out.with_suffix(".onnx")), providers=["CPUExecutionProvider"])
+    obs = torch.randn(257, man["observation"]["size"]) * 2
+    got = sess.run(None, {"observation": obs.numpy()})[0]
+    assert abs(torch.from_numpy(got) - module(obs).detach()).max() <= 1e-5
+
+
+def test_exported_policy_runs_with_plain_torch_only(exported):
+    _, out, _ = exported
+    code = (
+        "import sys, json\n"
+        "sys.modules['torchrl'] = None; sys.modules['tensordict'] = None\n"  # any import of them now fails
+        "import torch\n"
+        "extra = {'manifest.json': ''}\n"
+        f"m = torch.jit.load({str(out)!r}, _extra_files=extra)\n"
+        "man = json.loads(extra['manifest.json'])\n"
+        "x = torch.linspace(-1, 1, man['observation']['size']).unsqueeze(0)\n"
+        "print(json.dumps(m(x).tolist()))\n"
+    )
+    proc = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    module, man = load_policy(out)
+    expected = module(torch.linspace(-1, 1, man["observation"]["size"]).unsqueeze(0))
+    assert torch.allclose(torch.tensor(json.loads(proc.stdout)), expected, atol=1e-7)
+
+
+@pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")
+def test_eval_of_the_policy_file_equals_eval_of_the_run(exported):
+    run, out, _ = exported
+
+    def ev(target):
+        proc = subprocess.run([EXE, "eval", str(target), "--episodes", "200", "--json"], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)
+
+    a, b = ev(run), ev(out)
+    for key in ("success_rate", "success_rate_position_only", "mean_length"):
+        assert a[key] == b[key], key
+    assert abs(a["mean_return"] - b["mean_return"]) < 1e-3
+
+
+def test_a_file_that_is_not_a_policy_is_refused(tmp_path, exported):
+    _, out, manifest = exported
+    with pytest.raises(PolicyFileError, match="does not exist"):
+        load_policy(tmp_path / "missing.pt")
+    with pytest.raises(PolicyFileError, match="directory"):
+        load_policy(tmp_path)
+    junk = tmp_path / "junk.pt"
+    junk.write_text("not a model")
+    with pytest.raises(PolicyFileError, match="not a TorchScript policy"):
+        load_policy(junk)
+    bare = tmp_path / "bare.pt"
+    torch.jit.save(torch.jit.script(torch.nn.Linear(8, 4)), str(bare))
+    with pytest.raises(PolicyFileError, match="no torchsub.policy manifest"):
+        load_policy(bare)
+    # a manifest whose observation size the module cannot take
+    lying = tmp_path / "lying.pt"
+    pol = torch.jit.script(ExportedPolicy(torch.nn.Sequential(torch.nn.Linear(8, 8)), torch.zeros(8), torch.ones(8), 4, True))
+    bad = dict(manifest, observation=dict(manifest["observation"], size=9))
+    torch.jit.save(pol, str(lying), _extra_files={"manifest.json": json.dumps(bad)})
+    with pytest.raises(PolicyFileError, match="fails on a zero observation of size 9"):
+        load_policy(lying)
+    # a sidecar manifest that does not belong to the file next to it
+    copy = tmp_path / "policy.pt"
+    shutil.copy(out, copy)
+    side = json.loads(out.with_suffix(".json").read_text())
+    side["files"]["torchscript"]["sha256"] = "0" * 64
+    (tmp_path / "policy.json").write_text(json.dumps(side))
+    with pytest.raises(PolicyFileError, match="SHA-256"):
+        load_policy(tmp_path / "policy.json")
+
+
+def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
+    _, out, manifest = exported
+    pol = torch.jit.load(str(out))
+    for change, match in (
+        ({"action_mode": "thrusters"}, "raw thrusters"),
+        ({"task": "tracking"}, "task 'tracking'"),
+        ({"model": "bluerov2_6dof", "model_options": {"frame": "vectored"}}, "action axes"),
+    ):
+        path = tmp_path / f"p{len(change)}{list(change)[0]}.pt"
+        torch.jit.save(pol, str(path), _extra_files={"manifest.json": json.dumps({**manifest, **change})})
+        with pytest.raises(DeployError, match=match):
+            Runner(path, [GOAL], RunnerConfig())
+    with pytest.raises(DeployError, match="no goals"):
+        Runner(out, [], RunnerConfig())
+    with pytest.raises(DeployError, match="set_js_gain"):
+        Runner(out, [GOAL], RunnerConfig(set_js_gain=2.0))
+    with pytest.raises(DeployError, match="unknown mode"):
+        Runner(out, [GOAL], RunnerConfig(mode="HOVER"))
+
+
+# ------------------------------------------------------------------ protocol units
+def test_manual_control_scaling_is_ardusubs():
+    f = encode_manual_control({"forward": 1.0, "lateral": -0.5, "throttle": 0.0, "yaw": 0.25})
+    assert (f["x"], f["y"], f["z"], f["r"]) == (1000, -500, 500, 250) and f["enabled_extensions"] == 0
+    assert encode_manual_control({"throttle": -1.0})["z"] == 0 and encode_manual_control({"throttle": 1.0})["z"] == 1000
+    axes, pwm = decode_manual_control(1000, -500, 500, 250, js_gain=1.0)
+    assert pwm["forward"] == 1900 and pwm["lateral"] == 1300 and pwm["throttle"] == 1500 and pwm["yaw"] == 1600
+    assert axes["forward"] == 1.0 and axes["lateral"] == -0.5 and axes["throttle"] == 0.0 and axes["yaw"] == 0.25
+    half, pwm = decode_manual_control(1000, 0, 1000, 0, js_gain=0.5)  # ArduSub's default gain: 1300-1700 µs
+    assert pwm["forward"] == 1700 and half["forward"] == 0.5 and half["throttle"] == 0.5
+    with pytest.raises(ValueError, match="not finite"):
+        encode_manual_control({"forward": math.nan})
+    assert encode_manual_control({"forward": 7.0})["x"] == 1000  # saturated, never out of the field's range
+
+
+def test_safe_action_neutralises_nonfinite_and_clamps():
+    assert safe_action(torch.tensor([0.1, math.nan, 0.2, 0.3])) == ([0.0] * 4, "nonfinite")
+    assert safe_action(torch.tensor([math.inf, 0.0])) == ([0.0, 0.0], "nonfinite")
+    vals, flag = safe_action(torch.tensor([1.5, -2.0, 0.5]))
+    assert flag == "clamped" and vals == [1.0, -1.0, 0.5]
+    assert safe_action(torch.tensor([0.5, -0.5])) == ([0.5, -0.5], "")
+
+
+def test_waypoint_files(tmp_path):
+    p = tmp_path / "w.txt"
+    p.write_text("# north east down yaw\n0.5 0 0.1 0\n1.0, 0.5, 0.2\n\n")
+    assert read_goals(p) == [(0.5, 0.0, 0.1, 0.0), (1.0, 0.5, 0.2, 0.0)]
+    p.write_text("1 2\n")
+    with pytest.raises(DeployError, match=":1: expected 3 or 4"):
+        read_goals(p)
+    p.write_text("1 two 3\n")
+    with pytest.raises(DeployError, match="numbers"):
+        read_goals(p)
+    with pytest.raises(DeployError, match="does not exist"):
+        read_goals(tmp_path / "none.txt")
+
+
+# ------------------------------------------------------------------ loopback flights
+def _runner(out, vehicle, tmp_path, **kw):
+    host, port = vehicle.address
+    cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, set_js_gain=1.0, connect_timeout_s=10,
+                       log=tmp_path / "flight.csv", **kw)
+    return Runner(out, [GOAL], cfg)
+
+
+def _in_thread(runner):
+    result = {}
+    th = threading.Thread(target=lambda: result.update(runner.run()), daemon=True)
+    th.start()
+    return th, result
+
+
+def _wait(cond, timeout, what):
+    end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
+def test_policy_flies_to_the_waypoint_then_a_cut_link_gives_neutral_and_disarm(exported, tmp_path):
+    """Export -> runner over UDP -> test vehicle reaches the goal; a second GCS is ignored; link cut -> neutral, disarm."""
+    _, out, _ = exported
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
+        runner = _runner(out, vehicle, tmp_path, exit_on_arrival=False, duration_s=30, telemetry_timeout_s=0.3,
+                         disarm_after_s=1.0)
+        th, result = _in_thread(runner)
+        # a second GCS (sysid 254) pushes full reverse the whole way: ArduSub ignores non-GCS-sysid pilot input
+        rogue = mavutil.mavlink_connection(f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", source_system=254)
+        stop_rogue = threading.Event()
+
+        def spam():
+            while not stop_rogue.is_set():
+                rogue.mav.manual_control_send(1, -1000, 0, 500, 0, 0)
+                time.sleep(0.05)
+
+        threading.Thread(target=spam, daemon=True).start()
+
+        _wait(lambda: vehicle.armed, 15, "arming")
+        _wait(lambda: runner.reached, 20, "the runner to see the goal reached")
+        n = vehicle.navigation()  # the true state agrees
+        assert math.dist(n["position_ned"], GOAL[:3]) < 0.15 and abs(math.remainder(n["euler"][2] - GOAL[3], 2 * math.pi)) < 0.25
+        stop_rogue.set()
+        rogue.close()
+        assert vehicle.rejected and all("sysid 254" in r for r in vehicle.rejected)
+        assert all(c.src_system == 255 for c in vehicle.commands if c.accepted)
+        # cut the downlink: the runner hears nothing more, the vehicle still hears the runner
+        t_cut = vehicle.now()
+        vehicle.downlink = False
+        _wait(lambda: not vehicle.armed, 5, "disarm after the cut")
+        t_disarm = next(e.t for e in vehicle.events if e.kind == "disarm")
+        after = [c for c in vehicle.commands if c.accepted and c.t > t_cut]
+        first_neutral = next(c.t for c in after if _neutral_axes(c.axes))
+        bound = 0.3 + 0.1 + 0.05  # telemetry timeout + one control period + scheduling slack
+        assert first_neutral - t_cut <= bound, (first_neutral - t_cut, bound)
+        assert all(_neutral_axes(c.axes) for c in after if c.t > t_cut + bound)
+        assert next(e.detail for e in vehicle.events if e.kind == "disarm") == "command"  # the runner's, not a failsafe
+        assert t_disarm - t_cut <= 0.3 + 1.0 + 0.3
+        runner.stop()
+        th.join(10)
+    assert not th.is_alive()
+    assert result["counts"]["stale_cycles"] > 0 and result["counts"]["disarm_sent"] >= 1
+    assert result["goals_reached"] and result["goals_reached"][0]["goal"] == 0
+    meta, cycles, events = read_flight_log(tmp_path / "flight.csv")
+    assert meta["model"] == "bluerov2_4dof" and len(cycles) == result["cycles"]
+    assert any(c["flag"] == "stale" for c in cycles) and any(e["flag"] == "goal_reached" for e in events)
+    png = plot_flight_log(tmp_path / "flight.csv")
+    assert png.stat().st_size > 10_000
+
+
+def test_malformed_bytes_and_nan_telemetry_are_survived(exported, tmp_path):
+    _, out, _ = exported
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
+        runner = _runner(out, vehicle, tmp_path, duration_s=25, telemetry_timeout_s=0.3)
+        th, result = _in_thread(runner)
+        _wait(lambda: vehicle.armed, 15, "arming")
+        vehicle.nan_messages = {"LOCAL_POSITION_NED"}
+        for _ in range(20):
+            vehicle.send_raw(b"\xfd\x09\x00\x00\x07\x01\x01\x1e\x00\x00garbage!!" + os.urandom(40))
+            time.sleep(0.02)
+        time.sleep(0.6)  # NaN positions only: longer than the telemetry timeout
+        t_nan_end = vehicle.now()
+        vehicle.nan_messages = set()
+        # the vehicle's own parser meets garbage too
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        raw.sendto(b"\xfe\xff" + os.urandom(300), vehicle.address)
+        raw.close()
+        th.join(30)
+        assert not th.is_alive()
+        assert vehicle.bad_packets >= 1
+    c = result["counts"]
+    assert c["bad_data"] >= 1 and c["nonfinite_telemetry"] >= 1 and c["stale_cycles"] >= 1, c
+    assert result["goals_reached"], result  # flew on once telemetry was sane again
+    stale_cmds = [x for x in vehicle.commands if x.accepted and x.t < t_nan_end and _neutral_axes(x.axes)]
+    assert stale_cmds  # neutral while the position was NaN
+
+
+def test_vehicle_pilot_input_failsafe_disarms_when_the_link_is_lost_entirely():
+    with LoopbackVehicle(params={"FS_PILOT_TIMEOUT": 0.5}) as vehicle:
+        gcs = mavutil.mavlink_connection(f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", source_system=255)
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+        gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+        assert ack is not None and ack.result == 0
+        for _ in range(5):
+            gcs.mav.manual_control_send(1, 500, 0, 500, 0, 0)
+            time.sleep(0.05)
+        assert vehicle.armed
+        gcs.close()  # nothing more arrives
+        _wait(lambda: not vehicle.armed, 3, "the pilot-input failsafe")
+    assert [e.detail for e in vehicle.events if e.kind == "disarm"] == ["failsafe: pilot input"]
+    assert vehicle.commands[-1].axes["forward"] == pytest.approx(0.25)  # 500 at JS_GAIN 0.5
+
+
+def test_runner_refuses_a_vehicle_that_is_not_a_submarine(exported):
+    _, out, _ = exported
+    plane = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    plane.bind(("127.0.0.1", 0))
+    plane.settimeout(0.1)
+    from pymavlink.dialects.v20 import ardupilotmega as m
+
+    mav = m.MAVLink(None, srcSystem=1, srcComponent=1)
+    stop = threading.Event()
+
+    def serve():
+        peers = set()
+        while not stop.is_set():
+            try:
+                _, addr = plane.recvfrom(4096)
+                peers.add(addr)
+            except socket.timeout:
+                pass
+            for a in peers:
+                plane.sendto(mav.heartbeat_encode(1, 3, 0, 0, 3).pack(mav), a)  # MAV_TYPE_FIXED_WING
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        runner = Runner(out, [GOAL], RunnerConfig(connect=f"udpout:127.0.0.1:{plane.getsockname()[1]}", connect_timeout_s=5))
+        with pytest.raises(DeployError, match="not a submarine"):
+            runner.run()
+    finally:
+        stop.set()
+        th.join(2)
+        plane.close()
+
+
+@pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")
+def test_deploy_cli_errors_are_one_line(tmp_path, exported):
+    _, out, _ = exported
+    proc = subprocess.run([EXE, "deploy", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "exactly one of --goal" in proc.stderr and "Traceback" not in proc.stderr
+    proc = subprocess.run([EXE, "deploy", str(tmp_path / "none.pt"), "--goal", "1", "0", "0", "0"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
+    proc = subprocess.run([EXE, "export", str(tmp_path / "norun"), "--out", str(tmp_path / "p.pt")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "does not exist" in proc.stderr
+
+
+@pytest.mark.skipif(not os.environ.get("ARDUSUB_SITL"), reason="set ARDUSUB_SITL=/path/to/ardusub to fly against a real ArduSub SITL")
+def test_against_a_real_ardusub_sitl(exported, tmp_path):
+    """ArduSub SITL (JSON physics) + our bridge + the runner: the policy flies real ArduSub firmware."""
+    from deploy.sitl_bridge import SitlBridge
+
+    _, out, _ = exported
+    sitl = os.environ["ARDUSUB_SITL"]
+    with SitlBridge(port=9002, start_position_ned=(0, 0, 2.0)):
+        args = [sitl, "--model", "JSON:127.0.0.1", "--speedup", "1", "-I0"]
+        if os.environ.get("ARDUSUB_DEFAULTS"):  # e.g. ArduPilot's Tools/autotest/default_params/sub.parm
+            args += ["--defaults", os.environ["ARDUSUB_DEFAULTS"]]
+        proc = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            cfg = RunnerConfig(connect="tcp:127.0.0.1:5760", arm=True, set_js_gain=1.0, connect_timeout_s=90, duration_s=30)
+            result = Runner(out, [(0.6, 0.3, 2.2, 0.3)], cfg).run()
+            assert result["cycles"] > 0
+        finally:
+            proc.terminate()
+            proc.wait(10)
