@@ -27,9 +27,9 @@ reply. The free surface: the vehicle cannot rise above ``z = 0`` (a BlueROV2
 is slightly buoyant and would otherwise fly out of the water); there its
 upward velocity is removed.
 
-Speed, measured here (one thread): about 1 ms per physics step, so a
-1200 Hz SITL runs at roughly 0.8x real time (SITL waits for each reply; a
-lower ``SIM_RATE_HZ`` gives real time).
+Speed, measured here (one thread): about 1 ms per physics step and 1.6 ms
+per packet round trip over loopback, so a 1200 Hz SITL runs at roughly half
+real time (SITL waits for each reply, so it stays correct, only slower).
 
 How the three pieces run together (SITL, bridge, runner) is in the README.
 """
