@@ -284,15 +284,23 @@ def load_policy(path: Path) -> tuple[torch.jit.ScriptModule, dict]:
         raise PolicyFileError(f"{path} is TorchScript but not a torchsub policy (no {MANIFEST_FORMAT} manifest inside)")
     if manifest.get("format_version") != MANIFEST_VERSION:
         raise PolicyFileError(f"{path}: manifest format_version {manifest.get('format_version')} is not {MANIFEST_VERSION}")
+    try:
+        n_obs, n_act = int(manifest["observation"]["size"]), int(manifest["action"]["size"])
+        for key in ("task", "model", "action", "control_rate_hz", "success_distance_m", "success_heading_rad"):
+            manifest[key]
+        manifest["action"]["axes"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PolicyFileError(f"{path}: manifest lacks {exc} (not written by this version's `torchsub export`?)") from None
     module.eval()
-    n_obs, n_act = manifest["observation"]["size"], manifest["action"]["size"]
     with torch.no_grad():
         try:
             probe = module(torch.zeros(1, n_obs))
         except Exception as exc:
             raise PolicyFileError(f"{path}: the policy fails on a zero observation of size {n_obs} ({exc})") from None
-    if tuple(probe.shape) != (1, n_act) or not bool(torch.isfinite(probe).all()):
+    if tuple(probe.shape) != (1, n_act):
         raise PolicyFileError(f"{path}: output {tuple(probe.shape)} does not match the manifest's action size {n_act}")
+    if not bool(torch.isfinite(probe).all()):
+        raise PolicyFileError(f"{path}: the policy outputs non-finite actions on a zero observation (broken weights?)")
     if sidecar is not None:
         manifest["files"] = sidecar["files"]
     return module, manifest

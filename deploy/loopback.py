@@ -232,7 +232,11 @@ class LoopbackVehicle(BackgroundServer):
                     self._event("peer", f"{addr[0]}:{addr[1]}")
                     self._send(self._heartbeat())  # a new peer hears at once who we are
                 peer.last_seen = self.now()
-                self._handle(msg)
+                try:
+                    self._handle(msg)
+                except (ValueError, TypeError, OverflowError) as exc:  # e.g. NaN in a command's parameter
+                    self.bad_packets += 1
+                    self._event("bad_message", f"{msg.get_type()}: {exc}")
 
     def _handle(self, msg) -> None:
         kind = msg.get_type()
@@ -406,7 +410,7 @@ class LoopbackVehicle(BackgroundServer):
                 vals[0] = nan
             return self._mav.local_position_ned_encode(t_ms, *vals)
         if msg_id == M.MAVLINK_MSG_ID_VFR_HUD:
-            heading = int(math.degrees(yaw)) % 360
+            heading = int(math.degrees(yaw)) % 360 if math.isfinite(yaw) else 0
             return self._mav.vfr_hud_encode(math.hypot(vx, vy), math.hypot(vx, vy), heading, 0, -z, -vz)
         if msg_id == M.MAVLINK_MSG_ID_SCALED_PRESSURE2:
             return self._mav.scaled_pressure2_encode(t_ms, (SURFACE_PA + RHO_G * max(z, 0.0)) / 100.0, 0.0, 1500)

@@ -31,8 +31,10 @@ Failsafes (all tested against :class:`deploy.loopback.LoopbackVehicle`):
 * a non-finite policy output -> neutral for that cycle; out of [-1, 1] ->
   clamped; both counted and flagged in the log;
 * a policy/manifest that does not fit (task, action mode, axes, obs size),
-  a vehicle that is not a submarine, a mode or arm request the vehicle
-  refuses -> :class:`DeployError` at start, before any command is sent;
+  a vehicle that is not a submarine or takes pilot input from another GCS
+  sysid, a mode or arm request the vehicle refuses -> :class:`DeployError`
+  at start; no pilot command (and no disarm) is sent unless the runner armed
+  the vehicle or had started flying;
 * Ctrl-C (and :meth:`Runner.stop`) -> neutral, disarm, close.
 """
 
@@ -48,7 +50,7 @@ from typing import Sequence
 import torch
 
 from . import DeployError
-from .ardusub import GCS_SYSID, MAV_TYPE_SUBMARINE, MODES, NEUTRAL, PILOT_AXIS, RUNNER_COMPID, encode_manual_control
+from .ardusub import GCS_SYSID, MAV_TYPE_SUBMARINE, MODES, PILOT_AXIS, RUNNER_COMPID, encode_manual_control
 from .export import PolicyFileError, load_policy
 from .flightlog import FlightLog
 
@@ -66,7 +68,7 @@ class RunnerConfig:
     mode: str = "MANUAL"
     """ArduSub mode to set (MANUAL: pilot axes straight to the mixer, as trained)"""
     arm: bool = False
-    """arm the vehicle before flying (otherwise wait for it to be armed)"""
+    """arm the vehicle before flying (otherwise wait, up to connect_timeout_s, for its pilot to arm it)"""
     disarm_on_exit: bool = True
     """send disarm when the run ends (Ctrl-C, duration, last goal with exit_on_arrival)"""
     set_js_gain: float | None = None
@@ -103,6 +105,9 @@ class RunnerConfig:
             raise DeployError(f"set_js_gain must be in [0.25, 1.0] (ArduSub's JS_GAIN range), got {self.set_js_gain!r}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise DeployError(f"duration_s must be positive, got {self.duration_s!r}")
+        if self.telemetry_timeout_s < 2.0 / self.telemetry_hz:
+            raise DeployError(f"telemetry_timeout_s {self.telemetry_timeout_s} is shorter than two telemetry periods at "
+                              f"{self.telemetry_hz} Hz: every gap would read as stale (raise it or the rate)")
         if self.mode.upper() not in MODES:
             raise DeployError(f"unknown mode {self.mode!r}; ArduSub modes: {sorted(MODES)}")
         return self
@@ -180,6 +185,8 @@ class Runner:
         if unknown:
             raise DeployError(f"action axes {unknown} have no ArduSub pilot axis")
         self.pilot_axes = [PILOT_AXIS[a] for a in axes]
+        # neutral on the four basic axes plus the policy's own (roll/pitch only when it commands them)
+        self.neutral = {**{a: 0.0 for a in ("forward", "lateral", "throttle", "yaw")}, **{a: 0.0 for a in self.pilot_axes}}
         if {"roll", "pitch"} & set(self.pilot_axes) and self.cfg.mode.upper() != "MANUAL":
             raise DeployError("a policy with roll/pitch axes needs MANUAL mode (in STABILIZE those sticks are attitude targets)")
         self._observe = observe
@@ -268,10 +275,8 @@ class Runner:
             if self.target is None:
                 if msg.type == MAV_TYPE_SUBMARINE and msg.autopilot == 3:
                     self.target = (src, msg.get_srcComponent())
-                elif msg.type not in (6, 18, 26, 27):  # GCS, onboard controller, gimbal, ADSB: not vehicles
-                    self.non_sub.add(int(msg.type))
-                    return
-                else:
+                else:  # cameras, gimbals, other vehicles: remembered for the error message, never flown
+                    self.non_sub.add(f"type {int(msg.type)} autopilot {int(msg.autopilot)} (sysid {src})")
                     return
             if src != self.target[0] or msg.type != MAV_TYPE_SUBMARINE:
                 return
@@ -294,8 +299,11 @@ class Runner:
         elif kind == "COMMAND_ACK":
             self.acks[int(msg.command)] = int(msg.result)
         elif kind == "PARAM_VALUE":
-            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            self.params[name.rstrip("\x00")] = float(msg.param_value)
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+            if math.isfinite(msg.param_value):
+                self.params[name.rstrip("\x00")] = float(msg.param_value)
+            else:
+                self.counts["nonfinite_telemetry"] += 1
 
     def _wait(self, what: str, cond, timeout: float | None = None) -> None:
         deadline = time.monotonic() + (timeout or self.cfg.connect_timeout_s)
@@ -323,11 +331,12 @@ class Runner:
         self.params.pop(name, None)
         self.mav.mav.param_set_send(self.target[0], self.target[1], name.encode(), value, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
         self._wait(f"PARAM_VALUE {name}", lambda: name in self.params, timeout=min(5.0, self.cfg.connect_timeout_s))
-        if abs(self.params[name] - value) > 1e-4:
+        if not math.isfinite(self.params[name]) or abs(self.params[name] - value) > 1e-4:
             raise DeployError(f"vehicle kept {name} = {self.params[name]} (asked {value})")
 
     def _send_pilot(self, axes: dict) -> dict:
         fields = encode_manual_control(axes)
+        self._commanded = True
         self.mav.mav.manual_control_send(self.target[0], fields["x"], fields["y"], fields["z"], fields["r"], 0, 0,
                                          fields["enabled_extensions"], fields["s"], fields["t"])
         return fields
@@ -343,15 +352,21 @@ class Runner:
         from pymavlink import mavutil
 
         L = mavutil.mavlink
-        self._wait("a vehicle heartbeat", lambda: self.target is not None or bool(self.non_sub))
-        if self.target is None:
-            raise DeployError(f"the vehicle at {self.cfg.connect} is MAV_TYPE {sorted(self.non_sub)}, not a submarine (12)")
+        try:
+            self._wait("a vehicle heartbeat", lambda: self.target is not None)
+        except DeployError:
+            if self.non_sub:
+                raise DeployError(f"no ArduSub heartbeat (type 12, autopilot 3) at {self.cfg.connect}; heard only "
+                                  f"{', '.join(sorted(self.non_sub))}: not a submarine") from None
+            raise
         interval = int(1e6 / self.cfg.telemetry_hz)
         for msg_id, name in ((L.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE"), (L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED")):
             try:
                 self._command(L.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"{name} at {self.cfg.telemetry_hz} Hz")
             except DeployError as exc:
-                self._warn(f"{exc}; flying on the default stream rate")
+                # ArduSub's default POSITION stream is 3 Hz: allow three of its periods before calling it stale
+                self.telemetry_timeout_s = max(self.telemetry_timeout_s, 1.0)
+                self._warn(f"{exc}; flying on the default stream rate, telemetry timeout raised to {self.telemetry_timeout_s} s")
         if self.cfg.set_js_gain is not None:
             self._set_param("JS_GAIN", self.cfg.set_js_gain)
         else:
@@ -364,6 +379,17 @@ class Runner:
         if gain is not None and gain < 0.999:
             self._warn(f"JS_GAIN = {gain:g}: a full policy command gives {gain:.0%} of the thrust it was trained with "
                        "(pass --set-js-gain 1.0)")
+        for name in ("MAV_GCS_SYSID", "SYSID_MYGCS"):  # ArduSub 4.7 / before: pilot input only from this sysid
+            self.mav.mav.param_request_read_send(self.target[0], self.target[1], name.encode(), -1)
+        try:
+            self._wait("the GCS sysid parameter", lambda: "MAV_GCS_SYSID" in self.params or "SYSID_MYGCS" in self.params,
+                       timeout=min(2.0, self.cfg.connect_timeout_s))
+        except DeployError:
+            self._warn("vehicle did not report MAV_GCS_SYSID / SYSID_MYGCS; assuming 255")
+        gcs = self.params.get("MAV_GCS_SYSID", self.params.get("SYSID_MYGCS"))
+        if gcs is not None and int(gcs) != GCS_SYSID:
+            raise DeployError(f"the vehicle takes pilot input only from GCS sysid {int(gcs)}, the runner is {GCS_SYSID}: "
+                              f"set MAV_GCS_SYSID (SYSID_MYGCS before 4.7) to {GCS_SYSID}")
         mode = MODES[self.cfg.mode.upper()]
         self._command(L.MAV_CMD_DO_SET_MODE, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, what=f"mode {self.cfg.mode.upper()}")
         self._wait(f"heartbeat in mode {self.cfg.mode.upper()}", lambda: self.tel.get("mode") == mode, timeout=5.0)
@@ -374,6 +400,8 @@ class Runner:
             self._command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
             self._wait("an armed heartbeat", lambda: self.tel.get("armed") is True, timeout=5.0)
             self._armed_by_us = True
+        elif not self.tel.get("armed"):
+            self._wait("the vehicle to be armed (by its pilot; or pass --arm)", lambda: self.tel.get("armed") is True)
 
     # ------------------------------------------------------------ loop
     def _state(self) -> torch.Tensor:
@@ -384,7 +412,6 @@ class Runner:
     def run(self) -> dict:
         """Connect, set up, fly, shut down safely; return the summary."""
         self.t0 = time.monotonic()
-        self.log = FlightLog(self.cfg.log, self.manifest, self.goals_ned) if self.cfg.log else None
         self.target = None
         self.non_sub: set[int] = set()
         self.tel: dict = {}
@@ -395,19 +422,31 @@ class Runner:
         self._armed_by_us = False
         self._last_hb_sent = -math.inf
         summary: dict = {"connect": self.cfg.connect, "policy_model": self.model.name, "rate_hz": self.rate_hz}
+        self._commanded = False
+        self.telemetry_timeout_s = self.cfg.telemetry_timeout_s
+        self.log = None
         self._connect()
         interrupted = False
         try:
+            if self.cfg.log:
+                try:
+                    self.log = FlightLog(self.cfg.log, self.manifest, self.goals_ned)
+                except OSError as exc:
+                    raise DeployError(f"cannot write the flight log {self.cfg.log}: {exc}") from None
             self._setup()
             summary.update(self._fly())
         except KeyboardInterrupt:
             interrupted = True
         finally:
-            if self.target is not None:
-                self._shutdown()
-            if self.log is not None:
-                self.log.close()
-            self.mav.close()
+            try:
+                if self.target is not None and (self._commanded or self._armed_by_us):
+                    self._shutdown()  # a refusal at start sends nothing
+            except KeyboardInterrupt:
+                interrupted = True
+            finally:
+                if self.log is not None:
+                    self.log.close()
+                self.mav.close()
         summary.update(counts=self.counts, warnings=self.warnings, interrupted=interrupted, armed_at_end=self.tel.get("armed"),
                        wall_time_s=round(time.monotonic() - self.t0, 3))
         return summary
@@ -438,14 +477,14 @@ class Runner:
             c0 = time.perf_counter()
             self._recv_all()
             t = self.tel
-            stale = (now - t["t_position"] > self.cfg.telemetry_timeout_s or now - t["t_attitude"] > self.cfg.telemetry_timeout_s
+            stale = (now - t["t_position"] > self.telemetry_timeout_s or now - t["t_attitude"] > self.telemetry_timeout_s
                      or now - t.get("t_heartbeat", -math.inf) > self.cfg.heartbeat_timeout_s)
             obs = action = None
             flag = ""
             if stale:
                 self.counts["stale_cycles"] += 1
                 stale_since = now if stale_since is None else stale_since
-                axes, flag = dict(NEUTRAL), "stale"
+                axes, flag = dict(self.neutral), "stale"
                 if now - stale_since >= self.cfg.disarm_after_s and now - last_disarm >= 1.0:
                     self._disarm()
                     self.counts["disarm_sent"] += 1
@@ -463,7 +502,7 @@ class Runner:
                     self.counts["nonfinite_action"] += 1
                 elif flag == "clamped":
                     self.counts["clamped_action"] += 1
-                axes = dict(NEUTRAL)
+                axes = dict(self.neutral)
                 axes.update(zip(self.pilot_axes, action))
                 d = float((goal[0, :3] - self.model.position(state)[0]).norm())
                 if d < self.success_distance and abs(float(ssa(heading_err))) < self.success_heading:
@@ -476,7 +515,7 @@ class Runner:
                         if goal_i + 1 < len(self.goals):
                             goal_i += 1
                         elif self.cfg.exit_on_arrival:
-                            axes, flag, done = dict(NEUTRAL), "arrived", True
+                            axes, flag, done = dict(self.neutral), "arrived", True
                 else:
                     arrived_at = None
             fields = self._send_pilot(axes)
@@ -508,18 +547,20 @@ class Runner:
         return out
 
     def _shutdown(self) -> None:
-        """Neutral, disarm (if configured), a last heartbeat: best effort, never raises."""
-        try:
-            for _ in range(3):
-                self._send_pilot(NEUTRAL)
-            if self.cfg.disarm_on_exit:
-                self._disarm()
-                self.counts["disarm_sent"] += 1
-                deadline = time.monotonic() + 1.0
-                while time.monotonic() < deadline and self.tel.get("armed"):
-                    self._recv_all()
-                    time.sleep(0.01)
-        except Exception as exc:  # the link may already be gone; nothing more can be sent
-            self.warnings.append(f"shutdown: {exc}")
+        """Neutral, disarm (if configured), a last heartbeat: best effort, each step on its own."""
+        for what, fn in (("neutral", lambda: [self._send_pilot(self.neutral) for _ in range(3)]),
+                         ("disarm", self._shutdown_disarm), ("heartbeat", self._send_heartbeat)):
+            try:
+                fn()
+            except Exception as exc:  # the link may already be gone; nothing more can be sent that way
+                self.warnings.append(f"shutdown {what}: {exc}")
 
-
+    def _shutdown_disarm(self) -> None:
+        if not self.cfg.disarm_on_exit:
+            return
+        self._disarm()
+        self.counts["disarm_sent"] += 1
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and self.tel.get("armed"):
+            self._recv_all()
+            time.sleep(0.01)

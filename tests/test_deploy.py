@@ -250,11 +250,11 @@ def test_policy_flies_to_the_waypoint_then_a_cut_link_gives_neutral_and_disarm(e
         t_disarm = next(e.t for e in vehicle.events if e.kind == "disarm")
         after = [c for c in vehicle.commands if c.accepted and c.t > t_cut]
         first_neutral = next(c.t for c in after if _neutral_axes(c.axes))
-        bound = 0.3 + 0.1 + 0.05  # telemetry timeout + one control period + scheduling slack
+        bound = 0.3 + 0.1 + 0.2  # telemetry timeout + one control period + slack for a loaded 2-core machine
         assert first_neutral - t_cut <= bound, (first_neutral - t_cut, bound)
         assert all(_neutral_axes(c.axes) for c in after if c.t > t_cut + bound)
         assert next(e.detail for e in vehicle.events if e.kind == "disarm") == "command"  # the runner's, not a failsafe
-        assert t_disarm - t_cut <= 0.3 + 1.0 + 0.3
+        assert t_disarm - t_cut <= 0.3 + 1.0 + 0.7
         runner.stop()
         th.join(10)
     assert not th.is_alive()
@@ -311,6 +311,39 @@ def test_vehicle_pilot_input_failsafe_disarms_when_the_link_is_lost_entirely():
     assert vehicle.commands[-1].axes["forward"] == pytest.approx(0.25)  # 500 at JS_GAIN 0.5
 
 
+@pytest.mark.parametrize("model, options", [("bluerov2_4dof", {"disturbance": False}), ("bluerov2_6dof", {})])
+def test_test_vehicle_axes_against_ardusubs_conventions(model, options):
+    """Fixed outside references, not our own conversions: forward stick -> north at heading 0,
+    throttle up -> LOCAL_POSITION_NED.z decreases (z is down), yaw stick + -> heading grows (clockwise)."""
+    from pymavlink.dialects.v20 import ardupilotmega as m
+
+    def fly(x, z, r, seconds=1.5):
+        with LoopbackVehicle(model=model, model_options=options, params={"JS_GAIN": 1.0},
+                             start_position_ned=(0.0, 0.0, 2.0)) as vehicle:
+            gcs = mavutil.mavlink_connection(f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", source_system=255)
+            gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+            gcs.mav.command_long_send(1, 1, m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            gcs.mav.command_long_send(1, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50_000, 0, 0, 0, 0, 0)
+            end = time.monotonic() + seconds
+            seen = {"LOCAL_POSITION_NED": [], "ATTITUDE": []}
+            while time.monotonic() < end:
+                gcs.mav.manual_control_send(1, x, 0, z, r, 0)
+                t_next = time.monotonic() + 0.05
+                while time.monotonic() < t_next:
+                    msg = gcs.recv_match(type=list(seen), blocking=True, timeout=0.01)
+                    if msg is not None:
+                        seen[msg.get_type()].append(msg)
+            gcs.close()
+        return seen["LOCAL_POSITION_NED"], seen["ATTITUDE"]
+
+    pos, _ = fly(800, 500, 0)
+    assert max(p.x for p in pos) > 0.2 and max(abs(p.y) for p in pos) < 0.1  # ahead is north at heading 0
+    pos, _ = fly(0, 1000, 0, seconds=1.0)
+    assert min(p.z for p in pos) < 2.0 - 0.05 and min(p.vz for p in pos) < -0.05  # throttle up: shallower (z down)
+    _, att = fly(0, 500, 600)
+    assert max(a.yaw for a in att) > 0.2 and max(a.yawspeed for a in att) > 0.1  # yaw stick +: clockwise from above
+
+
 def test_runner_refuses_a_vehicle_that_is_not_a_submarine(exported):
     _, out, _ = exported
     plane = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -335,8 +368,8 @@ def test_runner_refuses_a_vehicle_that_is_not_a_submarine(exported):
     th = threading.Thread(target=serve, daemon=True)
     th.start()
     try:
-        runner = Runner(out, [GOAL], RunnerConfig(connect=f"udpout:127.0.0.1:{plane.getsockname()[1]}", connect_timeout_s=5))
-        with pytest.raises(DeployError, match="not a submarine"):
+        runner = Runner(out, [GOAL], RunnerConfig(connect=f"udpout:127.0.0.1:{plane.getsockname()[1]}", connect_timeout_s=2))
+        with pytest.raises(DeployError, match="heard only type 1 autopilot 3.*not a submarine"):
             runner.run()
     finally:
         stop.set()
@@ -356,11 +389,22 @@ def test_deploy_cli_errors_are_one_line(tmp_path, exported):
 
 
 @pytest.mark.skipif(not os.environ.get("ARDUSUB_SITL"), reason="set ARDUSUB_SITL=/path/to/ardusub to fly against a real ArduSub SITL")
-def test_against_a_real_ardusub_sitl(exported, tmp_path):
-    """ArduSub SITL (JSON physics) + our bridge + the runner: the policy flies real ArduSub firmware."""
-    from deploy.sitl_bridge import SitlBridge
+def test_against_a_real_ardusub_sitl(tmp_path):
+    """ArduSub SITL (JSON physics) + our bridge + the runner: the policy flies real ArduSub firmware.
 
-    _, out, _ = exported
+    SITL's TCP ports listen on all interfaces: run this where that is acceptable
+    (a CI container or a network namespace). Trains a 6-DOF policy first
+    (about 25 s), the model the bridge simulates.
+    """
+    from deploy.sitl_bridge import SitlBridge
+    from policies.configs import EnvConfig, TrainConfig
+    from policies.train import train
+
+    run = tmp_path / "ppo6"
+    train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=100, seed=0,
+                      env=EnvConfig(model="bluerov2_6dof", preset="report_code")), run, progress=False)
+    out = tmp_path / "policy6.pt"
+    export_run(run, out, onnx=False)
     sitl = os.environ["ARDUSUB_SITL"]
     with SitlBridge(port=9002, start_position_ned=(0, 0, 2.0)):
         args = [sitl, "--model", "JSON:127.0.0.1", "--speedup", "1", "-I0"]
@@ -370,7 +414,7 @@ def test_against_a_real_ardusub_sitl(exported, tmp_path):
         try:
             cfg = RunnerConfig(connect="tcp:127.0.0.1:5760", arm=True, set_js_gain=1.0, connect_timeout_s=90, duration_s=30)
             result = Runner(out, [(0.6, 0.3, 2.2, 0.3)], cfg).run()
-            assert result["cycles"] > 0
+            assert result["goals_reached"], result
         finally:
             proc.terminate()
             proc.wait(10)

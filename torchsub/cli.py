@@ -108,7 +108,7 @@ def rollout_cmd(
 
 
 def train_cmd(
-    task: tyro.conf.Positional[Literal["waypoint"]],
+    task: tyro.conf.Positional[Literal["waypoint", "pipeline"]],
     out: Path,
     cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig(),
     resume: bool = False,
@@ -396,7 +396,7 @@ def main(argv: list[str] | None = None) -> None:
     }
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="torchsub")
-    except (ValueError, FileNotFoundError, DeployError) as exc:  # bad values, missing runs: one clear line, not a traceback
+    except (ValueError, OSError, DeployError) as exc:  # OSError: a port in use, an unwritable path, a missing file  # bad values, missing runs: one clear line, not a traceback
         print(f"torchsub: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
 
