@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 
 import torch
 
+from .tasks.pipeline import PipelineEnv
 from .tasks.waypoint import WaypointEnv
 from .vehicles.base import VehicleModel
 from .vehicles.bluerov2_4dof import BlueROV2_4DOF
@@ -33,7 +34,10 @@ MODELS: dict[str, type[VehicleModel]] = {
 #: task name -> env class taking ``(model, batch_size, device, **options)``
 TASKS: dict[str, Callable[..., object]] = {
     "waypoint": WaypointEnv,
+    "pipeline": PipelineEnv,
 }
+#: tasks tied to one vehicle of their own (not a :data:`MODELS` entry); options go to the task
+OWN_MODEL_TASKS = {"pipeline": "auv_3dof"}
 
 
 def list_models() -> list[str]:
@@ -74,7 +78,7 @@ def make(
     """Build the TorchRL env for ``task`` on ``model``.
 
     Args:
-        task: a name in :data:`TASKS` (``"waypoint"``).
+        task: a name in :data:`TASKS` (``"waypoint"``, ``"pipeline"``).
         model: a name in :data:`MODELS` or a model instance.
         batch_size: vehicles stepped together (int or shape).
         device: ``"cpu"``, ``"cuda"``, ...
@@ -84,6 +88,10 @@ def make(
         raise ValueError(f"unknown task {task!r}; known: {list_tasks()}")
     if isinstance(batch_size, int):
         batch_size = (batch_size,)
+    if task in OWN_MODEL_TASKS:  # the paper's AUV: its options (rho, radius, ...) are task options
+        if model not in ("bluerov2_4dof", OWN_MODEL_TASKS[task]):  # the default model name means "not given"
+            raise ValueError(f"task {task!r} flies its own vehicle {OWN_MODEL_TASKS[task]!r}, not {model!r}")
+        return TASKS[task](batch_size, device, **overrides)
     cls = MODELS.get(model) if isinstance(model, str) else type(model)
     if cls is None:
         raise ValueError(f"unknown model {model!r}; known: {list_models()}")

@@ -44,10 +44,10 @@ def _check(name: str, value, lo=None, hi=None, integer=False):
 class EnvConfig:
     """Task and vehicle."""
 
-    task: Literal["waypoint"] = "waypoint"
+    task: Literal["waypoint", "pipeline"] = "waypoint"
     """task name (envs.list_tasks())"""
-    model: Literal["bluerov2_4dof", "bluerov2_6dof"] = "bluerov2_4dof"
-    """vehicle model (envs.list_models())"""
+    model: Literal["bluerov2_4dof", "bluerov2_6dof", "auv_3dof"] = "bluerov2_4dof"
+    """vehicle model (envs.list_models()); the pipeline task flies the paper's auv_3dof"""
     preset: Literal["report", "report_code"] = "report_code"
     """goal sampling: 'report' (the report's text) or 'report_code' (its code, where its results table came from)"""
     reward: Optional[Literal["l2", "exponential", "progress", "report_code"]] = None
@@ -56,10 +56,14 @@ class EnvConfig:
     """6-DOF only: thruster frame, standard 'vectored' (6, default) or Heavy 'vectored_6dof' (8)"""
     disturbance: Optional[bool] = None
     """4-DOF only: draw the identified per-step disturbance (default True)"""
+    track: Optional[str] = None
+    """pipeline task only: track name(s), comma-separated, cycled over the batch (default 'analysis')"""
     device: str = "cpu"
     """torch device of the env, e.g. cpu or cuda"""
 
     def model_options(self) -> dict:
+        if self.task == "pipeline":
+            return {}
         if self.model == "bluerov2_6dof":
             if self.disturbance is not None:
                 raise ValueError("--disturbance applies to bluerov2_4dof only")
@@ -81,6 +85,16 @@ class EnvConfig:
             raise ValueError(f"--device {self.device!r} is not a torch device") from None
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"--device {self.device!r}: CUDA is not available on this machine")
+        if (self.task == "pipeline") != (self.model == "auv_3dof"):
+            raise ValueError(f"task {self.task!r} with model {self.model!r}: the pipeline task flies auv_3dof (--model auv_3dof), "
+                             "the waypoint task a BlueROV2 model")
+        if self.task == "pipeline":
+            if self.frame is not None or self.disturbance is not None or self.reward is not None:
+                raise ValueError("--frame, --disturbance and --reward do not apply to the pipeline task")
+            return envs.make("pipeline", batch_size=[int(batch_size)], device=self.device, seed=seed,
+                             track=(self.track or "analysis").split(","))
+        if self.track is not None:
+            raise ValueError("--track applies to the pipeline task only")
         return envs.make(
             self.task, model=self.model, batch_size=[int(batch_size)], device=self.device,
             preset=self.preset, reward=self.reward, seed=seed, **self.model_options(),

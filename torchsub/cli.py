@@ -382,6 +382,29 @@ def test_vehicle_cmd(
                       "bad_packets": vehicle.bad_packets, "position_ned": vehicle.navigation()["position_ned"]}, indent=2))
 
 
+def paper_cmd(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, ppo_frames: int = 300_000,
+              quiet: bool = False) -> None:
+    """Run the paper's experiments (SPEC A5): Fig. 5-7 learning curves, Table 1 validation; print the summary JSON.
+
+    Args:
+        out: output directory (table1.json, curves.json, fig5/6/7.png, validation.png, summary.json, ppo/).
+        repeats: independent repeats of every learner (paper: 5); all run as one batch.
+        episodes: training episodes per phase (paper: 500).
+        seed: seed of the env and the exploration noise.
+        ppo_frames: PPO training frames for the comparison (0 skips PPO).
+        quiet: no progress bars.
+    """
+    import torch
+
+    from policies.paper_experiment import run_paper
+
+    torch.set_num_threads(1)
+    if ppo_frames < 0:
+        raise ValueError(f"--ppo-frames must be >= 0, got {ppo_frames}")
+    print(json.dumps(run_paper(out, repeats=repeats, episodes=episodes, seed=seed, ppo_frames=ppo_frames,
+                               progress=not quiet), indent=2))
+
+
 def main(argv: list[str] | None = None) -> None:
     commands = {
         "envs": envs_cmd,
@@ -393,6 +416,7 @@ def main(argv: list[str] | None = None) -> None:
         "deploy": deploy_cmd,
         "sitl-bridge": sitl_bridge_cmd,
         "test-vehicle": test_vehicle_cmd,
+        "paper": paper_cmd,
     }
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="torchsub")

@@ -1,0 +1,304 @@
+"""The paper's pipeline-following task (SPEC A) as a batched, stateless TorchRL env.
+
+Description
+    A torpedo AUV (:class:`~envs.vehicles.auv_3dof.PaperAUV3DOF`) flies over a
+    pipeline lying on the seabed, seen by a downward camera. Each decision
+    (1 Hz) picks a waypoint angle ``a``; the earth-frame PD controller flies
+    towards the waypoint at ``a`` on a circle of radius R for 1 s (10 inner
+    RK4 steps of 0.1 s). Episodes are 20 decisions (SPEC A2).
+
+Pipelines (``track=``), polylines in the horizontal NED plane (m), the
+vehicle starting at the origin heading north (ψ = 0) 1 m along the first
+segment, with a random lateral offset U(±0.3) m, heading U(±10°) and surge
+U(0.2, 0.35) m/s:
+
+* ``analysis``: three straight segments with two 90° **left** turns:
+  (−1, 0) → (3.5, 0) → (3.5, −3) → (−10, −3).
+* ``mirror``: the same with right turns (east negated).
+* ``validation``: our design in the spirit of the paper's Fig. 4, never used
+  for training: seven segments over ~19 m × 20 m, 90° and 45° turns of both
+  signs: (−1, 0) → (6, 0) → (6, 6) → (12, 12) → (18, 12) → (18, 4) →
+  (12, −2) → (12, −8).
+A list of names gives element ``i`` the track ``names[i % len(names)]``.
+
+Camera (the visible rectangle, paper Fig. 2): in the vehicle frame,
+forward 0–3 m and lateral −1–1 m (the ranges of the RBF centres of
+``y1`` and ``x1``, ``x2``: SPEC A3). The visible pipe is the pipeline clipped
+to it; of its connected visible pieces the one furthest along the pipeline is
+used: its far end ``(x1, y1)`` and its near end ``(x2, y2)`` in camera
+coordinates, **x lateral (+ starboard), y forward** (m).
+
+Observation ``[B, 4]``: ``[x1, y1, x2, u]`` (m, m, m, m/s; SPEC A2). While the
+pipe is not in view it is ``[0, 0, 0, u]`` and ``lost`` is True.
+
+Action ``[B, 1]`` in [−1, 1]: the waypoint angle ``a = action · π/2`` (rad,
++ starboard). Non-finite actions are neutralised (NaN -> 0, straight ahead).
+
+Reward (paper eq. 19, angles in radians), on the state after the decision::
+
+    R = u − e_dist² − e_angle² − (a − a_prev)²
+
+with ``e_dist = (x1 + x2)/2`` (m, the visible pipe's lateral offset from the
+image centre line) and ``e_angle = atan2(x1 − x2, y1 − y2)`` (rad, its angle
+from the image vertical). While the pipe is lost the safety behaviour flies
+(a circular search: surge and sway damped to zero, yaw rate 0.3 rad/s towards
+the side the pipe was last seen on) and every decision costs ``h`` (default
+−100, SPEC A2); the action is ignored. ``supervisor_action`` holds the
+heuristic supervisor's angle (rad): the direction of the visible pipe
+endpoint furthest from the vehicle (SPEC A4), clipped to ±90°.
+
+Termination: ``terminated`` when the vehicle passes the end of the track
+(within 1 m of its last point); ``truncated`` at ``max_steps`` (20).
+``success``: the episode ended without ever losing the pipe.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from ..vehicles.auv_3dof import PaperAUV3DOF
+from ..vehicles.base import sanitize_action
+
+__all__ = ["PipelineEnv", "TRACKS", "camera_view", "CAMERA", "pipeline_reward"]
+
+TRACKS: dict[str, tuple[tuple[float, float], ...]] = {
+    "analysis": ((-1.0, 0.0), (3.5, 0.0), (3.5, -3.0), (-10.0, -3.0)),
+    "mirror": ((-1.0, 0.0), (3.5, 0.0), (3.5, 3.0), (-10.0, 3.0)),
+    "validation": ((-1.0, 0.0), (6.0, 0.0), (6.0, 6.0), (12.0, 12.0), (18.0, 12.0), (18.0, 4.0), (12.0, -2.0), (12.0, -8.0)),
+}
+#: the visible rectangle in the vehicle frame (m): forward [0, 3], lateral [-1, 1]
+CAMERA = {"forward": (0.0, 3.0), "lateral": (-1.0, 1.0)}
+
+
+def pipeline_reward(u, e_dist, e_angle, a, a_prev):
+    """Paper eq. 19: ``u − e_dist² − e_angle² − (a − a_prev)²`` (m/s, m, rad, rad, rad)."""
+    return u - e_dist**2 - e_angle**2 - (a - a_prev) ** 2
+
+
+def _stack_tracks(names: Sequence[str], batch: int, device, dtype) -> torch.Tensor:
+    """``[B, P, 2]`` polylines; shorter tracks padded by repeating their last point (zero-length segments)."""
+    for n in names:
+        if n not in TRACKS:
+            raise ValueError(f"unknown track {n!r}; known: {sorted(TRACKS)}")
+    P = max(len(TRACKS[n]) for n in names)
+    polys = []
+    for i in range(batch):
+        pts = list(TRACKS[names[i % len(names)]])
+        polys.append(pts + [pts[-1]] * (P - len(pts)))
+    return torch.tensor(polys, device=device, dtype=dtype)
+
+
+def camera_view(pose: torch.Tensor, track: torch.Tensor, forward=CAMERA["forward"], lateral=CAMERA["lateral"]):
+    """Visible pipe endpoints from ``pose [B, 3]`` (north, east, ψ) over ``track [B, P, 2]``.
+
+    Returns ``(visible [B], far [B, 2], near [B, 2])`` with points as
+    ``(lateral, forward)`` camera coordinates (m); zeros where not visible.
+    Each segment is clipped to the rectangle (Liang–Barsky); the connected
+    visible piece furthest along the pipeline is chosen (module docstring).
+    """
+    B, P, _ = track.shape
+    eps = 1e-9
+    rel = track - pose[:, None, 0:2]
+    c, s = torch.cos(pose[:, 2:3]), torch.sin(pose[:, 2:3])
+    fwd = c * rel[..., 0] + s * rel[..., 1]  # [B, P]
+    lat = -s * rel[..., 0] + c * rel[..., 1]
+    a_f, a_l = fwd[:, :-1], lat[:, :-1]
+    d_f, d_l = fwd[:, 1:] - a_f, lat[:, 1:] - a_l
+    t0 = torch.zeros_like(a_f)
+    t1 = torch.ones_like(a_f)
+    ok = (d_f.abs() + d_l.abs()) > eps  # zero-length (padding) segments are never visible
+    # Liang–Barsky: for each boundary p·t <= q
+    for p, q in ((-d_f, a_f - forward[0]), (d_f, forward[1] - a_f), (-d_l, a_l - lateral[0]), (d_l, lateral[1] - a_l)):
+        parallel = p.abs() < eps
+        ok = ok & ~(parallel & (q < 0))
+        t = q / torch.where(parallel, torch.ones_like(p), p)
+        t0 = torch.where(~parallel & (p < 0), torch.maximum(t0, t), t0)
+        t1 = torch.where(~parallel & (p > 0), torch.minimum(t1, t), t1)
+    vis = ok & (t1 > t0 + 1e-6)  # [B, K]
+    K = vis.shape[1]
+    idx = torch.arange(K, device=track.device).expand(B, K)
+    visible = vis.any(-1)
+    k_far = torch.where(vis, idx, torch.full_like(idx, -1)).max(-1).values.clamp_min(0)
+    # start of the connected piece ending at k_far: walk back over segments joined in view
+    joined = torch.zeros_like(vis)
+    joined[:, 1:] = vis[:, 1:] & vis[:, :-1] & (t0[:, 1:] <= 1e-6) & (t1[:, :-1] >= 1 - 1e-6)
+    start = torch.zeros_like(idx)
+    for k in range(1, K):
+        start[:, k] = torch.where(joined[:, k], start[:, k - 1], idx[:, k])
+    k_near = start.gather(1, k_far[:, None]).squeeze(1)
+
+    def point(k, t):
+        kk = k[:, None]
+        tt = t.gather(1, kk).squeeze(1)
+        return torch.stack((a_l.gather(1, kk).squeeze(1) + tt * d_l.gather(1, kk).squeeze(1),
+                            a_f.gather(1, kk).squeeze(1) + tt * d_f.gather(1, kk).squeeze(1)), -1)
+
+    far = point(k_far, t1)
+    near = point(k_near, t0)
+    zero = torch.zeros_like(far)
+    return visible, torch.where(visible[:, None], far, zero), torch.where(visible[:, None], near, zero)
+
+
+class PipelineEnv(EnvBase):
+    """Batched pipeline following (full description in the module docstring).
+
+    Args:
+        batch_size: vehicles stepped together.
+        device: torch device.
+        track: a name in :data:`TRACKS` or a list of names (cycled over the batch).
+        max_steps: decisions per episode (paper: 20).
+        lost_penalty: ``h``, the reward per decision while the pipe is lost (paper: about −100).
+        rho, radius: vehicle options (:class:`~envs.vehicles.auv_3dof.PaperAUV3DOF`).
+        inner_steps: PD/RK4 steps per 1 s decision (10: 0.1 s each).
+        search_rate: yaw rate of the circular search (rad/s).
+        start_noise: scale of the random start (1: as stated; 0: exactly on the pipe at 0.3 m/s).
+        dtype, seed: as :class:`~envs.tasks.waypoint.WaypointEnv`.
+    """
+
+    batch_locked = True
+
+    def __init__(self, batch_size: Sequence[int] = (1,), device=None, *, track: str | Sequence[str] = "analysis",
+                 max_steps: int = 20, lost_penalty: float = -100.0, rho: float = 1.025, radius: float = 2.5,
+                 inner_steps: int = 10, search_rate: float = 0.3, start_noise: float = 1.0,
+                 dtype: torch.dtype = torch.float32, seed: int | None = None):
+        batch_size = torch.Size(batch_size)
+        if len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
+        for name, value, lo, hi in (("max_steps", max_steps, 1, 100_000), ("lost_penalty", lost_penalty, -1e6, 0.0),
+                                    ("inner_steps", inner_steps, 1, 1000), ("search_rate", search_rate, 0.0, 5.0),
+                                    ("start_noise", start_noise, 0.0, 10.0)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
+                raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
+        super().__init__(device=device, batch_size=batch_size)
+        self.model = PaperAUV3DOF(rho=rho, dt=1.0 / inner_steps, radius=radius)
+        self.track_names = [track] if isinstance(track, str) else list(track)
+        self.tracks = _stack_tracks(self.track_names, batch_size[0], self.device, dtype)
+        self.track_end = torch.stack([torch.tensor(TRACKS[self.track_names[i % len(self.track_names)]][-1],
+                                                   device=self.device, dtype=dtype) for i in range(batch_size[0])])
+        self.max_steps, self.lost_penalty = int(max_steps), float(lost_penalty)
+        self.inner_steps, self.search_rate, self.start_noise = int(inner_steps), float(search_rate), float(start_noise)
+        self.dtype_ = dtype
+        self.params = self.model.default_params(batch_size, device=self.device, dtype=dtype)
+        self._m_inv = torch.linalg.inv(self.model.mass_matrix(self.params["rho"]))
+        self._make_specs()
+        self.set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
+
+    observation_names = ("x1", "y1", "x2", "u")
+    observation_dim = 4
+
+    def _make_specs(self):
+        B, dev, dt = self.batch_size, self.device, self.dtype_
+
+        def unb(*shape, dtype=dt):
+            return Unbounded(shape=(*B, *shape), device=dev, dtype=dtype)
+
+        def flag():
+            return Unbounded(shape=(*B, 1), dtype=torch.bool, device=dev)
+
+        state = dict(state=unb(6), a_prev=unb(1), last_side=unb(1), lost_steps=unb(1, dtype=torch.int64),
+                     step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64, device=dev))
+        self.observation_spec = Composite(observation=unb(4), lost=flag(), success=flag(), success_position=flag(),
+                                          supervisor_action=unb(1), e_dist=unb(1), e_angle=unb(1), **state, shape=B, device=dev)
+        self.state_spec = Composite(**state, shape=B, device=dev)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*B, 1), dtype=dt, device=dev)
+        self.reward_spec = unb(1)
+        self.done_spec = Composite({k: Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev)
+                                    for k in ("done", "terminated", "truncated")}, shape=B, device=dev)
+
+    def _set_seed(self, seed):
+        self.rng = torch.Generator(device=self.device)
+        self.rng.manual_seed(int(seed) if seed is not None else 0)
+
+    def rng_state(self) -> dict:
+        return {"reset": self.rng.get_state()}
+
+    def set_rng_state(self, state: dict) -> None:
+        self.rng.set_state(state["reset"])
+
+    # ------------------------------------------------------------------ view
+    def view(self, state: torch.Tensor) -> dict:
+        """Camera quantities of ``state [B, 6]``: observation, lost, e_dist, e_angle, supervisor angle."""
+        visible, far, near = camera_view(state[:, 0:3], self.tracks)
+        x1, y1, x2, y2 = far[:, 0], far[:, 1], near[:, 0], near[:, 1]
+        obs = torch.stack((x1, y1, x2, state[:, 3]), -1)
+        e_dist = 0.5 * (x1 + x2)
+        e_angle = torch.atan2(x1 - x2, (y1 - y2).clamp_min(1e-6))
+        # supervisor: towards the visible endpoint furthest from the vehicle
+        far_is_further = far.norm(dim=-1) >= near.norm(dim=-1)
+        target = torch.where(far_is_further[:, None], far, near)
+        sup = torch.atan2(target[:, 0], target[:, 1]).clamp(-math.pi / 2, math.pi / 2)
+        return {"observation": obs, "lost": ~visible, "e_dist": e_dist, "e_angle": e_angle, "supervisor_action": sup,
+                "lateral": 0.5 * (x1 + x2)}
+
+    def _out(self, state, a_prev, last_side, lost_steps, step_count, view):
+        lost = view["lost"].unsqueeze(-1)
+        obs = torch.where(lost, torch.cat((torch.zeros_like(view["observation"][:, :3]), view["observation"][:, 3:]), -1),
+                          view["observation"])
+        return {"state": state, "a_prev": a_prev, "last_side": last_side, "lost_steps": lost_steps, "step_count": step_count,
+                "observation": obs, "lost": lost, "e_dist": view["e_dist"].unsqueeze(-1), "e_angle": view["e_angle"].unsqueeze(-1),
+                "supervisor_action": view["supervisor_action"].unsqueeze(-1)}
+
+    # ------------------------------------------------------------ reset/step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B = self.batch_size[0]
+        dev, dt = self.device, self.dtype_
+
+        def u(lo, hi):
+            return lo + (hi - lo) * torch.rand(B, generator=self.rng, device=dev, dtype=dt)
+
+        n = self.start_noise
+        state = torch.zeros(B, 6, device=dev, dtype=dt)
+        state[:, 1] = n * u(-0.3, 0.3)
+        state[:, 2] = n * u(-math.radians(10), math.radians(10))
+        state[:, 3] = 0.3 + n * (u(0.2, 0.35) - 0.3)
+        view = self.view(state)
+        zeros = torch.zeros(B, 1, device=dev, dtype=dt)
+        izeros = torch.zeros(B, 1, device=dev, dtype=torch.int64)
+        false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
+        td = self._out(state, zeros, torch.sign(view["lateral"]).unsqueeze(-1), izeros, izeros.clone(), view)
+        td.update(success=false, success_position=false.clone(), done=false.clone(), terminated=false.clone(),
+                  truncated=false.clone())
+        return TensorDict(td, batch_size=self.batch_size, device=dev)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict["action"]
+        if tuple(action.shape) != (*self.batch_size, 1):
+            raise ValueError(f"pipeline: action has shape {tuple(action.shape)}, expected {(*self.batch_size, 1)} (waypoint angle / 90°)")
+        a = sanitize_action(action).squeeze(-1) * (math.pi / 2)
+        state = tensordict["state"]
+        was_lost = tensordict["lost"].squeeze(-1)
+        side = tensordict["last_side"].squeeze(-1)
+        m, p = self.model, self.params
+        waypoint = m.waypoint(state, a)
+        for _ in range(self.inner_steps):
+            tau = m.pd_force(state, waypoint, p)
+            # circular search while lost: damp surge/sway, hold a yaw rate towards the last seen side
+            kd = p["kd"]
+            search = torch.stack((-kd[:, 0] * state[:, 3], -kd[:, 1] * state[:, 4],
+                                  kd[:, 2] * (self.search_rate * torch.where(side < 0, -1.0, 1.0) - state[:, 5])), -1)
+            tau = torch.where(was_lost[:, None], search, tau)
+            state = m.step(state, tau, p, self._m_inv)
+        view = self.view(state)
+        lost = view["lost"]
+        a_prev = tensordict["a_prev"].squeeze(-1)
+        a_exec = torch.where(was_lost, a_prev, a)  # the action is ignored while lost
+        reward = pipeline_reward(state[:, 3], view["e_dist"], view["e_angle"], a_exec, a_prev)
+        reward = torch.where(lost, torch.full_like(reward, self.lost_penalty), reward)
+        step_count = tensordict["step_count"] + 1
+        lost_steps = tensordict["lost_steps"] + lost.long().unsqueeze(-1)
+        side = torch.where(lost, side, torch.sign(view["lateral"]))
+        at_end = (state[:, 0:2] - self.track_end).norm(dim=-1) < 1.0
+        terminated = at_end.unsqueeze(-1)
+        truncated = (step_count >= self.max_steps) & ~terminated
+        done = terminated | truncated
+        success = done & (lost_steps == 0)
+        td = self._out(state, a_exec.unsqueeze(-1), side.unsqueeze(-1), lost_steps, step_count, view)
+        td.update(reward=reward.unsqueeze(-1), success=success, success_position=success.clone(), done=done,
+                  terminated=terminated, truncated=truncated)
+        return TensorDict(td, batch_size=self.batch_size, device=self.device)
