@@ -148,6 +148,8 @@ def export_run(run_dir: Path, out: Path, onnx: bool = True, check_samples: int =
     if out.suffix != ".pt":
         raise PolicyFileError(f"--out must end in .pt (the TorchScript file), got {out}")
     cfg, actor, loc, scale = load_run(Path(run_dir))
+    if cfg.env.task != "waypoint":
+        raise PolicyFileError(f"{run_dir} is a {cfg.env.task!r} run; export (and the MAVLink runner) take waypoint-task policies")
     env = cfg.env.make(1, cfg.seed)
     model = env.model
     net, stochastic = _actor_network(actor)

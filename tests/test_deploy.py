@@ -382,6 +382,9 @@ def test_deploy_cli_errors_are_one_line(tmp_path, exported):
     _, out, _ = exported
     proc = subprocess.run([EXE, "deploy", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "exactly one of --goal" in proc.stderr and "Traceback" not in proc.stderr
+    proc = subprocess.run([EXE, "deploy", str(out), "--trajectory", "square", "--goal", "1", "0", "0", "0"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "exactly one of" in proc.stderr
     proc = subprocess.run([EXE, "deploy", str(tmp_path / "none.pt"), "--goal", "1", "0", "0", "0"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([EXE, "export", str(tmp_path / "norun"), "--out", str(tmp_path / "p.pt")], capture_output=True, text=True, timeout=120)

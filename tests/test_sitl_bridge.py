@@ -140,3 +140,30 @@ def test_navigation_round_trip(name):
     assert torch.allclose(nav["velocity_ned"], vel, atol=1e-9)
     assert torch.allclose(nav["body_rates"], rates, atol=1e-9)
     assert torch.allclose(torch.remainder(nav["euler"] - euler + math.pi, 2 * math.pi) - math.pi, torch.zeros_like(euler), atol=1e-9)
+
+
+# ------------------------------------------------------------------ trajectories (goals for the runner)
+@pytest.mark.parametrize("shape, closed", [("lemniscate", True), ("square", True), ("helix", False), ("line", False)])
+def test_trajectory_shapes(shape, closed):
+    from envs.trajectories import path_length, trajectory
+
+    wp = trajectory(shape, spacing=0.25)
+    assert wp.shape[-1] == 4 and torch.isfinite(wp).all()
+    assert wp[0, :3].abs().max() < 1e-9  # starts at the origin
+    steps = (wp[1:, :3] - wp[:-1, :3]).norm(dim=-1)
+    # arc-length spacing: chords are at most the spacing, and at a square corner down to spacing/sqrt(2)
+    assert steps[:-1].max() <= 0.25 + 1e-9 and steps[:-1].min() > 0.25 / math.sqrt(2) - 1e-6
+    if closed:
+        assert (wp[-1, :2] - wp[0, :2]).norm() < 1e-6  # closed curves close (in the horizontal plane)
+    assert path_length(wp) > 5.0
+
+
+def test_helix_pitch_and_radius_as_set():
+    from envs.trajectories import helix
+
+    wp = helix(radius=2.0, turns=3.0, pitch=0.8, spacing=0.1)
+    assert float(wp[-1, 2]) == pytest.approx(3 * 0.8, abs=1e-6)  # linear descent, pitch per turn
+    centre = torch.tensor([0.0, 2.0], dtype=torch.float64)
+    assert torch.allclose((wp[:, :2] - centre).norm(dim=-1), torch.full((len(wp),), 2.0, dtype=torch.float64), atol=1e-3)
+    assert float(wp[1, 3]) == pytest.approx(0.0, abs=0.1)  # starts heading north, turning to starboard
+    assert float(wp[5, 3]) > 0

@@ -236,6 +236,13 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     cfg, actor, loc, scale = load_run(run)
+    if cfg.env.task != "waypoint":  # pipeline runs: the learning curve here, their paths in `torchsub paper`
+        rows = read_progress(run / "progress.csv")
+        if not rows:
+            raise ValueError(f"{run} has no progress.csv to plot")
+        print(json.dumps({"learning_curve": str(plot_learning_curve(rows, run / "learning_curve.png",
+                                                                     title=f"{cfg.algo} on {cfg.env.task}"))}, indent=2))
+        return
     env = build_env(cfg, episodes, seed, loc, scale, train=False)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = run_episodes(env, actor)
@@ -276,6 +283,10 @@ def deploy_cmd(
     cfg: Annotated[RunnerConfig, tyro.conf.OmitArgPrefixes] = RunnerConfig(),
     goal: Optional[tuple[float, float, float, float]] = None,
     waypoints: Optional[Path] = None,
+    trajectory: Optional[Literal["helix", "lemniscate", "square", "line"]] = None,
+    size: float = 2.0,
+    spacing: float = 0.5,
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> None:
     """Fly an exported policy on ArduSub (or the test vehicle) over MAVLink; print the run summary JSON.
 
@@ -284,6 +295,10 @@ def deploy_cmd(
         cfg: connection, rates, mode, arming, failsafe timeouts, log.
         goal: one goal: north east down (m) yaw (rad), NED from the vehicle's home.
         waypoints: a file of goals, one 'north east down yaw' per line.
+        trajectory: goals along a generated path (envs/trajectories.py), heading along the path.
+        size: the trajectory's size (m): helix radius, lemniscate/square size, line length.
+        spacing: metres between trajectory goals (keep within the policy's training goal distance).
+        origin: NED point (m) where the trajectory starts.
     """
     import signal
 
@@ -292,9 +307,19 @@ def deploy_cmd(
     from deploy.runner import Runner, read_goals
 
     torch.set_num_threads(1)
-    if (goal is None) == (waypoints is None):
-        raise DeployError("give exactly one of --goal N E D YAW or --waypoints FILE")
-    goals = [goal] if goal is not None else read_goals(waypoints)
+    if sum(x is not None for x in (goal, waypoints, trajectory)) != 1:
+        raise DeployError("give exactly one of --goal N E D YAW, --waypoints FILE or --trajectory SHAPE")
+    if goal is not None:
+        goals = [goal]
+    elif waypoints is not None:
+        goals = read_goals(waypoints)
+    else:
+        from envs.trajectories import trajectory as make_trajectory
+
+        key = {"helix": "radius", "line": "length"}.get(trajectory, "size")
+        wp = make_trajectory(trajectory, spacing=spacing, **{key: size})
+        wp[:, :3] += torch.tensor(origin, dtype=wp.dtype)
+        goals = [tuple(row) for row in wp[1:].tolist()]  # the first point is the start itself
     runner = Runner(policy, goals, cfg)
     signal.signal(signal.SIGTERM, lambda *_: runner.stop())
     print(json.dumps(runner.run(), indent=2))
