@@ -224,3 +224,24 @@ def test_paper_command_writes_table_and_figures(tmp_path):
                            "sup_cacla_skew_22.5"}
     assert all(len(r) == 3 for v in curves.values() for r in v)
     assert summary["time_s"]["total"] > 0
+
+
+def test_random_tracks_change_per_element_and_per_reset_only_where_reset():
+    env = PipelineEnv([6], track="random", seed=3)
+    check_env_specs(env)
+    td = env.reset()
+    t0 = env.tracks.clone()
+    assert t0.shape == (6, 6, 2) and not torch.allclose(t0[0], t0[1])
+    seg = (t0[:, 1:] - t0[:, :-1]).norm(dim=-1)
+    assert (seg[:, 1:] >= 2.0 - 1e-5).all() and (seg[:, 1:] <= 5.0 + 1e-5).all()
+    heading = torch.atan2((t0[:, 2:] - t0[:, 1:-1])[..., 1], (t0[:, 2:] - t0[:, 1:-1])[..., 0])
+    prev = torch.atan2((t0[:, 1:-1] - t0[:, :-2])[..., 1], (t0[:, 1:-1] - t0[:, :-2])[..., 0])
+    turn = torch.remainder(heading - prev + math.pi, 2 * math.pi) - math.pi
+    assert (turn.abs() >= math.radians(30) - 1e-4).all() and (turn.abs() <= math.radians(90) + 1e-4).all()
+    mask = torch.tensor([True, False, True, False, False, False]).unsqueeze(-1)
+    td.set("_reset", mask)
+    env.reset(td)
+    assert not torch.allclose(env.tracks[0], t0[0]) and torch.equal(env.tracks[1], t0[1])
+    mixed = PipelineEnv([4], track=["analysis", "random"], seed=0)
+    mixed.reset()
+    assert torch.equal(mixed.tracks[0, :4], torch.tensor(TRACKS["analysis"], dtype=torch.float32))

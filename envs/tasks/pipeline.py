@@ -19,6 +19,10 @@ U(0.2, 0.35) m/s:
   for training: seven segments over ~19 m × 20 m, 90° and 45° turns of both
   signs: (−1, 0) → (6, 0) → (6, 6) → (12, 12) → (18, 12) → (18, 4) →
   (12, −2) → (12, −8).
+* ``random``: a new random polyline per element at every reset (from the
+  env's generator): 1 m behind the start, then a first straight of
+  U(3, 5) m ahead and four segments of U(2, 5) m, each turning by
+  ±U(30°, 90°), either sign.
 A list of names gives element ``i`` the track ``names[i % len(names)]``.
 
 Camera (the visible rectangle, paper Fig. 2): in the vehicle frame,
@@ -65,7 +69,7 @@ from torchrl.envs import EnvBase
 from ..vehicles.auv_3dof import PaperAUV3DOF
 from ..vehicles.base import sanitize_action
 
-__all__ = ["PipelineEnv", "TRACKS", "camera_view", "CAMERA", "pipeline_reward"]
+__all__ = ["PipelineEnv", "TRACKS", "camera_view", "CAMERA", "pipeline_reward", "random_tracks"]
 
 TRACKS: dict[str, tuple[tuple[float, float], ...]] = {
     "analysis": ((-1.0, 0.0), (3.5, 0.0), (3.5, -3.0), (-10.0, -3.0)),
@@ -81,15 +85,32 @@ def pipeline_reward(u, e_dist, e_angle, a, a_prev):
     return u - e_dist**2 - e_angle**2 - (a - a_prev) ** 2
 
 
-def _stack_tracks(names: Sequence[str], batch: int, device, dtype) -> torch.Tensor:
+RANDOM_POINTS = 6  # points of a random track: the start and five segment ends (module docstring)
+
+
+def random_tracks(n: int, generator: torch.Generator, device=None, dtype=torch.float32) -> torch.Tensor:
+    """``[n, 6, 2]`` random polylines (module docstring), starting 1 m behind the origin heading north."""
+    def u(lo, hi, *shape):
+        return lo + (hi - lo) * torch.rand((n, *shape), generator=generator, device=device, dtype=dtype)
+
+    turns = u(math.radians(30), math.radians(90), 4) * torch.where(u(0, 1, 4) < 0.5, -1.0, 1.0)
+    heading = torch.cat((torch.zeros(n, 1, device=device, dtype=dtype), turns.cumsum(-1)), -1)  # [n, 5]
+    lengths = torch.cat((u(3, 5, 1) + 1.0, u(2, 5, 4)), -1)
+    steps = torch.stack((torch.cos(heading), torch.sin(heading)), -1) * lengths.unsqueeze(-1)
+    start = torch.tensor([-1.0, 0.0], device=device, dtype=dtype).expand(n, 1, 2)
+    return torch.cat((start, start + steps.cumsum(1)), 1)
+
+
+def _stack_tracks(names: Sequence[str], batch: int, device, dtype, generator=None) -> torch.Tensor:
     """``[B, P, 2]`` polylines; shorter tracks padded by repeating their last point (zero-length segments)."""
     for n in names:
-        if n not in TRACKS:
-            raise ValueError(f"unknown track {n!r}; known: {sorted(TRACKS)}")
-    P = max(len(TRACKS[n]) for n in names)
+        if n not in TRACKS and n != "random":
+            raise ValueError(f"unknown track {n!r}; known: {sorted(TRACKS) + ['random']}")
+    P = max(len(TRACKS[n]) if n in TRACKS else RANDOM_POINTS for n in names)
     polys = []
     for i in range(batch):
-        pts = list(TRACKS[names[i % len(names)]])
+        name = names[i % len(names)]
+        pts = list(TRACKS[name]) if name in TRACKS else [(0.0, 0.0)] * RANDOM_POINTS  # random: filled at reset
         polys.append(pts + [pts[-1]] * (P - len(pts)))
     return torch.tensor(polys, device=device, dtype=dtype)
 
@@ -179,8 +200,9 @@ class PipelineEnv(EnvBase):
         self.model = PaperAUV3DOF(rho=rho, dt=1.0 / inner_steps, radius=radius)
         self.track_names = [track] if isinstance(track, str) else list(track)
         self.tracks = _stack_tracks(self.track_names, batch_size[0], self.device, dtype)
-        self.track_end = torch.stack([torch.tensor(TRACKS[self.track_names[i % len(self.track_names)]][-1],
-                                                   device=self.device, dtype=dtype) for i in range(batch_size[0])])
+        self.random_rows = torch.tensor([self.track_names[i % len(self.track_names)] == "random" for i in range(batch_size[0])],
+                                        device=self.device)
+        self.track_end = self.tracks[:, -1].clone()
         self.max_steps, self.lost_penalty = int(max_steps), float(lost_penalty)
         self.inner_steps, self.search_rate, self.start_noise = int(inner_steps), float(search_rate), float(start_noise)
         self.dtype_ = dtype
@@ -252,6 +274,15 @@ class PipelineEnv(EnvBase):
         def u(lo, hi):
             return lo + (hi - lo) * torch.rand(B, generator=self.rng, device=dev, dtype=dt)
 
+        if bool(self.random_rows.any()):  # new random tracks for the elements being reset
+            rows = self.random_rows
+            if tensordict is not None and "_reset" in tensordict.keys():
+                rows = rows & tensordict["_reset"].reshape(B)
+            fresh = random_tracks(B, self.rng, dev, dt)  # drawn for all rows: the stream does not depend on the mask
+            P = self.tracks.shape[1]
+            fresh = torch.cat((fresh, fresh[:, -1:].expand(B, P - fresh.shape[1], 2)), 1) if P > fresh.shape[1] else fresh
+            self.tracks = torch.where(rows[:, None, None], fresh, self.tracks)
+            self.track_end = self.tracks[:, -1].clone()
         n = self.start_noise
         state = torch.zeros(B, 6, device=dev, dtype=dt)
         state[:, 1] = n * u(-0.3, 0.3)
