@@ -430,6 +430,50 @@ def paper_cmd(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, p
                                progress=not quiet), indent=2))
 
 
+def perception_bench_cmd(frames: int = 20, seconds: float = 600.0, seed: int = 0,
+                         json_output: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """Detector accuracy on rendered frames (per water type and altitude) and the navigation filter's figures.
+
+    Args:
+        frames: rendered frames per water type and altitude (and as many empty-seabed frames per water type).
+        seconds: length of the estimator's simulated survey (s).
+        seed: seed of poses, sensor noise and rendering.
+        json_output: print one JSON object (otherwise a short summary).
+    """
+    import numpy as np
+
+    from perception.bench import detector_bench, estimator_bench
+
+    if frames < 1 or seconds < 60:
+        raise ValueError(f"--frames must be >= 1 and --seconds >= 60, got {frames}, {seconds}")
+    start = time.perf_counter()
+    det = detector_bench(frames=frames, seed=seed)
+    est = estimator_bench(seconds=seconds, seed=seed)
+    per = det["per_condition"]
+
+    def pooled(key, cond):
+        vals = [v[key] for k, v in per.items() if cond(k) and v.get(key) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    result = {
+        "endpoint_error_median_m": per.get("clear@2m", {}).get("endpoint_error_median_m"),
+        "endpoint_error_p95_m": per.get("clear@2m", {}).get("endpoint_error_p95_m"),
+        "detection_rate": pooled("detection_rate", lambda k: not k.endswith("empty")),
+        "false_positive_rate": pooled("false_positive_rate", lambda k: k.endswith("empty")),
+        "fps": round(det["fps"], 1),
+        "usbl_rmse_m": round(est["usbl_rmse_m"], 3), "estimate_rmse_m": round(est["estimate_rmse_m"], 3),
+        "outliers_rejected": est["outliers_rejected"], "outliers": est["outliers"],
+        "note": "endpoint errors at top level: clear water, 2 m altitude; detection/false-positive rates: mean over conditions",
+        "per_condition": per, "estimator": est, "wall_time_s": round(time.perf_counter() - start, 1),
+    }
+    if json_output:
+        print(json.dumps(result, indent=2))
+    else:
+        for k, v in per.items():
+            print(f"{k:>18}: {v}")
+        print({k: result[k] for k in ("fps", "usbl_rmse_m", "estimate_rmse_m", "outliers_rejected", "outliers")})
+
+
 def main(argv: list[str] | None = None) -> None:
     commands = {
         "envs": envs_cmd,
@@ -442,6 +486,7 @@ def main(argv: list[str] | None = None) -> None:
         "sitl-bridge": sitl_bridge_cmd,
         "test-vehicle": test_vehicle_cmd,
         "paper": paper_cmd,
+        "perception-bench": perception_bench_cmd,
     }
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="torchsub")

@@ -1,0 +1,90 @@
+"""Camera model, renderer, OpenCV detector and its bad-input handling (perception issue)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from envs.tasks.pipeline import TRACKS
+from perception.camera import PinholeCamera
+from perception.pipeline import FrameError, detect
+from perception.render import WATER, render, visible_endpoints
+
+CAM = PinholeCamera()
+STRAIGHT = np.array([(-5.0, 0.0), (20.0, 0.0)])
+
+
+def test_projection_unprojection_round_trip():
+    rng = np.random.default_rng(0)
+    px = np.stack((rng.uniform(0, CAM.width, 200), rng.uniform(CAM.height * 0.1, CAM.height, 200)), -1)
+    ground, valid = CAM.unproject_to_seabed(px, 2.0)
+    assert valid.all() and np.allclose(ground[:, 2], 2.0)
+    back, inside = CAM.project(ground)
+    assert inside.all() and np.allclose(back, px, atol=1e-6)
+    # the optical centre looks 70° down: it meets a 2 m-deep seabed 2/tan(70°) ahead
+    g, _ = CAM.unproject_to_seabed(np.array([[CAM.width / 2, CAM.height / 2]]), 2.0)
+    assert g[0, 0] == pytest.approx(2 / math.tan(math.radians(70)), rel=1e-9) and abs(g[0, 1]) < 1e-9
+    assert CAM.fx == pytest.approx(320 / math.tan(math.radians(41.5)))
+
+
+def test_renderer_frames_and_water():
+    img = render((0.0, 0.0, 0.0), 2.0, STRAIGHT)
+    assert img.shape == (480, 640, 3) and img.dtype == np.uint8
+    # the pipe is yellower ((R+G)/2 - B) than the seabed beside it, in the middle row
+    def contrast(frame):
+        row = frame[300].astype(float)
+        yellow = 0.5 * (row[:, 2] + row[:, 1]) - row[:, 0]
+        return yellow[305:335].mean() - yellow[:100].mean()
+
+    assert contrast(img) > 30
+    turbid = render((0.0, 0.0, 0.0), 2.0, STRAIGHT, water="turbid_9C")
+    assert contrast(turbid) < 0.5 * contrast(img)  # turbid water washes the pipe out
+    assert set(WATER) == {"clear", "coastal_3C", "coastal_5C", "turbid_9C"}
+    with pytest.raises(ValueError, match="altitude"):
+        render((0, 0, 0), -1.0, STRAIGHT)
+
+
+def _endpoint_errors(pose, alt, track, water="clear"):
+    d = detect(render(pose, alt, track, water=water), alt)
+    gt = visible_endpoints(pose, alt, track)
+    assert d.found, d.reason
+    return np.linalg.norm(np.array(d.near_body) - gt[0]), np.linalg.norm(np.array(d.far_body) - gt[1]), d
+
+
+def test_detector_finds_a_straight_pipe():
+    e_near, e_far, d = _endpoint_errors((0.0, 0.2, 0.1), 2.0, STRAIGHT)
+    assert e_near < 0.05 and e_far < 0.15, (e_near, e_far)
+    x1, y1, x2 = d.task_state
+    assert y1 > 2.0 and x2 == pytest.approx(d.near_body[1])
+    assert 0.0 < d.confidence <= 1.0
+
+
+def test_detector_finds_a_corner():
+    e_near, e_far, d = _endpoint_errors((2.0, 0.1, 0.05), 2.0, np.array(TRACKS["analysis"]))  # the turn 1.5 m ahead
+    assert e_near < 0.05 and e_far < 0.15, (e_near, e_far)
+    assert d.far_body[1] < -1.0  # the pipe leaves the view to port after the left turn
+
+
+def test_detector_says_none_on_empty_seabed():
+    d = detect(render((0.0, 40.0, 0.3), 2.0, STRAIGHT, marine_snow=30), 2.0)
+    assert not d.found and d.reason and d.task_state is None
+
+
+@pytest.mark.parametrize("frame, match", [
+    (np.zeros((480, 640, 3), dtype=np.float32), "uint8"),
+    (np.zeros((480, 640), dtype=np.uint8), r"\[H, W, 3\]"),
+    (np.zeros((0, 0, 3), dtype=np.uint8), "too small"),
+    (np.zeros((240, 320, 3), dtype=np.uint8), "camera model is 640"),
+    ([[1, 2, 3]], "numpy array"),
+])
+def test_bad_frames_give_clear_errors(frame, match):
+    with pytest.raises(FrameError, match=match):
+        detect(frame, 2.0)
+
+
+def test_black_and_saturated_frames_are_none_not_errors():
+    for value in (0, 255):
+        d = detect(np.full((480, 640, 3), value, dtype=np.uint8), 2.0)
+        assert not d.found and "flat" in d.reason
+    with pytest.raises(FrameError, match="altitude"):
+        detect(np.zeros((480, 640, 3), dtype=np.uint8), math.nan)
