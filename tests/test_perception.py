@@ -88,3 +88,14 @@ def test_black_and_saturated_frames_are_none_not_errors():
         assert not d.found and "flat" in d.reason
     with pytest.raises(FrameError, match="altitude"):
         detect(np.zeros((480, 640, 3), dtype=np.uint8), math.nan)
+
+
+def test_perception_demo_writes_strip_video_and_plot(tmp_path):
+    from perception.demo import estimate_plot, flight_strip
+
+    r = flight_strip(tmp_path, decisions=5, every=2)
+    assert r["frames"] == 5 and r["detected"] >= 4
+    for name in ("strip.png", "flight.avi"):
+        assert (tmp_path / name).stat().st_size > 10_000
+    e = estimate_plot(tmp_path, seconds=120.0)
+    assert (tmp_path / "estimate.png").stat().st_size > 10_000 and e["estimate_rmse_m"] < e["usbl_rmse_m"]

@@ -474,6 +474,25 @@ def perception_bench_cmd(frames: int = 20, seconds: float = 600.0, seed: int = 0
         print({k: result[k] for k in ("fps", "usbl_rmse_m", "estimate_rmse_m", "outliers_rejected", "outliers")})
 
 
+def perception_demo_cmd(out: Path, water: Literal["clear", "coastal_3C", "coastal_5C", "turbid_9C"] = "clear",
+                        altitude: float = 2.0, decisions: int = 20, seed: int = 0) -> None:
+    """Render a flight along a pipeline with detections (strip.png, flight.avi) and plot the filter vs raw USBL (estimate.png).
+
+    Args:
+        out: output directory.
+        water: water type of the rendered frames.
+        altitude: altitude above the seabed (m).
+        decisions: flight length (1 s decisions of the paper's AUV, flown by the heuristic supervisor).
+        seed: seed of the rendering noise and the sensors.
+    """
+    from perception.demo import estimate_plot, flight_strip
+
+    if decisions < 1:
+        raise ValueError(f"--decisions must be >= 1, got {decisions}")
+    print(json.dumps({"flight": flight_strip(out, water, altitude, decisions, seed=seed), "estimator": estimate_plot(out, seed=seed)},
+                     indent=2))
+
+
 def main(argv: list[str] | None = None) -> None:
     commands = {
         "envs": envs_cmd,
@@ -487,6 +506,7 @@ def main(argv: list[str] | None = None) -> None:
         "test-vehicle": test_vehicle_cmd,
         "paper": paper_cmd,
         "perception-bench": perception_bench_cmd,
+        "perception-demo": perception_demo_cmd,
     }
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="torchsub")
