@@ -56,6 +56,8 @@ class EnvConfig:
     """6-DOF only: thruster frame, standard 'vectored' (6, default) or Heavy 'vectored_6dof' (8)"""
     disturbance: Optional[bool] = None
     """4-DOF only: draw the identified per-step disturbance (default True)"""
+    estimate: bool = False
+    """waypoint task: observe a filterpy navigation filter's estimate (simulated IMU/depth/USBL) instead of the true state"""
     track: Optional[str] = None
     """pipeline task only: track name(s), comma-separated, cycled over the batch (default 'analysis')"""
     device: str = "cpu"
@@ -89,15 +91,16 @@ class EnvConfig:
             raise ValueError(f"task {self.task!r} with model {self.model!r}: the pipeline task flies auv_3dof (--model auv_3dof), "
                              "the waypoint task a BlueROV2 model")
         if self.task == "pipeline":
-            if self.frame is not None or self.disturbance is not None or self.reward is not None:
-                raise ValueError("--frame, --disturbance and --reward do not apply to the pipeline task")
+            if self.frame is not None or self.disturbance is not None or self.reward is not None or self.estimate:
+                raise ValueError("--frame, --disturbance, --reward and --estimate do not apply to the pipeline task")
             return envs.make("pipeline", batch_size=[int(batch_size)], device=self.device, seed=seed,
                              track=(self.track or "analysis").split(","))
         if self.track is not None:
             raise ValueError("--track applies to the pipeline task only")
+        extra = {"estimate": True} if self.estimate else {}
         return envs.make(
             self.task, model=self.model, batch_size=[int(batch_size)], device=self.device,
-            preset=self.preset, reward=self.reward, seed=seed, **self.model_options(),
+            preset=self.preset, reward=self.reward, seed=seed, **self.model_options(), **extra,
         )
 
 

@@ -99,3 +99,48 @@ def test_perception_demo_writes_strip_video_and_plot(tmp_path):
         assert (tmp_path / name).stat().st_size > 10_000
     e = estimate_plot(tmp_path, seconds=120.0)
     assert (tmp_path / "estimate.png").stat().st_size > 10_000 and e["estimate_rmse_m"] < e["usbl_rmse_m"]
+
+
+# ------------------------------------------------------------------ wiring into the envs
+def test_pipeline_env_with_perception_in_the_loop():
+    import torch
+    from torchrl.envs.utils import check_env_specs
+
+    from envs.tasks.pipeline import PipelineEnv
+
+    env = PipelineEnv([2], track="analysis", perception=True, start_noise=0.0, seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    geometric = PipelineEnv([2], track="analysis", start_noise=0.0, seed=0).reset()
+    assert not td["lost"].any()
+    assert torch.allclose(td["observation"][:, 2], geometric["observation"][:, 2], atol=0.05)  # near lateral x2
+    for _ in range(5):
+        td["action"] = td["supervisor_action"] / (math.pi / 2)
+        td = env.step(td)["next"]
+    assert not td["lost"].any() and torch.isfinite(td["reward"]).all()
+    with pytest.raises(ValueError, match="water type"):
+        PipelineEnv([1], perception=True, water="milk")
+
+
+def test_waypoint_env_observing_the_filtered_estimate():
+    import torch
+    from torchrl.envs.utils import check_env_specs
+
+    import envs
+
+    check_env_specs(envs.make("waypoint", batch_size=[4], estimate=True, seed=0, preset="report_code"))
+    env = envs.make("waypoint", batch_size=[4], estimate=True, seed=0, preset="report_code")
+    truth = envs.make("waypoint", batch_size=[4], seed=0, preset="report_code")
+    td, tt = env.reset(), truth.reset()
+    assert torch.equal(td["goal"], tt["goal"])  # same episodes; only the observation differs
+    assert not torch.equal(td["observation"], tt["observation"])
+    env = envs.make("waypoint", batch_size=[6], estimate=True, seed=1, preset="report_code", max_steps=300)
+    td = env.reset()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(300):  # 30 s of random commands
+        td["action"] = torch.rand(6, 4, generator=gen) * 2 - 1
+        td = env.step(td)["next"]
+    err = env.navigation_filter.position_error(env.model.navigation(td["state"]))
+    assert (err < 3.0).all(), err  # USBL σ is ≥ 0.5 m per axis; the filter stays near the truth
+    with pytest.raises(ValueError, match="1-D batch"):
+        envs.make("waypoint", batch_size=[2, 2], estimate=True)

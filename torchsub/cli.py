@@ -141,6 +141,7 @@ def eval_cmd(
     seed: int = 12345,
     baselines: tuple[Literal["report_pid"], ...] = (),
     preset: Optional[Literal["report", "report_code"]] = None,
+    estimate: bool = False,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     threads: int = 1,
 ) -> None:
@@ -152,6 +153,7 @@ def eval_cmd(
         seed: env seed: the same seed gives the same goals (and disturbances) to every controller.
         baselines: classic controllers to evaluate on the same episodes.
         preset: evaluate on another goal preset than the run was trained on.
+        estimate: observe a navigation filter's estimate (simulated IMU, depth, USBL) instead of the true state.
         json_output: print one JSON object (otherwise a short summary).
         threads: torch CPU threads.
     """
@@ -166,25 +168,27 @@ def eval_cmd(
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     start = time.perf_counter()
+    overrides = {k: v for k, v in (("preset", preset), ("estimate", estimate or None)) if v is not None}
     if run.is_file():  # an exported policy: normalisation is inside it, the env is the manifest's
         env_cfg, policy, manifest = _exported_policy(run)
-        if preset is not None:
-            env_cfg = dataclasses.replace(env_cfg, preset=preset)
+        env_cfg = dataclasses.replace(env_cfg, **overrides)
         env = env_cfg.make(episodes, seed)
         label = f"{manifest['algo']} (exported {run})"
     else:
         cfg, policy, loc, scale = load_run(run)
-        if preset is not None:
-            cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, preset=preset))
+        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, **overrides))
         env_cfg = cfg.env
         env = build_env(cfg, episodes, seed, loc, scale, train=False)
         label = f"{cfg.algo} ({run})"
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         result = episode_metrics(run_episodes(env, policy))
     result.update(policy=label, deterministic=True, model=env_cfg.model, preset=env_cfg.preset, seed=seed,
+                  observation="filtered estimate" if env_cfg.estimate else "true state",
                   wall_time_s=round(time.perf_counter() - start, 3))
     if baselines:
         result["baselines"] = {}
+        if env_cfg.estimate:
+            result["baselines_observe"] = "true state (the classic baselines read the state, not the observation)"
         for name in baselines:
             benv = env_cfg.make(episodes, seed)  # same seed: same goals and disturbance draws
             result["baselines"][name] = episode_metrics(run_episodes(benv, _baseline_policy(name, benv)))

@@ -51,6 +51,18 @@ the side the pipe was last seen on) and every decision costs ``h`` (default
 heuristic supervisor's angle (rad): the direction of the visible pipe
 endpoint furthest from the vehicle (SPEC A4), clipped to ±90°.
 
+Perception in the loop (``perception=True``): the observation, the lost
+flag, the side last seen and the supervisor's angle come from a rendered
+camera frame of each vehicle (:func:`perception.render.render`, water type
+``water``, at ``altitude`` m, 640×480, the camera of
+:class:`perception.camera.PinholeCamera`) through the OpenCV detector
+(:func:`perception.pipeline.detect`) instead of the geometric rectangle; the
+reward's ``e_dist`` and ``e_angle`` stay geometric (a training signal, not
+a sensor). That camera sees 0.48 m behind to 2.71 m ahead and ±1.9 m wide
+at 2 m altitude, not exactly the rectangle above, so ``x1, y1, x2`` differ
+slightly in range from the geometric ones. About 35 ms per vehicle and
+decision on one core: meant for evaluation and small batches.
+
 Termination: ``terminated`` when the vehicle passes the end of the track
 (within 1 m of its last point); ``truncated`` at ``max_steps`` (20).
 ``success``: the episode ended without ever losing the pipe.
@@ -187,6 +199,7 @@ class PipelineEnv(EnvBase):
     def __init__(self, batch_size: Sequence[int] = (1,), device=None, *, track: str | Sequence[str] = "analysis",
                  max_steps: int = 20, lost_penalty: float = -100.0, rho: float = 1.025, radius: float = 2.5,
                  inner_steps: int = 10, search_rate: float = 0.3, start_noise: float = 1.0,
+                 perception: bool = False, water: str = "clear", altitude: float = 2.0,
                  dtype: torch.dtype = torch.float32, seed: int | None = None):
         batch_size = torch.Size(batch_size)
         if len(batch_size) != 1 or batch_size[0] < 1:
@@ -206,6 +219,19 @@ class PipelineEnv(EnvBase):
         self.max_steps, self.lost_penalty = int(max_steps), float(lost_penalty)
         self.inner_steps, self.search_rate, self.start_noise = int(inner_steps), float(search_rate), float(start_noise)
         self.dtype_ = dtype
+        self.perception = bool(perception)
+        if self.perception:
+            import numpy as np
+
+            from perception.camera import PinholeCamera
+            from perception.render import WATER
+
+            if water not in WATER:
+                raise ValueError(f"unknown water type {water!r}; known: {sorted(WATER)}")
+            if not (isinstance(altitude, (int, float)) and math.isfinite(altitude) and 0.3 <= altitude <= 20):
+                raise ValueError(f"altitude must be in [0.3, 20] m, got {altitude!r}")
+            self.water, self.altitude, self.camera = water, float(altitude), PinholeCamera()
+            self._np_rng = np.random.default_rng(0 if seed is None else seed)
         self.params = self.model.default_params(batch_size, device=self.device, dtype=dtype)
         self._m_inv = torch.linalg.inv(self.model.mass_matrix(self.params["rho"]))
         self._make_specs()
@@ -244,19 +270,49 @@ class PipelineEnv(EnvBase):
         self.rng.set_state(state["reset"])
 
     # ------------------------------------------------------------------ view
+    def _detected_endpoints(self, state: torch.Tensor):
+        """``(visible [B], far [B, 2], near [B, 2])`` from rendered frames through the detector (module docstring)."""
+        from perception.pipeline import detect
+        from perception.render import render
+
+        B = state.shape[0]
+        far = torch.zeros(B, 2, dtype=state.dtype, device=state.device)
+        near = torch.zeros_like(far)
+        visible = torch.zeros(B, dtype=torch.bool, device=state.device)
+        poses = state[:, 0:3].detach().cpu().tolist()
+        tracks = self.tracks.detach().cpu().numpy()
+        for i in range(B):
+            frame = render(poses[i], self.altitude, tracks[i], self.camera, self.water, marine_snow=20, rng=self._np_rng)
+            d = detect(frame, self.altitude, self.camera)
+            if d.found:
+                visible[i] = True
+                far[i] = torch.tensor((d.far_body[1], d.far_body[0]), dtype=state.dtype)  # (lateral, forward)
+                near[i] = torch.tensor((d.near_body[1], d.near_body[0]), dtype=state.dtype)
+        return visible, far, near
+
     def view(self, state: torch.Tensor) -> dict:
         """Camera quantities of ``state [B, 6]``: observation, lost, e_dist, e_angle, supervisor angle."""
         visible, far, near = camera_view(state[:, 0:3], self.tracks)
-        x1, y1, x2, y2 = far[:, 0], far[:, 1], near[:, 0], near[:, 1]
+        e_terms = None
+        if self.perception:  # the reward's geometry from the truth; what the vehicle sees from the detector
+            e_terms = self._geometry_terms(visible, far, near)
+            visible, far, near = self._detected_endpoints(state)
+        x1, y1, x2 = far[:, 0], far[:, 1], near[:, 0]
         obs = torch.stack((x1, y1, x2, state[:, 3]), -1)
-        e_dist = 0.5 * (x1 + x2)
-        e_angle = torch.atan2(x1 - x2, (y1 - y2).clamp_min(1e-6))
+        e_dist, e_angle = e_terms if e_terms is not None else self._geometry_terms(visible, far, near)
         # supervisor: towards the visible endpoint furthest from the vehicle
         far_is_further = far.norm(dim=-1) >= near.norm(dim=-1)
         target = torch.where(far_is_further[:, None], far, near)
         sup = torch.atan2(target[:, 0], target[:, 1]).clamp(-math.pi / 2, math.pi / 2)
         return {"observation": obs, "lost": ~visible, "e_dist": e_dist, "e_angle": e_angle, "supervisor_action": sup,
                 "lateral": 0.5 * (x1 + x2)}
+
+    @staticmethod
+    def _geometry_terms(visible, far, near):
+        """``(e_dist, e_angle)`` of eq. 19 from the endpoints (lateral, forward)."""
+        e_dist = 0.5 * (far[:, 0] + near[:, 0])
+        e_angle = torch.atan2(far[:, 0] - near[:, 0], (far[:, 1] - near[:, 1]).clamp_min(1e-6))
+        return e_dist, e_angle
 
     def _out(self, state, a_prev, last_side, lost_steps, step_count, view):
         lost = view["lost"].unsqueeze(-1)

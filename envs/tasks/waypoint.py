@@ -57,6 +57,14 @@ Arguments
     constant across episodes and not copied every reset): an in-place edit of
     either changes the physics of that element from the next step on.
 
+Filtered navigation (``estimate=True``)
+    The observation is built from a navigation filter's estimate instead of
+    the true state: one filterpy EKF per element fed by simulated IMU, depth,
+    heading and USBL (:class:`perception.navigation.FilteredNavigation`, noise
+    figures in :mod:`perception.estimation`). Reward, success and
+    termination stay on the true state. 1-D batches only; numpy on the CPU
+    (for evaluation and small batches).
+
 Version history
     v0: first release.
 """
@@ -208,6 +216,7 @@ class WaypointEnv(EnvBase):
         params: TensorDictBase | None = None,
         dtype: torch.dtype = torch.float32,
         seed: int | None = None,
+        estimate: bool = False,
     ):
         batch_size = torch.Size(batch_size)
         if len(batch_size) == 0 or any(b < 1 for b in batch_size):
@@ -250,6 +259,13 @@ class WaypointEnv(EnvBase):
                 raise ValueError(f"params lack {sorted(missing)} for model {model.name}")
             params = params.to(self.device)
         self.params = params
+        self.navigation_filter = None
+        if estimate:
+            if len(batch_size) != 1:
+                raise ValueError(f"estimate=True needs a 1-D batch, got {list(batch_size)}")
+            from perception.navigation import FilteredNavigation
+
+            self.navigation_filter = FilteredNavigation(batch_size[0], model.dt, seed=0 if seed is None else int(seed))
         self._make_specs()
         self.set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
 
@@ -326,6 +342,11 @@ class WaypointEnv(EnvBase):
     def _observe(self, state, goal):
         return observe(self.model, state, goal, self.offset_frame)
 
+    def _estimated_observation(self, nav: dict, goal: torch.Tensor) -> torch.Tensor:
+        est_state = self.model.state_from_navigation(nav["position_ned"], nav["velocity_ned"], nav["euler"], nav["body_rates"])
+        obs, _ = self._observe(est_state, goal)
+        return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
+
     def _distance(self, state, goal):
         return (goal[..., :3] - self.model.position(state)).norm(dim=-1)
 
@@ -344,6 +365,10 @@ class WaypointEnv(EnvBase):
         goal = torch.cat((position + radius.unsqueeze(-1) * direction, self._uniform(*p.goal_yaw).unsqueeze(-1)), -1)
         state = self.model.initial_state(position, start_yaw)
         obs, heading_err = self._observe(state, goal)
+        if self.navigation_filter is not None:
+            mask = tensordict.get("_reset", None) if tensordict is not None else None
+            mask = None if mask is None else mask.reshape(-1).cpu().numpy()
+            obs = self._estimated_observation(self.navigation_filter.reset(self.model.navigation(state), mask), goal)
         d = self._distance(state, goal)
         false = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
@@ -404,6 +429,9 @@ class WaypointEnv(EnvBase):
             state, tensordict["goal"], tensordict["d0"], tensordict["d_min"],
             tensordict["step_count"], action, params, noise,
         )
+        if self.navigation_filter is not None:
+            est = self.navigation_filter.step(m.navigation(tensordict["state"]), m.navigation(state))
+            obs = self._estimated_observation(est, tensordict["goal"])
         return TensorDict(
             {
                 # pass-through entries are copied: a later in-place partial reset must
