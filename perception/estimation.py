@@ -132,35 +132,46 @@ class NavigationEKF(ExtendedKalmanFilter):
         dt = t - self.t
         if dt <= 0:
             return
-        self.history.append((self.t, self.x.copy(), self.P.copy(), f_body, gyro_z, t))
+        # [t0, x0, P0, f, g, t1, updates]: the updates fused in (t0, t1] are kept so a delayed fix can replay them
+        self.history.append([self.t, self.x.copy(), self.P.copy(), f_body, gyro_z, t, []])
         self.x, self.P = self._propagate(self.x, self.P, f_body, gyro_z, dt)
         self.t = t
 
     # ---------------------------------------------------------------- updates
-    def _gated_update(self, kind: str, z, H, R, residual=None) -> bool:
+    def _gated_update(self, kind: str, z, H, R, residual=None, count: bool = True) -> bool:
         z = np.asarray(z, dtype=float).reshape(-1, 1)
-        if not np.isfinite(z).all():
-            self.rejected[kind] += 1
+        if not (np.isfinite(z).all() and np.isfinite(R).all()):
+            if count:
+                self.rejected[kind] += 1
             return False
         y = z - H @ self.x
         if residual is not None:
             y = residual(y)
         S = H @ self.P @ H.T + R
         d2 = float((y.T @ np.linalg.solve(S, y)).item())
-        if d2 > CHI2_99[z.shape[0]]:
-            self.rejected[kind] += 1
+        if not d2 <= CHI2_99[z.shape[0]]:  # also rejects a NaN distance
+            if count:
+                self.rejected[kind] += 1
             return False
         self.update(z, HJacobian=lambda x: H, Hx=lambda x: H @ x, R=R,
                     residual=(lambda a, b: residual(a - b)) if residual is not None else np.subtract)
         self.x[6, 0] = _wrap(float(self.x[6, 0]))
         self.P = 0.5 * (self.P + self.P.T)  # keep it symmetric against round-off
-        self.accepted[kind] += 1
+        if count:
+            self.accepted[kind] += 1
         return True
+
+    def _fuse(self, kind: str, z, H, R, residual=None) -> bool:
+        """A measurement taken now: gate, update, and remember it for replays after a delayed fix."""
+        ok = self._gated_update(kind, z, H, R, residual)
+        if self.history:
+            self.history[-1][6].append((self.t, kind, z, H, R, residual))
+        return ok
 
     def update_depth(self, depth: float) -> bool:
         H = np.zeros((1, 7))
         H[0, 2] = 1.0
-        return self._gated_update("depth", [depth], H, np.array([[self.spec.depth_sigma**2]]))
+        return self._fuse("depth", [depth], H, np.array([[self.spec.depth_sigma**2]]))
 
     def update_heading(self, psi: float) -> bool:
         H = np.zeros((1, 7))
@@ -169,15 +180,18 @@ class NavigationEKF(ExtendedKalmanFilter):
         def residual(y):
             return np.array([[_wrap(float(y[0, 0]))]])
 
-        return self._gated_update("heading", [psi], H, np.array([[self.spec.heading_sigma**2]]), residual)
+        return self._fuse("heading", [psi], H, np.array([[self.spec.heading_sigma**2]]), residual)
 
     def update_usbl(self, fix, sigma: float, t_meas: float | None = None) -> bool:
         """Fuse a USBL fix ``[n, e, d]`` (m) with σ (m), measured at ``t_meas`` (default now)."""
+        if not (isinstance(sigma, (int, float, np.floating)) and math.isfinite(sigma) and sigma > 0):
+            self.rejected["usbl"] += 1
+            return False
         H = np.zeros((3, 7))
         H[0:3, 0:3] = np.eye(3)
         R = np.eye(3) * sigma**2
         if t_meas is None or t_meas >= self.t - 1e-9:
-            ok = self._gated_update("usbl", fix, H, R)
+            ok = self._fuse("usbl", fix, H, R)
         else:
             ok = self._delayed_usbl(fix, H, R, t_meas)
         if ok:
@@ -192,31 +206,44 @@ class NavigationEKF(ExtendedKalmanFilter):
                 self.P[3:6, 3:6] += np.eye(3) * 0.25
                 self.consecutive_usbl_rejections = 0
                 self.resets += 1
+                self.history.clear()  # the past is no longer consistent with the re-initialised state
         return ok
 
+    def _replay_record(self, rec, x, P):
+        """Propagate ``(x, P)`` through one history record, applying its updates at their times."""
+        t0, _, _, f, g, t1, updates = rec
+        self.x, self.P = x, P
+        t = t0
+        for (tu, kind, z, H, R, residual) in sorted(updates, key=lambda u: u[0]):
+            if tu > t:
+                self.x, self.P = self._propagate(self.x, self.P, f, g, tu - t)
+                t = tu
+            self._gated_update(kind, z, H, R, residual, count=False)
+        if t1 > t:
+            self.x, self.P = self._propagate(self.x, self.P, f, g, t1 - t)
+
     def _delayed_usbl(self, fix, H, R, t_meas) -> bool:
-        hist = list(self.history)
+        hist = self.history
         idx = next((i for i, h in enumerate(hist) if h[0] <= t_meas < h[5]), None)
         if idx is None:  # older than the buffer: too late to use
             self.rejected["usbl"] += 1
             return False
-        t0, x0, P0, f0, g0, _ = hist[idx]
-        now_x, now_P, now_t = self.x, self.P, self.t
-        # state at t_meas: propagate the stored state by the part of that IMU interval
-        self.x, self.P = self._propagate(x0, P0, f0, g0, t_meas - t0) if t_meas > t0 else (x0.copy(), P0.copy())
+        rec = hist[idx]
+        now_x, now_P = self.x, self.P
+        # the state at t_meas: the record's start, its updates before t_meas, the partial IMU step
+        before = [u for u in rec[6] if u[0] <= t_meas]
+        self._replay_record([rec[0], rec[1], rec[2], rec[3], rec[4], t_meas, before], rec[1].copy(), rec[2].copy())
         ok = self._gated_update("usbl", fix, H, R)
         if not ok:
             self.x, self.P = now_x, now_P
             return False
-        # re-apply the stored IMU inputs from t_meas to now, rewriting the history on the way
-        t = t_meas
-        new_hist = hist[:idx]
-        for (ta, _, _, f, g, tb) in hist[idx:]:
-            new_hist.append((t, self.x.copy(), self.P.copy(), f, g, tb))
-            self.x, self.P = self._propagate(self.x, self.P, f, g, tb - t)
-            t = tb
-        self.history = deque(new_hist, maxlen=self.history.maxlen)
-        self.t = now_t
+        rec[6].append((t_meas, "usbl", np.asarray(fix, dtype=float), H, R, None))
+        # replay this record and every later one (IMU inputs and the updates fused since) up to now
+        x, P = rec[1].copy(), rec[2].copy()
+        for r in list(hist)[idx:]:
+            r[1], r[2] = x.copy(), P.copy()
+            self._replay_record(r, x, P)
+            x, P = self.x, self.P
         return True
 
 

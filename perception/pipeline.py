@@ -103,7 +103,11 @@ def detect(frame, altitude: float, camera: PinholeCamera = PinholeCamera(), *, m
            min_area_fraction: float = 0.003, hysteresis: float = 0.65, pipe_width: float = 0.3) -> Detection:
     """Detect the pipeline in ``frame`` (BGR ``uint8``) seen from ``altitude`` m (module docstring)."""
     frame = check_frame(frame)
-    if not (isinstance(altitude, (int, float)) and math.isfinite(altitude) and altitude > 0):
+    try:
+        altitude = float(altitude)
+    except (TypeError, ValueError):
+        raise FrameError(f"altitude must be a positive number of metres, got {altitude!r}") from None
+    if not (math.isfinite(altitude) and altitude > 0):
         raise FrameError(f"altitude must be a positive number of metres, got {altitude!r}")
     H, W = frame.shape[:2]
     if (H, W) != (camera.height, camera.width):

@@ -12,10 +12,12 @@ every update is the paper's rule on the weights ``[L, n]``:
   (eq. 12; with ``k ≡ 1`` it is plain CACLA, eq. 7). Exploration: a
   skew-normal around ``A(s)`` with scale σ and shape ``γ(s)``
   (:class:`policies.skewnormal.SkewNormal`; γ ≡ 0 is the Gaussian), whose
-  network is updated ``γ += sgn(δ) sgn(a_RL − A(s)) Δγ ψ(s)`` and clipped to
-  ``|γ| ≤ γ_max = 1`` (weights clipped; features sum to 1). Supervised
-  learners execute ``a = k a_RL + (1 − k) a_sup`` with ``k(s)`` an RBF net
-  starting at 0 and growing ``Δk = 0.05`` per visit, capped at 1.
+  network is updated so that ``γ(s)`` moves by ``sgn(δ) sgn(a_RL − A(s)) Δγ``
+  (weights ``+= step·ψ(s)/‖ψ(s)‖²``), clipped to ``|γ| ≤ γ_max = 1``
+  (weights clipped; features sum to 1). Supervised learners execute
+  ``a = k a_RL + (1 − k) a_sup`` with ``k(s)`` an RBF net starting at 0
+  and growing by ``Δk = 0.05`` per visit at the visited state (the same
+  normalised step), capped at 1.
 * :class:`SARSA`: ``Q(s, a)`` on the state grid × 12 action centres (21 168
   features), greedy action by scanning −90°..90° in 9° steps, Gaussian
   exploration around it with the same σ schedule, ``Q += α_Q δ ψ(s, a)``.
@@ -136,10 +138,13 @@ class CACLA(nn.Module):
         self.critic += c.alpha_v * delta[:, None] * f
         err = k * (delta > 0) * (a_rl - v["mean"]) + (1 - k) * (td["supervisor_action"].double() - v["mean"])
         self.actor += c.alpha_a * torch.where(active, err, torch.zeros_like(err))[:, None] * f
+        # γ(s) and k(s) move by exactly Δγ and Δk at the visited state: the weight step is
+        # Δ·ψ(s)/‖ψ(s)‖² (a plain Δ·ψ(s) moves the net's output by only Δ·‖ψ(s)‖², 0.2–0.3 Δ here)
+        g = f / (f * f).sum(-1, keepdim=True).clamp_min(1e-12)
         step = torch.sign(delta) * torch.sign(a_rl - v["mean"]) * self.skew_step
-        self.skew.add_(step[:, None] * f).clamp_(-c.gamma_max, c.gamma_max)
+        self.skew.add_(step[:, None] * g).clamp_(-c.gamma_max, c.gamma_max)
         visit = (active & self.supervised).double() * c.delta_k
-        self.trust.add_(visit[:, None] * f).clamp_(0.0, 1.0)
+        self.trust.add_(visit[:, None] * g).clamp_(0.0, 1.0)
         td["delta"] = delta
         return td
 

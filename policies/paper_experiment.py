@@ -8,7 +8,8 @@
    mean of the repeats, 10-episode moving average.
 2. **Right turns**: the supervised CACLA (skew 22.5°) learners continue for
    the same number of episodes on the mirrored track (the text suggests
-   training continues from the left-turn policy).
+   training continues from the left-turn policy), their weights and k(s)
+   kept, the σ schedule restarting at 1 rad (a new 500-episode trial).
 3. **Validation** on the unseen ``validation`` track (start exactly on the
    pipe, until the track's end or 200 decisions): the greedy actor of each
    repeat (actor alone, and still blended with the supervisor through k(s)),
@@ -80,8 +81,12 @@ def make_learners(variants: list[str], repeats: int, cfg: PaperConfig) -> Learne
 
 
 def run_learners(learners: Learners, episodes: int, track: str, seed: int, cfg: PaperConfig = PaperConfig(),
-                 progress: bool = True, desc: str = "") -> torch.Tensor:
-    """Train every learner for ``episodes`` episodes on ``track``; return the returns ``[L, episodes]``."""
+                 progress: bool = True, desc: str = "", schedule_episodes: int | None = None) -> torch.Tensor:
+    """Train every learner for ``episodes`` episodes on ``track``; return the returns ``[L, episodes]``.
+
+    ``schedule_episodes``: the length the σ schedule runs over (default ``episodes``); a shorter run
+    with a longer schedule is the start of a full-length trial.
+    """
     from envs.tasks.pipeline import PipelineEnv
 
     L, Lc = len(learners.names), learners.n_cacla
@@ -90,7 +95,7 @@ def run_learners(learners: Learners, episodes: int, track: str, seed: int, cfg: 
     returns = torch.zeros(L, episodes, dtype=torch.float64)
     bar = tqdm(range(episodes), desc=desc or f"paper {track}", unit="ep", disable=not progress)
     for ep in bar:
-        sigma = sigma_schedule(ep, episodes, cfg)
+        sigma = sigma_schedule(ep, schedule_episodes or episodes, cfg)
         td = env.reset()
         feats = state_features(td["observation"])
         alive = torch.ones(L, dtype=torch.bool)
@@ -146,6 +151,7 @@ def validate(policy, track: str = "validation", max_steps: int = 200, seed: int 
     lost_steps = torch.zeros(batch, dtype=torch.long)
     alive = torch.ones(batch, dtype=torch.bool)
     steps = torch.zeros(batch, dtype=torch.long)
+    reached = torch.zeros(batch, dtype=torch.bool)
     for _ in range(max_steps):
         td["action"] = (policy(td) / HALF_PI).clamp(-1, 1).reshape(batch, 1).to(torch.float64)
         nxt = env.step(td)["next"]
@@ -153,15 +159,15 @@ def validate(policy, track: str = "validation", max_steps: int = 200, seed: int 
         total += torch.where(alive, r, torch.zeros_like(r))
         lost_steps += (alive & nxt["lost"].squeeze(-1)).long()
         steps += alive.long()
+        reached |= alive & nxt["terminated"].squeeze(-1)  # termination is the track's end
+        # finished elements keep stepping with the batch: their path is frozen at their last pose
+        path.append(torch.where(alive[:, None], nxt["state"][:, 0:2], path[-1]))
         alive = alive & ~nxt["done"].squeeze(-1)
-        path.append(nxt["state"][:, 0:2].clone())
         td = nxt
         if not alive.any():
             break
-    end = torch.tensor(env.track_end[0].tolist(), dtype=torch.float64)
     return {"accumulated_reward": total.tolist(), "lost_steps": lost_steps.tolist(), "decisions": steps.tolist(),
-            "reached_end": ((td["state"][:, 0:2] - end).norm(dim=-1) < 1.0).tolist(),
-            "path": torch.stack(path, 1).tolist()}
+            "reached_end": reached.tolist(), "path": torch.stack(path, 1).tolist()}
 
 
 def _moving_average(x: torch.Tensor, w: int = 10) -> torch.Tensor:

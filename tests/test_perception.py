@@ -19,6 +19,10 @@ def test_projection_unprojection_round_trip():
     px = np.stack((rng.uniform(0, CAM.width, 200), rng.uniform(CAM.height * 0.1, CAM.height, 200)), -1)
     ground, valid = CAM.unproject_to_seabed(px, 2.0)
     assert valid.all() and np.allclose(ground[:, 2], 2.0)
+    # orientation against fixed references: starboard is image right, farther ahead is higher up
+    (ur, vr), = CAM.project(np.array([[1.0, 0.5, 2.0]]))[0]
+    (uf, vf), = CAM.project(np.array([[2.0, 0.0, 2.0]]))[0]
+    assert ur > CAM.width / 2 and vf < vr
     back, inside = CAM.project(ground)
     assert inside.all() and np.allclose(back, px, atol=1e-6)
     # the optical centre looks 70° down: it meets a 2 m-deep seabed 2/tan(70°) ahead
@@ -118,6 +122,11 @@ def test_pipeline_env_with_perception_in_the_loop():
         td["action"] = td["supervisor_action"] / (math.pi / 2)
         td = env.step(td)["next"]
     assert not td["lost"].any() and torch.isfinite(td["reward"]).all()
+    # the reward is the true view of the rendered camera: a pipe 1.4 m to port (outside the geometric
+    # ±1 m rectangle, inside the camera) is in view and pays its real e_dist, not a free maximum
+    s = torch.tensor([[1.0, 1.4, 0.0, 0.3, 0.0, 0.0], [1.0, 1.4, 0.0, 0.3, 0.0, 0.0]])
+    view = env.view(s)
+    assert not view["reward_lost"].any() and (view["e_dist"] < -1.0).all()
     with pytest.raises(ValueError, match="water type"):
         PipelineEnv([1], perception=True, water="milk")
 

@@ -13,7 +13,7 @@ import envs
 from envs.tasks.pipeline import TRACKS, PipelineEnv, camera_view, pipeline_reward
 from envs.vehicles.auv_3dof import PaperAUV3DOF
 from policies.paper import CACLA, SARSA, PaperConfig, sigma_schedule, state_features
-from policies.paper_experiment import make_learners, run_learners, validate
+from policies.paper_experiment import make_learners, run_learners
 
 EXE = shutil.which("torchsub")
 
@@ -169,11 +169,23 @@ def test_cacla_updates_only_on_positive_td_error_and_k_grows():
                      "k": torch.tensor([0.0, 1.0], dtype=torch.float64)}, [2])
     c.update(td)
     v = c.values(f)
+    assert v["k"][0] == pytest.approx(cfg.delta_k)  # k(s) grew by exactly Δk at the visited state
+    assert v["skew"][0] == pytest.approx(0.5)  # and γ(s) by exactly Δγ
     assert td["delta"][0] > 0 and td["delta"][1] < 0
     assert v["mean"][1] == 0.0  # plain CACLA, δ < 0: actor unchanged
     assert v["mean"][0] < 0  # supervised with k = 0: pulled towards the supervisor (-0.2)
     assert v["skew"][0] > 0 and v["skew"][1] == 0.0  # δ > 0 with a > A: skew towards +; Δγ = 0: none
-    assert v["k"][0] > 0 and v["k"][1] == 1.0  # trust grows for the supervised learner; plain CACLA k ≡ 1
+    assert v["k"][1] == 1.0  # plain CACLA: k ≡ 1
+    # plain CACLA with δ > 0 moves the actor towards the explored action
+    c2 = CACLA(torch.tensor([0.0]), torch.tensor([False]), 1764, cfg)
+    td2 = TensorDict({"features": f[:1], "next_features": f[:1], "reward": torch.tensor([1.0], dtype=torch.float64),
+                      "terminal": torch.tensor([True]), "active": torch.tensor([True]),
+                      "action_rl": torch.tensor([0.3], dtype=torch.float64),
+                      "supervisor_action": torch.tensor([-0.2], dtype=torch.float64),
+                      "k": torch.tensor([1.0], dtype=torch.float64)}, [1])
+    c2.update(td2)
+    a = c2.values(f[:1])["mean"][0]
+    assert 0.0 < a < 0.3 and a == pytest.approx(cfg.alpha_a * 0.3 * float((f[0] ** 2).sum()))
 
 
 def test_sarsa_greedy_scan_and_update():
@@ -191,20 +203,26 @@ def test_sarsa_greedy_scan_and_update():
     greedy = s.act(f, 0.0, None, explore=False)["action"]
     assert float(greedy) == pytest.approx(math.pi / 4, abs=math.radians(9.01))
     assert s.scan.numel() == 21  # -90°..90° in 9° steps
+    # the on-policy bootstrap: δ = r + γ Q(s', a') − Q(s, a) with a' the next action taken
+    q_next = float(s.q(f, torch.tensor([math.pi / 4], dtype=torch.float64)))
+    q_sa = float(s.q(f, torch.tensor([0.0], dtype=torch.float64)))
+    td = TensorDict({"features": f, "next_features": f, "reward": torch.tensor([0.0], dtype=torch.float64),
+                     "terminal": torch.tensor([False]), "active": torch.tensor([True]),
+                     "action_rl": torch.tensor([0.0], dtype=torch.float64),
+                     "next_action": torch.tensor([math.pi / 4], dtype=torch.float64)}, [1])
+    s.update(td)
+    assert float(td["delta"]) == pytest.approx(0.8 * q_next - q_sa)
 
 
-def test_small_budget_supervised_cacla_improves_the_greedy_return():
-    learners = make_learners(["sup_cacla"], 2, PaperConfig())
-
-    def greedy(td):
-        return learners.cacla.act(state_features(td["observation"]), td["supervisor_action"].squeeze(-1), 0.0, None,
-                                  explore=False)["action"]
-
-    before = validate(greedy, track="analysis", max_steps=20, batch=2)["accumulated_reward"]
-    returns = run_learners(learners, 40, "analysis", seed=0, progress=False)
-    after = validate(greedy, track="analysis", max_steps=20, batch=2)["accumulated_reward"]
-    assert returns.shape == (2, 40)
-    assert min(after) > max(before) + 300, (before, after)  # -1103 -> about -110 here
+def test_small_budget_cacla_run_improves_the_return():
+    """The first 150 episodes of a 500-episode trial of supervised CACLA (skew 22.5°), 2 repeats (about 26 s)."""
+    learners = make_learners(["sup_cacla_skew_22.5"], 2, PaperConfig())
+    returns = run_learners(learners, 150, "analysis", seed=0, progress=False, schedule_episodes=500)
+    assert returns.shape == (2, 150)
+    early, late = float(returns[:, 10:30].mean()), float(returns[:, -20:].mean())
+    assert late > early + 250, (early, late)  # measured here: about -680 -> -175 (seed 0), -616 -> -198 (seed 1)
+    assert (learners.cacla.values(state_features(torch.tensor([[0.0, 3.0, 0.0, 0.3]], dtype=torch.float64)).double()
+            .expand(2, -1))["k"] > 0).all()  # trust in the supervisor grew where the vehicle starts
 
 
 @pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")

@@ -57,8 +57,8 @@ camera frame of each vehicle (:func:`perception.render.render`, water type
 ``water``, at ``altitude`` m, 640×480, the camera of
 :class:`perception.camera.PinholeCamera`) through the OpenCV detector
 (:func:`perception.pipeline.detect`) instead of the geometric rectangle; the
-reward's ``e_dist`` and ``e_angle`` stay geometric (a training signal, not
-a sensor). That camera sees 0.48 m behind to 2.71 m ahead and ±1.9 m wide
+reward (its ``e_dist``, ``e_angle`` and lost penalty) comes from the *true*
+visible centre-line of that same camera (a training signal, not a sensor). That camera sees 0.48 m behind to 2.71 m ahead and ±1.9 m wide
 at 2 m altitude, not exactly the rectangle above, so ``x1, y1, x2`` differ
 slightly in range from the geometric ones. About 35 ms per vehicle and
 decision on one core: meant for evaluation and small batches.
@@ -212,6 +212,8 @@ class PipelineEnv(EnvBase):
         super().__init__(device=device, batch_size=batch_size)
         self.model = PaperAUV3DOF(rho=rho, dt=1.0 / inner_steps, radius=radius)
         self.track_names = [track] if isinstance(track, str) else list(track)
+        if not self.track_names:
+            raise ValueError("track must be a name or a non-empty list of names")
         self.tracks = _stack_tracks(self.track_names, batch_size[0], self.device, dtype)
         self.random_rows = torch.tensor([self.track_names[i % len(self.track_names)] == "random" for i in range(batch_size[0])],
                                         device=self.device)
@@ -228,7 +230,11 @@ class PipelineEnv(EnvBase):
 
             if water not in WATER:
                 raise ValueError(f"unknown water type {water!r}; known: {sorted(WATER)}")
-            if not (isinstance(altitude, (int, float)) and math.isfinite(altitude) and 0.3 <= altitude <= 20):
+            try:
+                altitude = float(altitude)
+            except (TypeError, ValueError):
+                raise ValueError(f"altitude must be a number of metres, got {altitude!r}") from None
+            if not (math.isfinite(altitude) and 0.3 <= altitude <= 20):
                 raise ValueError(f"altitude must be in [0.3, 20] m, got {altitude!r}")
             self.water, self.altitude, self.camera = water, float(altitude), PinholeCamera()
             self._np_rng = np.random.default_rng(0 if seed is None else seed)
@@ -262,12 +268,21 @@ class PipelineEnv(EnvBase):
     def _set_seed(self, seed):
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed) if seed is not None else 0)
+        if getattr(self, "perception", False):  # the renderer's noise stream follows the env seed
+            import numpy as np
+
+            self._np_rng = np.random.default_rng(int(seed) if seed is not None else 0)
 
     def rng_state(self) -> dict:
-        return {"reset": self.rng.get_state()}
+        state = {"reset": self.rng.get_state()}
+        if self.perception:
+            state["render"] = self._np_rng.bit_generator.state
+        return state
 
     def set_rng_state(self, state: dict) -> None:
         self.rng.set_state(state["reset"])
+        if self.perception and "render" in state:
+            self._np_rng.bit_generator.state = state["render"]
 
     # ------------------------------------------------------------------ view
     def _detected_endpoints(self, state: torch.Tensor):
@@ -290,12 +305,31 @@ class PipelineEnv(EnvBase):
                 near[i] = torch.tensor((d.near_body[1], d.near_body[0]), dtype=state.dtype)
         return visible, far, near
 
+    def _true_camera_endpoints(self, state: torch.Tensor):
+        """The true visible centre-line endpoints of the rendered camera (:func:`perception.render.visible_endpoints`)."""
+        from perception.render import visible_endpoints
+
+        B = state.shape[0]
+        far = torch.zeros(B, 2, dtype=state.dtype, device=state.device)
+        near = torch.zeros_like(far)
+        visible = torch.zeros(B, dtype=torch.bool, device=state.device)
+        poses = state[:, 0:3].detach().cpu().tolist()
+        tracks = self.tracks.detach().cpu().numpy()
+        for i in range(B):
+            gt = visible_endpoints(poses[i], self.altitude, tracks[i], self.camera, step=0.02)
+            if gt is not None:
+                visible[i] = True
+                near[i] = torch.tensor((gt[0][1], gt[0][0]), dtype=state.dtype)  # (lateral, forward)
+                far[i] = torch.tensor((gt[1][1], gt[1][0]), dtype=state.dtype)
+        return visible, far, near
+
     def view(self, state: torch.Tensor) -> dict:
         """Camera quantities of ``state [B, 6]``: observation, lost, e_dist, e_angle, supervisor angle."""
         visible, far, near = camera_view(state[:, 0:3], self.tracks)
-        e_terms = None
-        if self.perception:  # the reward's geometry from the truth; what the vehicle sees from the detector
-            e_terms = self._geometry_terms(visible, far, near)
+        e_terms, reward_lost = None, None
+        if self.perception:  # the reward from the true view of the same camera; what the vehicle sees from the detector
+            t_vis, t_far, t_near = self._true_camera_endpoints(state)
+            e_terms, reward_lost = self._geometry_terms(t_vis, t_far, t_near), ~t_vis
             visible, far, near = self._detected_endpoints(state)
         x1, y1, x2 = far[:, 0], far[:, 1], near[:, 0]
         obs = torch.stack((x1, y1, x2, state[:, 3]), -1)
@@ -305,7 +339,7 @@ class PipelineEnv(EnvBase):
         target = torch.where(far_is_further[:, None], far, near)
         sup = torch.atan2(target[:, 0], target[:, 1]).clamp(-math.pi / 2, math.pi / 2)
         return {"observation": obs, "lost": ~visible, "e_dist": e_dist, "e_angle": e_angle, "supervisor_action": sup,
-                "lateral": 0.5 * (x1 + x2)}
+                "lateral": 0.5 * (x1 + x2), "reward_lost": ~visible if reward_lost is None else reward_lost}
 
     @staticmethod
     def _geometry_terms(visible, far, near):
@@ -376,7 +410,7 @@ class PipelineEnv(EnvBase):
         a_prev = tensordict["a_prev"].squeeze(-1)
         a_exec = torch.where(was_lost, a_prev, a)  # the action is ignored while lost
         reward = pipeline_reward(state[:, 3], view["e_dist"], view["e_angle"], a_exec, a_prev)
-        reward = torch.where(lost, torch.full_like(reward, self.lost_penalty), reward)
+        reward = torch.where(view["reward_lost"], torch.full_like(reward, self.lost_penalty), reward)
         step_count = tensordict["step_count"] + 1
         lost_steps = tensordict["lost_steps"] + lost.long().unsqueeze(-1)
         side = torch.where(lost, side, torch.sign(view["lateral"]))

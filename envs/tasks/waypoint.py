@@ -325,14 +325,23 @@ class WaypointEnv(EnvBase):
         self.rng.manual_seed(seed)
         self.noise_rng = torch.Generator(device=self.device)
         self.noise_rng.manual_seed((seed * 0x9E3779B1 + 0x632BE5AB) % (2**63))
+        if getattr(self, "navigation_filter", None) is not None:  # simulated sensor noise follows the env seed
+            import numpy as np
+
+            self.navigation_filter.rng = np.random.default_rng(seed)
 
     def rng_state(self) -> dict:
-        """Both generator states (for exact checkpoint/resume)."""
-        return {"reset": self.rng.get_state(), "noise": self.noise_rng.get_state()}
+        """Both generator states (for exact checkpoint/resume), and the sensor noise stream with ``estimate``."""
+        state = {"reset": self.rng.get_state(), "noise": self.noise_rng.get_state()}
+        if getattr(self, "navigation_filter", None) is not None:
+            state["sensors"] = self.navigation_filter.rng.bit_generator.state
+        return state
 
     def set_rng_state(self, state: dict) -> None:
         self.rng.set_state(state["reset"])
         self.noise_rng.set_state(state["noise"])
+        if getattr(self, "navigation_filter", None) is not None and "sensors" in state:
+            self.navigation_filter.rng.bit_generator.state = state["sensors"]
 
     # -------------------------------------------------------------- helpers
     def _uniform(self, lo: float, hi: float, shape=()) -> torch.Tensor:
