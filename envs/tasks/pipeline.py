@@ -285,11 +285,11 @@ class PipelineEnv(EnvBase):
             self._np_rng.bit_generator.state = state["render"]
 
     # ------------------------------------------------------------------ view
-    def _detected_endpoints(self, state: torch.Tensor):
-        """``(visible [B], far [B, 2], near [B, 2])`` from rendered frames through the detector (module docstring)."""
-        from perception.pipeline import detect
-        from perception.render import render
+    def _per_vehicle_endpoints(self, state: torch.Tensor, endpoints):
+        """``(visible [B], far [B, 2], near [B, 2])`` as (lateral, forward) from ``endpoints(pose, track)``.
 
+        ``endpoints`` returns ``(near, far)`` body-frame (forward, starboard) pairs, or None when nothing is seen.
+        """
         B = state.shape[0]
         far = torch.zeros(B, 2, dtype=state.dtype, device=state.device)
         near = torch.zeros_like(far)
@@ -297,31 +297,31 @@ class PipelineEnv(EnvBase):
         poses = state[:, 0:3].detach().cpu().tolist()
         tracks = self.tracks.detach().cpu().numpy()
         for i in range(B):
-            frame = render(poses[i], self.altitude, tracks[i], self.camera, self.water, marine_snow=20, rng=self._np_rng)
-            d = detect(frame, self.altitude, self.camera)
-            if d.found:
+            ends = endpoints(poses[i], tracks[i])
+            if ends is not None:
                 visible[i] = True
-                far[i] = torch.tensor((d.far_body[1], d.far_body[0]), dtype=state.dtype)  # (lateral, forward)
-                near[i] = torch.tensor((d.near_body[1], d.near_body[0]), dtype=state.dtype)
+                near[i] = torch.tensor((ends[0][1], ends[0][0]), dtype=state.dtype)
+                far[i] = torch.tensor((ends[1][1], ends[1][0]), dtype=state.dtype)
         return visible, far, near
+
+    def _detected_endpoints(self, state: torch.Tensor):
+        """From rendered frames through the detector (module docstring)."""
+        from perception.pipeline import detect
+        from perception.render import render
+
+        def endpoints(pose, track):
+            frame = render(pose, self.altitude, track, self.camera, self.water, marine_snow=20, rng=self._np_rng)
+            d = detect(frame, self.altitude, self.camera)
+            return (d.near_body, d.far_body) if d.found else None
+
+        return self._per_vehicle_endpoints(state, endpoints)
 
     def _true_camera_endpoints(self, state: torch.Tensor):
         """The true visible centre-line endpoints of the rendered camera (:func:`perception.render.visible_endpoints`)."""
         from perception.render import visible_endpoints
 
-        B = state.shape[0]
-        far = torch.zeros(B, 2, dtype=state.dtype, device=state.device)
-        near = torch.zeros_like(far)
-        visible = torch.zeros(B, dtype=torch.bool, device=state.device)
-        poses = state[:, 0:3].detach().cpu().tolist()
-        tracks = self.tracks.detach().cpu().numpy()
-        for i in range(B):
-            gt = visible_endpoints(poses[i], self.altitude, tracks[i], self.camera, step=0.02)
-            if gt is not None:
-                visible[i] = True
-                near[i] = torch.tensor((gt[0][1], gt[0][0]), dtype=state.dtype)  # (lateral, forward)
-                far[i] = torch.tensor((gt[1][1], gt[1][0]), dtype=state.dtype)
-        return visible, far, near
+        return self._per_vehicle_endpoints(
+            state, lambda pose, track: visible_endpoints(pose, self.altitude, track, self.camera, step=0.02))
 
     def view(self, state: torch.Tensor) -> dict:
         """Camera quantities of ``state [B, 6]``: observation, lost, e_dist, e_angle, supervisor angle."""
