@@ -1,4 +1,4 @@
-"""Policies: classic baselines (and, with the training issue, TorchRL actor-critics)."""
+"""Policies: classic baselines, TorchRL actor-critics and their training, the paper's RBF learners."""
 
 from .baselines import BASELINES, ReportPID, make_baseline
 
