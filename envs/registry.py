@@ -19,6 +19,7 @@ from typing import Callable, Sequence
 import torch
 
 from .tasks.pipeline import PipelineEnv
+from .tasks.tracking import TrackingEnv
 from .tasks.waypoint import WaypointEnv
 from .vehicles.base import VehicleModel
 from .vehicles.bluerov2_4dof import BlueROV2_4DOF
@@ -35,6 +36,7 @@ MODELS: dict[str, type[VehicleModel]] = {
 TASKS: dict[str, Callable[..., object]] = {
     "waypoint": WaypointEnv,
     "pipeline": PipelineEnv,
+    "tracking": TrackingEnv,
 }
 #: tasks tied to one vehicle of their own (not a :data:`MODELS` entry); options go to the task
 OWN_MODEL_TASKS = {"pipeline": "auv_3dof"}

@@ -1,10 +1,11 @@
 """Classic controllers that act on the same tensordicts as learned policies.
 
 Each baseline is a :class:`tensordict.nn.TensorDictModule`, so
-``env.rollout(steps, policy=baseline)`` works as with any TorchRL policy. They
-read the true ``"state"`` and ``"goal"`` of the task env (full-state
-feedback), not the observation, so their behaviour does not depend on
-observation options.
+``env.rollout(steps, policy=baseline)`` works as with any TorchRL policy. The
+report's PID reads the true ``"state"`` and ``"goal"`` of the task env
+(full-state feedback), not the observation, so its behaviour does not depend
+on observation options; the LOS tracker reads the tracking env's
+observation (its look-ahead points are true geometry).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from torch import nn
 from envs.gnc import ssa
 from envs.vehicles.base import VehicleModel
 
-__all__ = ["ReportPID", "make_baseline", "BASELINES"]
+__all__ = ["ReportPID", "LOSTracker", "make_baseline", "BASELINES"]
 
 
 class ReportPIDCore(nn.Module):
@@ -66,8 +67,46 @@ def ReportPID(model: VehicleModel, **gains) -> TensorDictModule:
     return TensorDictModule(ReportPIDCore(model, **gains), in_keys=["state", "goal"], out_keys=["action"])
 
 
+class LOSTrackerCore(nn.Module):
+    """Line-of-sight guidance with proportional surge, sway, heave and yaw loops (our tracking baseline).
+
+    Reads the tracking env's observation (:class:`envs.tasks.tracking.TrackingEnv`):
+    the look-ahead point ``point`` (index into its look-ahead list; default 2,
+    1 m ahead) in the heading frame, ``(x, y, z)``. Heading command towards
+    it, ``yaw = K_ψ atan2(y, x)`` (line-of-sight), surge ``K_u x`` limited
+    to ``u_max`` and reduced in turns by ``cos`` of the LOS angle, sway
+    ``K_v y``, heave ``K_z z`` along the model's heave sign. Gains tuned here
+    on the line and the square (4-DOF and 6-DOF, no current):
+    ``K_ψ = 1.5, K_u = 0.8, u_max = 0.6, K_v = 0.8, K_z = 1.5``.
+    """
+
+    def __init__(self, model: VehicleModel, point: int = 2, k_yaw: float = 1.5, k_u: float = 0.8, u_max: float = 0.6,
+                 k_v: float = 0.8, k_z: float = 1.5):
+        super().__init__()
+        if "thruster1" in model.action_names:
+            raise ValueError("LOSTracker drives pilot axes; use action_mode='pilot' for the 6-DOF model")
+        self.model, self.point = model, int(point)
+        self.k_yaw, self.k_u, self.u_max, self.k_v, self.k_z = k_yaw, k_u, u_max, k_v, k_z
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        p = observation[..., 3 * self.point: 3 * self.point + 3]
+        x, y, z = p.unbind(-1)
+        los = torch.atan2(y, x)
+        surge = (self.k_u * x).clamp(-self.u_max, self.u_max) * torch.cos(los).clamp_min(0.0)
+        axes = torch.stack((surge, self.k_v * y, self.k_z * z * self.model.heave_sign, self.k_yaw * los), -1)
+        extra = self.model.action_dim - 4
+        if extra:
+            axes = torch.cat((axes, axes.new_zeros(*axes.shape[:-1], extra)), -1)
+        return axes.clamp(-1.0, 1.0)
+
+
+def LOSTracker(model: VehicleModel, **gains) -> TensorDictModule:
+    """The LOS tracking baseline as a TorchRL policy module (tracking env only)."""
+    return TensorDictModule(LOSTrackerCore(model, **gains), in_keys=["observation"], out_keys=["action"])
+
+
 #: baseline name -> factory(model) -> TensorDictModule
-BASELINES = {"report_pid": ReportPID}
+BASELINES = {"report_pid": ReportPID, "los": LOSTracker}
 
 
 def make_baseline(name: str, model: VehicleModel) -> TensorDictModule:

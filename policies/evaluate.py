@@ -13,7 +13,7 @@ import time
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["run_episodes", "episode_metrics", "evaluate"]
+__all__ = ["run_episodes", "episode_metrics", "evaluate", "tracking_metrics"]
 
 
 @torch.no_grad()
@@ -66,3 +66,25 @@ def evaluate(env, policy) -> dict:
     metrics = episode_metrics(rollout)
     metrics["wall_time_s"] = round(time.perf_counter() - start, 3)
     return metrics
+
+
+def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor) -> dict:
+    """Per-episode tracking figures of a ``[B, T]`` rollout of :class:`envs.tasks.tracking.TrackingEnv`.
+
+    ``success_rate`` (path completed), ``completion`` (fraction of the path's
+    points reached before the episode ended), ``cross_track_rms_m`` (mean over
+    episodes of each episode's RMS), ``mean_length`` (decisions); and the
+    per-episode tensors under ``"per_episode"``.
+    """
+    done = rollout["next", "done"].squeeze(-1)
+    B, T = done.shape
+    first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
+    ct = rollout["next", "cross_track"].squeeze(-1)
+    alive = torch.arange(T, device=done.device).expand(B, T) <= first.unsqueeze(-1)
+    rms = ((ct**2 * alive).sum(-1) / alive.sum(-1)).sqrt()
+    at = first.unsqueeze(-1)
+    success = rollout["next", "success"].squeeze(-1).gather(1, at).squeeze(-1)
+    completion = rollout["next", "progress"].squeeze(-1).gather(1, at).squeeze(-1).float() / (ref_len - 1).float()
+    return {"success_rate": float(success.float().mean()), "completion": round(float(completion.mean()), 4),
+            "cross_track_rms_m": round(float(rms.mean()), 4), "mean_length": float((first + 1).float().mean()),
+            "per_episode": {"success": success, "cross_track_rms_m": rms, "completion": completion}}

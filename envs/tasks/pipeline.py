@@ -75,8 +75,10 @@ from typing import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from ._specs import done_spec, generator
 
 from ..vehicles.auv_3dof import PaperAUV3DOF
 from ..vehicles.base import sanitize_action
@@ -262,12 +264,10 @@ class PipelineEnv(EnvBase):
         self.state_spec = Composite(**state, shape=B, device=dev)
         self.action_spec = Bounded(-1.0, 1.0, shape=(*B, 1), dtype=dt, device=dev)
         self.reward_spec = unb(1)
-        self.done_spec = Composite({k: Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev)
-                                    for k in ("done", "terminated", "truncated")}, shape=B, device=dev)
+        self.done_spec = done_spec(B, dev)
 
     def _set_seed(self, seed):
-        self.rng = torch.Generator(device=self.device)
-        self.rng.manual_seed(int(seed) if seed is not None else 0)
+        self.rng = generator(self.device, seed)
         if getattr(self, "perception", False):  # the renderer's noise stream follows the env seed
             import numpy as np
 

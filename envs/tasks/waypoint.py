@@ -77,8 +77,10 @@ from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from ._specs import done_spec
 
 from ..gnc import ssa
 from ..vehicles.base import VehicleModel, sanitize_action
@@ -311,10 +313,7 @@ class WaypointEnv(EnvBase):
         self.state_spec = Composite(**state_entries(), shape=B, device=dev)
         self.action_spec = Bounded(-1.0, 1.0, shape=(*B, self.model.action_dim), dtype=dt, device=dev)
         self.reward_spec = unb(1)
-        self.done_spec = Composite(
-            {k: Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev) for k in ("done", "terminated", "truncated")},
-            shape=B, device=dev,
-        )
+        self.done_spec = done_spec(B, dev)
 
     def _set_seed(self, seed: int | None):
         # Two streams: episode sampling (resets) and the dynamics noise. The noise

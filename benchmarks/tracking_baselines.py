@@ -1,0 +1,48 @@
+"""The classic trackers (LOS, the report's PID on a 1 m carrot) on the four reference shapes.
+
+    python benchmarks/tracking_baselines.py [--model bluerov2_6dof] [--current-max 0.3] [--randomise 0.1] [--episodes 8]
+
+One batch of ``--episodes`` episodes per shape and controller on
+:class:`envs.tasks.tracking.TrackingEnv` (seed 0). Prints JSON: per shape
+and controller, the success rate (path completed), the mean completion
+(fraction of the path reached before the episode ended), the cross-track
+RMS (m) and the mean episode length (decisions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+import envs
+from policies.baselines import make_baseline
+from policies.evaluate import tracking_metrics
+
+
+def stats(env, policy) -> dict:
+    out = tracking_metrics(env.rollout(env.max_steps, policy=policy, break_when_any_done=False), env.ref_len)
+    out.pop("per_episode")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="bluerov2_6dof", choices=["bluerov2_4dof", "bluerov2_6dof"])
+    ap.add_argument("--current-max", type=float, default=0.0)
+    ap.add_argument("--randomise", type=float, default=0.0)
+    ap.add_argument("--episodes", type=int, default=8)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    opts = {"disturbance": False} if args.model == "bluerov2_4dof" else {"current_max": args.current_max}
+    out = {"model": args.model, "current_max": args.current_max, "randomise": args.randomise, "episodes": args.episodes}
+    for shape in ("line", "square", "lemniscate", "helix"):
+        env = envs.make("tracking", model=args.model, batch_size=[args.episodes], shapes=shape, seed=0,
+                        randomise=args.randomise, **opts)
+        out[shape] = {name: stats(env, make_baseline(name, env.model)) for name in ("los", "report_pid")}
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,257 @@
+"""Trajectory tracking (SPEC B's trajectories) as a batched, stateless TorchRL env.
+
+Description
+    The vehicle starts at the start of a reference path (:mod:`envs.trajectories`:
+    ``helix``, ``lemniscate``, ``square``, ``line``; one shape per element,
+    cycled from ``shapes``) and must fly along it to its end. Works with any
+    :class:`~envs.vehicles.base.VehicleModel` (pilot-axis actions).
+
+Observation ``[B, 3K + 1 + k]`` (SI units, radians)
+    The report's "specific policy" idea, made general: ``K`` look-ahead
+    reference points (indices ``progress + lookahead``, 0.25 m apart by
+    default, so 0.25–2 m ahead) relative to the vehicle, rotated into its
+    heading frame (x ahead, y starboard, z along the model's vertical), then
+    the wrapped heading error to the path tangent at the next point, then
+    the model's motion features.
+
+``goal`` ``[B, 4]``: the reference point 1 m ahead and its heading (a carrot for
+classic controllers, e.g. the report's PID chained along the path).
+
+Progress and errors
+    ``progress`` is the index of the reference point nearest the vehicle
+    within a window ahead of the current one (it never goes back). The
+    cross-track error is the distance to the path polyline around it.
+
+Reward (per decision)
+    ``4 · Δprogress · spacing − 2 e² − 0.1 ψ_e² − 0.01 ‖a‖²``, plus ``+50``
+    on completion and ``−50`` on failure.
+
+Termination / truncation
+    ``terminated``: completion (the last point reached within 0.3 m),
+    ``success`` True; or failure (cross-track error above
+    ``fail_distance``). ``truncated``: ``max_steps`` (default: the longest
+    path at 0.1 m/s, in decisions).
+
+Randomisation (per element, drawn at every reset from the env's generator)
+    * Start: heading error U(±0.2) rad, body velocities U(±``init_speed``).
+    * Ocean current (6-DOF only): north and east U(±``current_max``) m/s, written to
+      ``params["current"]``.
+    * Domain randomisation: each physical parameter scaled by U(1 ± ``randomise``).
+      For the 6-DOF model these are mass, linear and quadratic damping, and
+      thrust scale; for the 4-DOF model, linear and quadratic damping and
+      control gain.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from ._specs import done_spec, generator
+
+from ..gnc import ssa
+from ..trajectories import SHAPES, trajectory
+from ..vehicles.base import VehicleModel, sanitize_action
+
+__all__ = ["TrackingEnv"]
+
+_SCALED = {"bluerov2_6dof": ("mass", "linear_damping", "quadratic_damping", "thrust_scale"),
+           "bluerov2_4dof": ("lin", "quad", "gain")}
+
+
+class TrackingEnv(EnvBase):
+    """Batched trajectory tracking (module docstring).
+
+    Args:
+        model: vehicle model (pilot-axis actions).
+        batch_size: ``[B]``.
+        shapes: shape name(s), cycled over the batch.
+        size: path size (m): helix radius, lemniscate/square size, line length.
+        spacing: reference point spacing (m).
+        lookahead: offsets (in points) of the observed reference points.
+        fail_distance: cross-track error that ends an episode as a failure (m).
+        current_max: maximum horizontal current per axis (m/s, 6-DOF; the model's own ``current``
+            option sets a fixed one instead).
+        randomise: relative range of the domain randomisation (0: off).
+        init_speed: maximum initial body velocity per axis (m/s, rad/s).
+        max_steps: truncation (decisions); default from the longest path.
+    """
+
+    batch_locked = True
+
+    def __init__(self, model: VehicleModel, batch_size: Sequence[int] = (1,), device=None, *,
+                 shapes: str | Sequence[str] = "line", size: float = 3.0, spacing: float = 0.25,
+                 lookahead: Sequence[int] = (1, 2, 4, 6, 8), fail_distance: float = 1.5, current_max: float = 0.0,
+                 randomise: float = 0.0, init_speed: float = 0.05, max_steps: int | None = None,
+                 dtype: torch.dtype = torch.float32, seed: int | None = None):
+        batch_size = torch.Size(batch_size)
+        if len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
+        names = [shapes] if isinstance(shapes, str) else list(shapes)
+        if not names or any(n not in SHAPES for n in names):
+            raise ValueError(f"shapes must be names from {sorted(SHAPES)}, got {shapes!r}")
+        if getattr(model, "action_mode", "pilot") != "pilot":
+            raise ValueError("tracking needs a model in pilot-axis mode")
+        for name, value, lo, hi in (("size", size, 0.5, 100.0), ("spacing", spacing, 0.05, 5.0),
+                                    ("fail_distance", fail_distance, 0.1, 50.0), ("current_max", current_max, 0.0, 2.0),
+                                    ("randomise", randomise, 0.0, 0.5), ("init_speed", init_speed, 0.0, 1.0)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
+                raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
+        if not lookahead or any(int(k) < 1 for k in lookahead):
+            raise ValueError(f"lookahead must be positive point offsets, got {lookahead!r}")
+        super().__init__(device=device, batch_size=batch_size)
+        self.model, self.dtype_ = model, dtype
+        self.spacing, self.fail_distance = float(spacing), float(fail_distance)
+        self.current_max, self.randomise, self.init_speed = float(current_max), float(randomise), float(init_speed)
+        self.lookahead = torch.tensor([int(k) for k in lookahead], device=self.device)
+        self.shape_names = [names[i % len(names)] for i in range(batch_size[0])]
+        key = {"helix": "radius", "line": "length"}
+        paths = [trajectory(n, spacing=spacing, **{key.get(n, "size"): size}) for n in self.shape_names]
+        N = max(len(p) for p in paths)
+        self.ref_len = torch.tensor([len(p) for p in paths], device=self.device)
+        padded = torch.stack([torch.cat((p, p[-1:].expand(N - len(p), 4))) for p in paths]).to(self.device, dtype)
+        # the reference in the model's frame (the 4-DOF model's z is up)
+        flat = padded.reshape(-1, 4)
+        zero = torch.zeros(flat.shape[0], 3, device=self.device, dtype=dtype)
+        euler = torch.cat((zero[:, :2], flat[:, 3:4]), -1)
+        s = model.state_from_navigation(flat[:, 0:3], zero, euler, zero)
+        self.ref_pos = model.position(s).reshape(batch_size[0], N, 3)
+        self.ref_yaw = padded[..., 3]
+        self.max_steps = int(max_steps) if max_steps is not None else int(math.ceil(float(self.ref_len.max()) * spacing / 0.1 / model.dt))
+        self.window = 16
+        self.goal_ahead = 4  # points: 1 m at the default spacing
+        self.base_params = model.default_params(batch_size, device=self.device, dtype=dtype)
+        self.params = self.base_params.clone()
+        self._make_specs()
+        self.set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
+
+    @property
+    def observation_dim(self) -> int:
+        return 3 * len(self.lookahead) + 1 + len(self.model.motion_feature_names)
+
+    def _make_specs(self):
+        B, dev, dt = self.batch_size, self.device, self.dtype_
+
+        def unb(*shape, dtype=dt):
+            return Unbounded(shape=(*B, *shape), device=dev, dtype=dtype)
+
+        def from_td(td):
+            return Composite({k: from_td(v) if isinstance(v, TensorDictBase) else Unbounded(shape=v.shape, dtype=v.dtype, device=dev)
+                              for k, v in td.items()}, shape=td.shape, device=dev)
+
+        def state():  # fresh spec objects for each Composite (a spec may belong to one graph only)
+            return dict(state=unb(self.model.state_dim), progress=unb(1, dtype=torch.int64), cross_track=unb(1), goal=unb(4),
+                        step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64, device=dev),
+                        params=from_td(self.params))
+
+        self.observation_spec = Composite(observation=unb(self.observation_dim), success=unb(1, dtype=torch.bool),
+                                          success_position=unb(1, dtype=torch.bool), **state(), shape=B, device=dev)
+        self.state_spec = Composite(**state(), shape=B, device=dev)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*B, self.model.action_dim), dtype=dt, device=dev)
+        self.reward_spec = unb(1)
+        self.done_spec = done_spec(B, dev)
+
+    def _set_seed(self, seed):
+        self.rng = generator(self.device, seed)
+
+    # ------------------------------------------------------------------ geometry
+    def _gather(self, t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``t [B, N, ...]`` at indices ``idx [B, M]`` -> ``[B, M, ...]``."""
+        idx = torch.minimum(idx, (self.ref_len - 1).unsqueeze(-1))
+        if t.dim() == 2:
+            return t.gather(1, idx)
+        return t.gather(1, idx.unsqueeze(-1).expand(*idx.shape, t.shape[-1]))
+
+    def _observe(self, state, progress):
+        m = self.model
+        pos, yaw = m.position(state), m.yaw(state)
+        pts = self._gather(self.ref_pos, progress + self.lookahead.unsqueeze(0))  # [B, K, 3]
+        rel = pts - pos.unsqueeze(1)
+        c, s = torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)
+        body = torch.stack((c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]), -1)
+        yaw_ref = self._gather(self.ref_yaw, progress + 1)[:, 0]
+        heading_err = ssa(yaw_ref - yaw)
+        obs = torch.cat((body.flatten(1), heading_err.unsqueeze(-1), m.motion_features(state)), -1)
+        return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0), heading_err
+
+    def goal(self, progress):
+        """The carrot ``[B, 4]`` (model-frame position, yaw): the point ``goal_ahead`` points ahead (for the classic PID)."""
+        idx = progress + self.goal_ahead
+        return torch.cat((self._gather(self.ref_pos, idx)[:, 0], self._gather(self.ref_yaw, idx)), -1)
+
+    def _progress(self, pos, progress):
+        """New progress (nearest point in the window ahead, never back) and the cross-track error."""
+        offs = torch.arange(-1, self.window + 1, device=self.device).unsqueeze(0)
+        idx = (progress + offs).clamp_min(0)
+        pts = self._gather(self.ref_pos, idx)  # [B, W+2, 3]
+        d = (pts - pos.unsqueeze(1)).norm(dim=-1)
+        best = torch.maximum(idx.gather(1, d[:, 1:].argmin(-1, keepdim=True) + 1), progress)
+        # distance to the polyline: the segments of the window
+        a, b = pts[:, :-1], pts[:, 1:]
+        ab = b - a
+        t = (((pos.unsqueeze(1) - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)).clamp(0, 1)
+        e = (a + t.unsqueeze(-1) * ab - pos.unsqueeze(1)).norm(dim=-1).min(-1).values
+        return torch.minimum(best, (self.ref_len - 1).unsqueeze(-1)), e
+
+    # ------------------------------------------------------------------ reset/step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B, dev, dt = self.batch_size[0], self.device, self.dtype_
+
+        def u(lo, hi, *shape):
+            return lo + (hi - lo) * torch.rand((B, *shape), generator=self.rng, device=dev, dtype=dt)
+
+        params = self.base_params.clone()
+        if self.randomise:
+            for k in _SCALED.get(self.model.name, ()):
+                v = params[k]
+                params[k] = v * u(1 - self.randomise, 1 + self.randomise, *v.shape[1:])
+        if self.current_max and "current" in params.keys():
+            params["current"] = torch.cat((u(-self.current_max, self.current_max, 2), torch.zeros(B, 1, device=dev, dtype=dt)), -1)
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        mask = torch.ones(B, dtype=torch.bool, device=dev) if mask is None else mask.reshape(B)
+        for k in params.keys(include_nested=True, leaves_only=True):  # only the elements being reset
+            new, old = params[k], self.params[k]
+            old.copy_(torch.where(mask.reshape(B, *([1] * (new.dim() - 1))), new, old))
+        yaw = self.ref_yaw[:, 0] + u(-0.2, 0.2)
+        n_vel = len(self.model.motion_feature_names) if self.model.name == "bluerov2_4dof" else 6
+        velocity = u(-self.init_speed, self.init_speed, n_vel)
+        state = self.model.initial_state(self.ref_pos[:, 0].clone(), yaw, velocity)
+        progress = torch.zeros(B, 1, dtype=torch.int64, device=dev)
+        obs, _ = self._observe(state, progress)
+        false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
+        return TensorDict({"state": state, "progress": progress, "cross_track": torch.zeros(B, 1, device=dev, dtype=dt),
+                           "goal": self.goal(progress),
+                           "step_count": torch.zeros(B, 1, dtype=torch.int64, device=dev), "params": self.params,
+                           "observation": obs, "success": false, "success_position": false.clone(), "done": false.clone(),
+                           "terminated": false.clone(), "truncated": false.clone()}, batch_size=self.batch_size, device=dev)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        m = self.model
+        action = tensordict["action"]
+        m.check_action(action, self.batch_size)
+        action = sanitize_action(action)
+        state = m.step(tensordict["state"], action, tensordict["params"])
+        progress_old = tensordict["progress"]
+        progress, e = self._progress(m.position(state), progress_old)
+        obs, heading_err = self._observe(state, progress)
+        complete = (progress.squeeze(-1) >= self.ref_len - 1) & (e < 0.3)
+        failed = ~torch.isfinite(e) | (e > self.fail_distance)
+        failed = failed & ~complete
+        step_count = tensordict["step_count"] + 1
+        terminated = (complete | failed).unsqueeze(-1)
+        truncated = (step_count >= self.max_steps) & ~terminated
+        e = torch.nan_to_num(e, nan=self.fail_distance)
+        reward = (4.0 * (progress - progress_old).squeeze(-1).to(e.dtype) * self.spacing - 2.0 * e * e
+                  - 0.1 * heading_err * heading_err - 0.01 * (action * action).sum(-1)
+                  + 50.0 * complete.to(e.dtype) - 50.0 * failed.to(e.dtype))
+        return TensorDict({"state": state, "progress": progress, "cross_track": e.unsqueeze(-1), "step_count": step_count,
+                           "goal": self.goal(progress),
+                           "params": tensordict["params"], "observation": obs, "reward": reward.unsqueeze(-1),
+                           "success": complete.unsqueeze(-1), "success_position": complete.unsqueeze(-1).clone(),
+                           "done": terminated | truncated, "terminated": terminated, "truncated": truncated},
+                          batch_size=self.batch_size, device=self.device)

@@ -1,0 +1,54 @@
+"""The trajectory-tracking env (issue 4 foundation): specs, the classic trackers, randomisation, bad input."""
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+import envs
+from policies.baselines import make_baseline
+from policies.evaluate import tracking_metrics
+
+
+def _episode_stats(env, policy):
+    m = tracking_metrics(env.rollout(env.max_steps, policy=policy, break_when_any_done=False), env.ref_len)
+    return m["per_episode"]["success"], m["per_episode"]["cross_track_rms_m"]
+
+
+@pytest.mark.parametrize("model, opts", [("bluerov2_4dof", {"disturbance": False}), ("bluerov2_6dof", {}),
+                                         ("bluerov2_6dof", {"frame": "vectored_6dof"})])
+def test_tracking_env_specs(model, opts):
+    check_env_specs(envs.make("tracking", model=model, batch_size=[3], shapes=["line", "square", "helix"], seed=0, **opts))
+
+
+@pytest.mark.parametrize("model, opts, bound", [("bluerov2_4dof", {"disturbance": False}, 0.05), ("bluerov2_6dof", {}, 0.15)])
+def test_classic_trackers_follow_a_straight_line(model, opts, bound):
+    env = envs.make("tracking", model=model, batch_size=[4], shapes="line", seed=0, **opts)
+    for name in ("los", "report_pid"):
+        success, rms = _episode_stats(env, make_baseline(name, env.model))
+        assert success.all(), name
+        assert (rms < (bound if name == "los" else 2 * bound)).all(), (name, rms)  # measured: 0.014 / 0.094 m (LOS)
+
+
+def test_currents_and_randomisation_are_per_element_and_only_where_reset():
+    env = envs.make("tracking", model="bluerov2_6dof", batch_size=[4], shapes="square", current_max=0.3, randomise=0.2, seed=1)
+    td = env.reset()
+    cur, mass = env.params["current"].clone(), env.params["mass"].clone()
+    assert cur[:, :2].abs().max() <= 0.3 and cur[:, 2].abs().max() == 0 and len(set(cur[:, 0].tolist())) == 4
+    assert (mass / env.base_params["mass"] - 1).abs().max() <= 0.2 and len(set(mass.tolist())) == 4
+    td.set("_reset", torch.tensor([[True], [False], [False], [False]]))
+    env.reset(td)
+    assert not torch.equal(env.params["current"][0], cur[0]) and torch.equal(env.params["current"][1:], cur[1:])
+
+
+def test_tracking_bad_input():
+    with pytest.raises(ValueError, match="shapes"):
+        envs.make("tracking", shapes="circle")
+    with pytest.raises(ValueError, match="current_max"):
+        envs.make("tracking", model="bluerov2_6dof", current_max=5.0)
+    with pytest.raises(ValueError, match="pilot"):
+        envs.make("tracking", model="bluerov2_6dof", action_mode="thrusters")
+    env = envs.make("tracking", batch_size=[2], seed=0)
+    td = env.reset()
+    td["action"] = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match="expected"):
+        env.step(td)
