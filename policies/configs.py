@@ -44,7 +44,7 @@ def _check(name: str, value, lo=None, hi=None, integer=False):
 class EnvConfig:
     """Task and vehicle."""
 
-    task: Literal["waypoint", "pipeline"] = "waypoint"
+    task: Literal["waypoint", "pipeline", "tracking"] = "waypoint"
     """task name (envs.list_tasks())"""
     model: Literal["bluerov2_4dof", "bluerov2_6dof", "auv_3dof"] = "bluerov2_4dof"
     """vehicle model (envs.list_models()); the pipeline task flies the paper's auv_3dof"""
@@ -60,6 +60,12 @@ class EnvConfig:
     """waypoint task: observe a filterpy navigation filter's estimate (simulated IMU/depth/USBL) instead of the true state"""
     track: Optional[str] = None
     """pipeline task only: track name(s), comma-separated, cycled over the batch (default 'analysis')"""
+    shapes: Optional[str] = None
+    """tracking task only: trajectory shape(s), comma-separated, cycled over the batch (default 'line')"""
+    current_max: float = 0.0
+    """tracking task, 6-DOF: random horizontal current per element, up to this (m/s)"""
+    randomise: float = 0.0
+    """tracking task: domain randomisation of mass/damping/thrust, ± this fraction"""
     device: str = "cpu"
     """torch device of the env, e.g. cpu or cuda"""
 
@@ -97,6 +103,14 @@ class EnvConfig:
                              track=(self.track or "analysis").split(","))
         if self.track is not None:
             raise ValueError("--track applies to the pipeline task only")
+        if self.task == "tracking":
+            if self.estimate or self.reward is not None:
+                raise ValueError("--estimate and --reward do not apply to the tracking task")
+            return envs.make("tracking", model=self.model, batch_size=[int(batch_size)], device=self.device, seed=seed,
+                             shapes=(self.shapes or "line").split(","), current_max=self.current_max,
+                             randomise=self.randomise, **self.model_options())
+        if self.shapes is not None or self.current_max or self.randomise:
+            raise ValueError("--shapes, --current-max and --randomise apply to the tracking task only")
         extra = {"estimate": True} if self.estimate else {}
         return envs.make(
             self.task, model=self.model, batch_size=[int(batch_size)], device=self.device,

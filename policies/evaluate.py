@@ -79,7 +79,7 @@ def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor) -> dict:
     done = rollout["next", "done"].squeeze(-1)
     B, T = done.shape
     first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
-    ct = rollout["next", "cross_track"].squeeze(-1)
+    ct = rollout["next", "cross_track"].squeeze(-1).detach()
     alive = torch.arange(T, device=done.device).expand(B, T) <= first.unsqueeze(-1)
     rms = ((ct**2 * alive).sum(-1) / alive.sum(-1)).sqrt()
     at = first.unsqueeze(-1)

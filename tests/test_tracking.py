@@ -52,3 +52,20 @@ def test_tracking_bad_input():
     td["action"] = torch.zeros(2, 3)
     with pytest.raises(ValueError, match="expected"):
         env.step(td)
+
+
+def test_the_4dof_disturbance_runs_in_tracking():
+    env = envs.make("tracking", model="bluerov2_4dof", batch_size=[2], seed=0)  # disturbance on by default
+    td = env.rollout(10)
+    assert torch.isfinite(td["next", "observation"]).all()
+
+
+def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
+    """TorchRL PPO through the training loop, 500 k frames (about 12 s): the 4-DOF vehicle completes the line."""
+    from policies.configs import EnvConfig, TrainConfig
+    from policies.train import train
+
+    cfg = TrainConfig(algo="ppo", frames=500_000, num_envs=512, eval_episodes=64, seed=0,
+                      env=EnvConfig(task="tracking", shapes="line"))
+    m = train(cfg, tmp_path / "run", progress=False)
+    assert m["success_rate"] >= 0.9, m  # measured: 1.0 at 500 k, 43.8 decisions at 1 M (LOS: 56)

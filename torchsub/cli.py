@@ -108,7 +108,7 @@ def rollout_cmd(
 
 
 def train_cmd(
-    task: tyro.conf.Positional[Literal["waypoint", "pipeline"]],
+    task: tyro.conf.Positional[Literal["waypoint", "pipeline", "tracking"]],
     out: Path,
     cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig(),
     resume: bool = False,

@@ -23,8 +23,9 @@ Progress and errors
     cross-track error is the distance to the path polyline around it.
 
 Reward (per decision)
-    ``4 · Δprogress · spacing − 2 e² − 0.1 ψ_e² − 0.01 ‖a‖²``, plus ``+50``
-    on completion and ``−50`` on failure.
+    ``w_p · Δprogress · spacing − 2 e² − 0.1 ψ_e² − 0.01 ‖a‖² − c_t``, plus
+    ``+50`` on completion and ``−50`` on failure (``w_p = progress_weight``,
+    default 20 per metre; ``c_t = time_penalty``, default 0.05 per decision).
 
 Termination / truncation
     ``terminated``: completion (the last point reached within 0.3 m),
@@ -88,6 +89,7 @@ class TrackingEnv(EnvBase):
                  shapes: str | Sequence[str] = "line", size: float = 3.0, spacing: float = 0.25,
                  lookahead: Sequence[int] = (1, 2, 4, 6, 8), fail_distance: float = 1.5, current_max: float = 0.0,
                  randomise: float = 0.0, init_speed: float = 0.05, max_steps: int | None = None,
+                 progress_weight: float = 20.0, time_penalty: float = 0.05,
                  dtype: torch.dtype = torch.float32, seed: int | None = None):
         batch_size = torch.Size(batch_size)
         if len(batch_size) != 1 or batch_size[0] < 1:
@@ -99,7 +101,8 @@ class TrackingEnv(EnvBase):
             raise ValueError("tracking needs a model in pilot-axis mode")
         for name, value, lo, hi in (("size", size, 0.5, 100.0), ("spacing", spacing, 0.05, 5.0),
                                     ("fail_distance", fail_distance, 0.1, 50.0), ("current_max", current_max, 0.0, 2.0),
-                                    ("randomise", randomise, 0.0, 0.5), ("init_speed", init_speed, 0.0, 1.0)):
+                                    ("randomise", randomise, 0.0, 0.5), ("init_speed", init_speed, 0.0, 1.0),
+                                    ("progress_weight", progress_weight, 0.0, 1000.0), ("time_penalty", time_penalty, 0.0, 10.0)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
                 raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
         if not lookahead or any(int(k) < 1 for k in lookahead):
@@ -108,6 +111,7 @@ class TrackingEnv(EnvBase):
         self.model, self.dtype_ = model, dtype
         self.spacing, self.fail_distance = float(spacing), float(fail_distance)
         self.current_max, self.randomise, self.init_speed = float(current_max), float(randomise), float(init_speed)
+        self.progress_weight, self.time_penalty = float(progress_weight), float(time_penalty)
         self.lookahead = torch.tensor([int(k) for k in lookahead], device=self.device)
         self.shape_names = [names[i % len(names)] for i in range(batch_size[0])]
         key = {"helix": "radius", "line": "length"}
@@ -158,6 +162,15 @@ class TrackingEnv(EnvBase):
 
     def _set_seed(self, seed):
         self.rng = generator(self.device, seed)
+
+    def rng_state(self) -> dict:
+        """The generator state and the current per-element parameters (for exact checkpoint/resume)."""
+        return {"reset": self.rng.get_state(), "params": self.params.clone()}
+
+    def set_rng_state(self, state: dict) -> None:
+        self.rng.set_state(state["reset"])
+        if "params" in state:
+            self.params.update_(state["params"])
 
     # ------------------------------------------------------------------ geometry
     def _gather(self, t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -235,7 +248,10 @@ class TrackingEnv(EnvBase):
         action = tensordict["action"]
         m.check_action(action, self.batch_size)
         action = sanitize_action(action)
-        state = m.step(tensordict["state"], action, tensordict["params"])
+        noise = None
+        if m.noise_dim:  # the 4-DOF model's identified disturbance, from the env's own generator
+            noise = torch.randn((*self.batch_size, m.noise_dim), generator=self.rng, device=self.device, dtype=self.dtype_)
+        state = m.step(tensordict["state"], action, tensordict["params"], noise)
         progress_old = tensordict["progress"]
         progress, e = self._progress(m.position(state), progress_old)
         obs, heading_err = self._observe(state, progress)
@@ -246,7 +262,8 @@ class TrackingEnv(EnvBase):
         terminated = (complete | failed).unsqueeze(-1)
         truncated = (step_count >= self.max_steps) & ~terminated
         e = torch.nan_to_num(e, nan=self.fail_distance)
-        reward = (4.0 * (progress - progress_old).squeeze(-1).to(e.dtype) * self.spacing - 2.0 * e * e
+        reward = (self.progress_weight * (progress - progress_old).squeeze(-1).to(e.dtype) * self.spacing - 2.0 * e * e
+                  - self.time_penalty
                   - 0.1 * heading_err * heading_err - 0.01 * (action * action).sum(-1)
                   + 50.0 * complete.to(e.dtype) - 50.0 * failed.to(e.dtype))
         return TensorDict({"state": state, "progress": progress, "cross_track": e.unsqueeze(-1), "step_count": step_count,
