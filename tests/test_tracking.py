@@ -69,3 +69,15 @@ def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
                       env=EnvConfig(task="tracking", shapes="line"))
     m = train(cfg, tmp_path / "run", progress=False)
     assert m["success_rate"] >= 0.9, m  # measured: 1.0 at 500 k, 43.8 decisions at 1 M (LOS: 56)
+    from torchsub.cli import main
+
+    import contextlib
+    import io
+    import json
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        main(["eval", str(tmp_path / "run"), "--episodes", "16", "--json", "--baselines", "los", "report_pid"])
+    ev = json.loads(buf.getvalue())
+    for d in (ev, ev["baselines"]["los"], ev["baselines"]["report_pid"]):
+        assert {"completion", "cross_track_rms_m", "success_rate"} <= set(d)

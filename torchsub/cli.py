@@ -139,7 +139,7 @@ def eval_cmd(
     run: tyro.conf.Positional[Path],
     episodes: int = 1000,
     seed: int = 12345,
-    baselines: tuple[Literal["report_pid"], ...] = (),
+    baselines: tuple[Literal["report_pid", "los"], ...] = (),
     preset: Optional[Literal["report", "report_code"]] = None,
     estimate: bool = False,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
@@ -151,7 +151,7 @@ def eval_cmd(
         run: a run directory written by `torchsub train`, or a policy file written by `torchsub export` (.pt or its .json).
         episodes: number of evaluation episodes.
         seed: env seed: the same seed gives the same goals (and disturbances) to every controller.
-        baselines: classic controllers to evaluate on the same episodes.
+        baselines: classic controllers to evaluate on the same episodes ('los' on the tracking task only).
         preset: evaluate on another goal preset than the run was trained on.
         estimate: observe a navigation filter's estimate (simulated IMU, depth, USBL) instead of the true state.
         json_output: print one JSON object (otherwise a short summary).
@@ -180,8 +180,19 @@ def eval_cmd(
         env_cfg = cfg.env
         env = build_env(cfg, episodes, seed, loc, scale, train=False)
         label = f"{cfg.algo} ({run})"
+    def metrics(e, pol):
+        rollout = run_episodes(e, pol)
+        out = episode_metrics(rollout)
+        if env_cfg.task == "tracking":  # completion and cross-track figures too
+            from policies.evaluate import tracking_metrics
+
+            track = tracking_metrics(rollout, getattr(e, "base_env", e).ref_len)
+            track.pop("per_episode")
+            out.update({k: v for k, v in track.items() if k not in out})
+        return out
+
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        result = episode_metrics(run_episodes(env, policy))
+        result = metrics(env, policy)
     result.update(policy=label, deterministic=True, model=env_cfg.model, preset=env_cfg.preset, seed=seed,
                   observation="filtered estimate" if env_cfg.estimate else "true state",
                   wall_time_s=round(time.perf_counter() - start, 3))
@@ -191,7 +202,7 @@ def eval_cmd(
             result["baselines_observe"] = "true state (the classic baselines read the state, not the observation)"
         for name in baselines:
             benv = env_cfg.make(episodes, seed)  # same seed: same goals and disturbance draws
-            result["baselines"][name] = episode_metrics(run_episodes(benv, _baseline_policy(name, benv)))
+            result["baselines"][name] = metrics(benv, _baseline_policy(name, benv))
     if json_output:
         print(json.dumps(result, indent=2))
     else:
