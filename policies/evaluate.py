@@ -68,13 +68,15 @@ def evaluate(env, policy) -> dict:
     return metrics
 
 
-def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor) -> dict:
+def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor, dt: float | None = None) -> dict:
     """Per-episode tracking figures of a ``[B, T]`` rollout of :class:`envs.tasks.tracking.TrackingEnv`.
 
     ``success_rate`` (path completed), ``completion`` (fraction of the path's
-    points reached before the episode ended), ``cross_track_rms_m`` (mean over
-    episodes of each episode's RMS), ``mean_length`` (decisions); and the
-    per-episode tensors under ``"per_episode"``.
+    points reached before the episode ended), ``cross_track_rms_m`` and
+    ``cross_track_max_m`` (means over episodes of each episode's RMS and
+    maximum), ``heading_rms_rad``, ``mean_length`` (decisions) and, given
+    the control period ``dt``, ``time_s``; the per-episode tensors under
+    ``"per_episode"``.
     """
     done = rollout["next", "done"].squeeze(-1)
     B, T = done.shape
@@ -85,6 +87,14 @@ def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor) -> dict:
     at = first.unsqueeze(-1)
     success = rollout["next", "success"].squeeze(-1).gather(1, at).squeeze(-1)
     completion = rollout["next", "progress"].squeeze(-1).gather(1, at).squeeze(-1).float() / (ref_len - 1).float()
-    return {"success_rate": float(success.float().mean()), "completion": round(float(completion.mean()), 4),
-            "cross_track_rms_m": round(float(rms.mean()), 4), "mean_length": float((first + 1).float().mean()),
-            "per_episode": {"success": success, "cross_track_rms_m": rms, "completion": completion}}
+    ct_max = torch.where(alive, ct, torch.zeros_like(ct)).max(-1).values
+    out = {"success_rate": float(success.float().mean()), "completion": round(float(completion.mean()), 4),
+           "cross_track_rms_m": round(float(rms.mean()), 4), "cross_track_max_m": round(float(ct_max.mean()), 4),
+           "mean_length": float((first + 1).float().mean()),
+           "per_episode": {"success": success, "cross_track_rms_m": rms, "completion": completion}}
+    if ("next", "heading_error") in rollout.keys(include_nested=True):
+        he = rollout["next", "heading_error"].squeeze(-1).detach()
+        out["heading_rms_rad"] = round(float(((he**2 * alive).sum(-1) / alive.sum(-1)).sqrt().mean()), 4)
+    if dt is not None:
+        out["time_s"] = round(out["mean_length"] * dt, 2)
+    return out

@@ -77,7 +77,9 @@ def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        main(["eval", str(tmp_path / "run"), "--episodes", "16", "--json", "--baselines", "los", "report_pid"])
+        main(["eval", str(tmp_path / "run"), "--episodes", "16", "--trajectory", "line"])
     ev = json.loads(buf.getvalue())
-    for d in (ev, ev["baselines"]["los"], ev["baselines"]["report_pid"]):
-        assert {"completion", "cross_track_rms_m", "success_rate"} <= set(d)
+    assert ev["trajectory"] == "line" and set(ev["controllers"]) == {"policy", "los", "report_pid"}
+    for d in ev["controllers"].values():
+        assert {"completion", "cross_track_rms_m", "cross_track_max_m", "heading_rms_rad", "time_s"} <= set(d)
+    assert ev["controllers"]["policy"]["completion"] >= 0.9

@@ -142,6 +142,8 @@ def eval_cmd(
     baselines: tuple[Literal["report_pid", "los"], ...] = (),
     preset: Optional[Literal["report", "report_code"]] = None,
     estimate: bool = False,
+    shapes: Optional[str] = None,
+    trajectory: Optional[Literal["helix", "lemniscate", "square", "line"]] = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     threads: int = 1,
 ) -> None:
@@ -154,6 +156,9 @@ def eval_cmd(
         baselines: classic controllers to evaluate on the same episodes ('los' on the tracking task only).
         preset: evaluate on another goal preset than the run was trained on.
         estimate: observe a navigation filter's estimate (simulated IMU, depth, USBL) instead of the true state.
+        shapes: tracking runs: evaluate on these trajectory shapes (comma-separated) instead of the trained ones.
+        trajectory: tracking runs: one shape; prints {"trajectory", "controllers": {policy, los, report_pid}} with
+            completion, cross-track RMS and max, heading RMS and time for each, on the same episodes.
         json_output: print one JSON object (otherwise a short summary).
         threads: torch CPU threads.
     """
@@ -168,7 +173,11 @@ def eval_cmd(
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     start = time.perf_counter()
-    overrides = {k: v for k, v in (("preset", preset), ("estimate", estimate or None)) if v is not None}
+    if trajectory is not None:
+        if shapes is not None:
+            raise ValueError("give --trajectory or --shapes, not both")
+        shapes, baselines = trajectory, tuple(dict.fromkeys((*baselines, "los", "report_pid")))
+    overrides = {k: v for k, v in (("preset", preset), ("estimate", estimate or None), ("shapes", shapes)) if v is not None}
     if run.is_file():  # an exported policy: normalisation is inside it, the env is the manifest's
         env_cfg, policy, manifest = _exported_policy(run)
         env_cfg = dataclasses.replace(env_cfg, **overrides)
@@ -186,7 +195,8 @@ def eval_cmd(
         if env_cfg.task == "tracking":  # completion and cross-track figures too
             from policies.evaluate import tracking_metrics
 
-            track = tracking_metrics(rollout, getattr(e, "base_env", e).ref_len)
+            base = getattr(e, "base_env", e)
+            track = tracking_metrics(rollout, base.ref_len, base.model.dt)
             track.pop("per_episode")
             out.update({k: v for k, v in track.items() if k not in out})
         return out
@@ -203,6 +213,13 @@ def eval_cmd(
         for name in baselines:
             benv = env_cfg.make(episodes, seed)  # same seed: same goals and disturbance draws
             result["baselines"][name] = metrics(benv, _baseline_policy(name, benv))
+    if trajectory is not None:
+        if env_cfg.task != "tracking":
+            raise ValueError("--trajectory applies to tracking runs (torchsub train tracking)")
+        result = {"trajectory": trajectory, "episodes": episodes, "seed": seed, "model": env_cfg.model,
+                  "current_max": env_cfg.current_max, "randomise": env_cfg.randomise,
+                  "controllers": {"policy": {k: v for k, v in result.items() if k != "baselines"}, **result["baselines"]}}
+        json_output = True
     if json_output:
         print(json.dumps(result, indent=2))
     else:

@@ -150,6 +150,7 @@ class TrackingEnv(EnvBase):
 
         def state():  # fresh spec objects for each Composite (a spec may belong to one graph only)
             return dict(state=unb(self.model.state_dim), progress=unb(1, dtype=torch.int64), cross_track=unb(1), goal=unb(4),
+                        heading_error=unb(1),
                         step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64, device=dev),
                         params=from_td(self.params))
 
@@ -235,10 +236,10 @@ class TrackingEnv(EnvBase):
         velocity = u(-self.init_speed, self.init_speed, n_vel)
         state = self.model.initial_state(self.ref_pos[:, 0].clone(), yaw, velocity)
         progress = torch.zeros(B, 1, dtype=torch.int64, device=dev)
-        obs, _ = self._observe(state, progress)
+        obs, heading_err = self._observe(state, progress)
         false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
         return TensorDict({"state": state, "progress": progress, "cross_track": torch.zeros(B, 1, device=dev, dtype=dt),
-                           "goal": self.goal(progress),
+                           "goal": self.goal(progress), "heading_error": heading_err.unsqueeze(-1),
                            "step_count": torch.zeros(B, 1, dtype=torch.int64, device=dev), "params": self.params,
                            "observation": obs, "success": false, "success_position": false.clone(), "done": false.clone(),
                            "terminated": false.clone(), "truncated": false.clone()}, batch_size=self.batch_size, device=dev)
@@ -267,7 +268,7 @@ class TrackingEnv(EnvBase):
                   - 0.1 * heading_err * heading_err - 0.01 * (action * action).sum(-1)
                   + 50.0 * complete.to(e.dtype) - 50.0 * failed.to(e.dtype))
         return TensorDict({"state": state, "progress": progress, "cross_track": e.unsqueeze(-1), "step_count": step_count,
-                           "goal": self.goal(progress),
+                           "goal": self.goal(progress), "heading_error": heading_err.unsqueeze(-1),
                            "params": tensordict["params"], "observation": obs, "reward": reward.unsqueeze(-1),
                            "success": complete.unsqueeze(-1), "success_position": complete.unsqueeze(-1).clone(),
                            "done": terminated | truncated, "terminated": terminated, "truncated": truncated},
