@@ -77,3 +77,43 @@ def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.Pa
     fig.suptitle(title or f"{n} evaluation episodes on {model.name}")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_tracking(shapes: dict, out: Path, title: str = "") -> Path:
+    """Top view and 3-D of each controller's path against the reference, one column per shape.
+
+    ``shapes[name] = {"reference": [N, 3] NED, "paths": {controller: [T, 3] NED}}`` (m).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(shapes)
+    fig = plt.figure(figsize=(4.2 * n, 8))
+    colours = {"policy": "tab:blue", "los": "tab:orange", "report_pid": "tab:green"}
+    for j, (shape, d) in enumerate(shapes.items()):
+        ref = d["reference"]
+        top = fig.add_subplot(2, n, j + 1)
+        top.plot(ref[:, 1], ref[:, 0], "k--", lw=1.5, label="reference")
+        for name, p in d["paths"].items():
+            top.plot(p[:, 1], p[:, 0], lw=1.1, color=colours.get(name), label=name)
+        top.set_aspect("equal", adjustable="datalim")
+        top.set_xlabel("east (m)")
+        top.set_ylabel("north (m)")
+        top.set_title(shape)
+        if j == 0:
+            top.legend(fontsize=8)
+        ax = fig.add_subplot(2, n, n + j + 1, projection="3d")
+        ax.plot(ref[:, 1], ref[:, 0], ref[:, 2], "k--", lw=1.2)
+        for name, p in d["paths"].items():
+            ax.plot(p[:, 1], p[:, 0], p[:, 2], lw=1.0, color=colours.get(name))
+        ax.invert_zaxis()
+        ax.set_xlabel("east")
+        ax.set_ylabel("north")
+        ax.set_zlabel("down (m)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return Path(out)

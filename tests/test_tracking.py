@@ -83,3 +83,16 @@ def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
     for d in ev["controllers"].values():
         assert {"completion", "cross_track_rms_m", "cross_track_max_m", "heading_rms_rad", "time_s"} <= set(d)
     assert ev["controllers"]["policy"]["completion"] >= 0.9
+
+
+def test_tracking_plot_draws_every_controller(tmp_path):
+    import numpy as np
+
+    from envs.trajectories import trajectory
+    from policies.plots import plot_tracking
+
+    ref = trajectory("square", spacing=0.1).numpy()[:, :3]
+    shapes = {"square": {"reference": ref, "paths": {"policy": ref + 0.05, "los": ref - 0.05, "report_pid": ref * 1.02}},
+              "line": {"reference": np.stack((np.linspace(0, 3, 30), np.zeros(30), np.zeros(30)), -1), "paths": {}}}
+    out = plot_tracking(shapes, tmp_path / "t.png", title="test")
+    assert out.stat().st_size > 20_000

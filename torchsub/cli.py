@@ -268,6 +268,9 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     cfg, actor, loc, scale = load_run(run)
+    if cfg.env.task == "tracking":
+        print(json.dumps(_plot_tracking_run(run, cfg, actor, loc, scale, seed), indent=2))
+        return
     if cfg.env.task != "waypoint":  # pipeline runs: the learning curve here, their paths in `torchsub paper`
         rows = read_progress(run / "progress.csv")
         if not rows:
@@ -284,6 +287,44 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
     if rows:
         paths["learning_curve"] = str(plot_learning_curve(rows, run / "learning_curve.png", title=f"{cfg.algo} on {cfg.env.model} ({cfg.env.preset})"))
     print(json.dumps(paths, indent=2))
+
+
+def _plot_tracking_run(run: Path, cfg, actor, loc, scale, seed: int) -> dict:
+    """One episode per shape for the policy and both classic trackers -> tracking.png (+ the learning curve)."""
+    import dataclasses
+
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from policies.evaluate import run_episodes
+    from policies.plots import plot_learning_curve, plot_tracking
+    from policies.train import build_env, read_progress
+
+    shapes = {}
+    for shape in ("line", "square", "lemniscate", "helix"):
+        c = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, shapes=shape))
+        paths = {}
+        for name in ("policy", "los", "report_pid"):
+            if name == "policy":
+                env = build_env(c, 1, seed, loc, scale, train=False)
+                base, pol = env.base_env, actor
+            else:
+                env = base = c.env.make(1, seed)
+                pol = _baseline_policy(name, env)
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                r = run_episodes(env, pol)
+            done = r["next", "done"][0, :, 0]
+            end = int(done.float().argmax()) + 1 if bool(done.any()) else done.shape[0]
+            states = torch.cat((r["state"][0, :1], r["next", "state"][0, :end]))
+            paths[name] = base.model.navigation(states)["position_ned"].numpy()
+        ref = base.ref_ned[0, : int(base.ref_len[0])].numpy()
+        shapes[shape] = {"reference": ref, "paths": paths}
+    out = {"tracking": str(plot_tracking(shapes, run / "tracking.png", title=f"{cfg.algo} tracking on {cfg.env.model}"
+                                         f" (current ±{cfg.env.current_max} m/s, ±{cfg.env.randomise:.0%} parameters)"))}
+    rows = read_progress(run / "progress.csv")
+    if rows:
+        out["learning_curve"] = str(plot_learning_curve(rows, run / "learning_curve.png", title=f"{cfg.algo} tracking"))
+    return out
 
 
 def export_cmd(run: tyro.conf.Positional[Path], out: Path, onnx: bool = True, threads: int = 1) -> None:

@@ -125,6 +125,7 @@ class TrackingEnv(EnvBase):
         euler = torch.cat((zero[:, :2], flat[:, 3:4]), -1)
         s = model.state_from_navigation(flat[:, 0:3], zero, euler, zero)
         self.ref_pos = model.position(s).reshape(batch_size[0], N, 3)
+        self.ref_ned = padded[..., 0:3]  # the same reference in NED (for plots and logs)
         self.ref_yaw = padded[..., 3]
         self.max_steps = int(max_steps) if max_steps is not None else int(math.ceil(float(self.ref_len.max()) * spacing / 0.1 / model.dt))
         self.window = 16
