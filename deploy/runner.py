@@ -201,7 +201,7 @@ class Runner:
         for g in self.goals_ned:
             if len(g) != 4 or not all(math.isfinite(v) for v in g):
                 raise DeployError(f"a goal is 4 finite numbers (north, east, down m; yaw rad), got {g}")
-        self.goals = [self._goal_in_model_frame(g) for g in self.goals_ned]
+        self.goals = [self.model.pose_from_ned(torch.tensor([g[:3]]), torch.tensor([g[3]])) for g in self.goals_ned]
         self.rate_hz = self.cfg.rate_hz or float(man["control_rate_hz"])
         self.success_distance = float(man["success_distance_m"])
         self.success_heading = float(man["success_heading_rad"])
@@ -213,12 +213,6 @@ class Runner:
         self.mav = None
 
     # ------------------------------------------------------------ helpers
-    def _goal_in_model_frame(self, goal) -> torch.Tensor:
-        pos = torch.tensor([goal[:3]], dtype=torch.float32)
-        zero = torch.zeros(1, 3)
-        s = self.model.state_from_navigation(pos, zero, torch.tensor([[0.0, 0.0, goal[3]]]), zero)
-        return torch.cat((self.model.position(s), torch.tensor([[goal[3]]])), -1)
-
     def stop(self) -> None:
         """Ask the loop to end (safe shutdown follows)."""
         self._stop.set()

@@ -140,11 +140,17 @@ def run_learners(learners: Learners, episodes: int, track: str, seed: int, cfg: 
 
 
 @torch.no_grad()
-def validate(policy, track: str = "validation", max_steps: int = 200, seed: int = 0, batch: int = 1) -> dict:
-    """Run ``policy(td) -> angle [B] (rad)`` greedily from the exact start; accumulated reward and path."""
+def validate(policy, track: str = "validation", max_steps: int = 200, seed: int = 0, batch: int = 1, env=None) -> dict:
+    """Run ``policy(td) -> angle [B] (rad)`` greedily from the exact start; accumulated reward and path.
+
+    ``env``: a ready env to run instead (e.g. wrapped in the transforms a TorchRL policy needs);
+    by default a float64 :class:`~envs.tasks.pipeline.PipelineEnv` on ``track``.
+    """
     from envs.tasks.pipeline import PipelineEnv
 
-    env = PipelineEnv([batch], track=track, max_steps=max_steps, start_noise=0.0, seed=seed, dtype=torch.float64)
+    if env is None:
+        env = PipelineEnv([batch], track=track, max_steps=max_steps, start_noise=0.0, seed=seed, dtype=torch.float64)
+    batch = env.batch_size[0]
     td = env.reset()
     total = torch.zeros(batch, dtype=torch.float64)
     path = [td["state"][:, 0:2].clone()]
@@ -153,7 +159,7 @@ def validate(policy, track: str = "validation", max_steps: int = 200, seed: int 
     steps = torch.zeros(batch, dtype=torch.long)
     reached = torch.zeros(batch, dtype=torch.bool)
     for _ in range(max_steps):
-        td["action"] = (policy(td) / HALF_PI).clamp(-1, 1).reshape(batch, 1).to(torch.float64)
+        td["action"] = (policy(td) / HALF_PI).clamp(-1, 1).reshape(batch, 1).to(td["observation"].dtype)
         nxt = env.step(td)["next"]
         r = nxt["reward"].squeeze(-1)
         total += torch.where(alive, r, torch.zeros_like(r))
@@ -242,23 +248,9 @@ def _ppo_validation(out: Path, frames: int, seed: int, progress: bool) -> dict:
     _, actor, loc, scale = load_run(run)
     env = TransformedEnv(PipelineEnv([1], track="validation", max_steps=200, start_noise=0.0, seed=seed),
                          ObservationNorm(loc=loc, scale=scale, in_keys=["observation"], standard_normal=True))
-
-    # the validation helper drives a float64 env; run PPO's actor through its own (float32) transformed env
-    td = env.reset()
-    total, lost, steps, path = 0.0, 0, 0, [td["state"][0, 0:2].tolist()]
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(200):
-            td = actor(td)
-            nxt = env.step(td)["next"]
-            total += float(nxt["reward"])
-            lost += int(nxt["lost"])
-            steps += 1
-            path.append(nxt["state"][0, 0:2].tolist())
-            td = nxt
-            if bool(nxt["done"]):
-                break
-    return {"accumulated_reward": [total], "lost_steps": [lost], "decisions": [steps], "path": [path],
-            "train_time_s": metrics.get("train_time_s"), "frames": metrics.get("frames"),
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        result = validate(lambda td: actor(td.clone())["action"].squeeze(-1) * HALF_PI, env=env)
+    return {**result, "train_time_s": metrics.get("train_time_s"), "frames": metrics.get("frames"),
             "train_eval_success_rate": metrics.get("success_rate")}
 
 

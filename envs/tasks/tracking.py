@@ -120,11 +120,7 @@ class TrackingEnv(EnvBase):
         self.ref_len = torch.tensor([len(p) for p in paths], device=self.device)
         padded = torch.stack([torch.cat((p, p[-1:].expand(N - len(p), 4))) for p in paths]).to(self.device, dtype)
         # the reference in the model's frame (the 4-DOF model's z is up)
-        flat = padded.reshape(-1, 4)
-        zero = torch.zeros(flat.shape[0], 3, device=self.device, dtype=dtype)
-        euler = torch.cat((zero[:, :2], flat[:, 3:4]), -1)
-        s = model.state_from_navigation(flat[:, 0:3], zero, euler, zero)
-        self.ref_pos = model.position(s).reshape(batch_size[0], N, 3)
+        self.ref_pos = model.pose_from_ned(padded[..., 0:3], padded[..., 3])[..., 0:3]
         self.ref_ned = padded[..., 0:3]  # the same reference in NED (for plots and logs)
         self.ref_yaw = padded[..., 3]
         self.max_steps = int(max_steps) if max_steps is not None else int(math.ceil(float(self.ref_len.max()) * spacing / 0.1 / model.dt))

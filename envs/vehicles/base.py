@@ -85,6 +85,13 @@ class VehicleModel(abc.ABC):
         and ``ATTITUDE``. The inverse of :meth:`navigation`.
         """
 
+    def pose_from_ned(self, position_ned: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+        """``[..., 4]`` = model-frame position and yaw of NED points ``[..., 3]`` with headings ``[...]`` (goals, references)."""
+        zero = torch.zeros_like(position_ned)
+        euler = torch.cat((zero[..., :2], yaw.unsqueeze(-1)), -1)
+        state = self.state_from_navigation(position_ned, zero, euler, zero)
+        return torch.cat((self.position(state), yaw.unsqueeze(-1)), -1)
+
     @abc.abstractmethod
     def navigation(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
         """``{"position_ned", "velocity_ned", "euler", "body_rates"}`` (each ``[..., 3]``) of a state."""
