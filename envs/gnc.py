@@ -21,6 +21,9 @@ __all__ = [
     "ssa",
     "skew",
     "quat_multiply",
+    "quat_conjugate",
+    "quat_from_axis_angle",
+    "quat_to_rotvec",
     "quat_to_rotmat",
     "quat_to_euler",
     "euler_to_quat",
@@ -82,6 +85,31 @@ def quat_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         ),
         -1,
     )
+
+
+def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
+    """``q*`` of ``[..., 4]`` quaternions: the inverse rotation of a unit quaternion."""
+    return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_from_axis_angle(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Unit quaternion ``[..., 4]`` of a rotation by ``angle [...]`` (rad) about the unit ``axis [..., 3]``."""
+    half = 0.5 * angle.unsqueeze(-1)
+    return torch.cat((torch.cos(half), axis * torch.sin(half)), -1)
+
+
+def quat_to_rotvec(q: torch.Tensor) -> torch.Tensor:
+    """Rotation vector ``θ n`` ``[..., 3]`` (rad, ``θ ∈ [0, π]``) of a unit quaternion ``[..., 4]``.
+
+    The logarithmic map taken on the shortest rotation (``q`` and ``−q`` give
+    the same vector); near ``θ = 0`` it tends smoothly to ``2 q_v``.
+    """
+    q = torch.where(q[..., :1] < 0, -q, q)
+    w, v = q[..., 0], q[..., 1:]
+    s = v.norm(dim=-1)
+    angle = 2.0 * torch.atan2(s, w)
+    scale = torch.where(s > 1e-6, angle / s.clamp_min(1e-6), 2.0 / w.clamp_min(1e-6))
+    return v * scale.unsqueeze(-1)
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 
 import torch
 
+from .tasks.hydrobatics import HydrobaticsEnv
 from .tasks.pipeline import PipelineEnv
 from .tasks.tracking import TrackingEnv
 from .tasks.waypoint import WaypointEnv
@@ -37,6 +38,7 @@ TASKS: dict[str, Callable[..., object]] = {
     "waypoint": WaypointEnv,
     "pipeline": PipelineEnv,
     "tracking": TrackingEnv,
+    "hydrobatics": HydrobaticsEnv,
 }
 #: tasks tied to one vehicle of their own (not a :data:`MODELS` entry); options go to the task
 OWN_MODEL_TASKS = {"pipeline": "auv_3dof"}

@@ -17,7 +17,7 @@ from torch import nn
 from envs.gnc import ssa
 from envs.vehicles.base import VehicleModel
 
-__all__ = ["ReportPID", "LOSTracker", "make_baseline", "BASELINES"]
+__all__ = ["ReportPID", "LOSTracker", "AttitudePD", "make_baseline", "BASELINES"]
 
 
 class ReportPIDCore(nn.Module):
@@ -105,8 +105,52 @@ def LOSTracker(model: VehicleModel, **gains) -> TensorDictModule:
     return TensorDictModule(LOSTrackerCore(model, **gains), in_keys=["observation"], out_keys=["action"])
 
 
+class AttitudePDCore(nn.Module):
+    """Quaternion-error PD attitude control plus body-frame PD position hold (our hydrobatics baseline).
+
+    Reads the hydrobatics env's observation (:class:`envs.tasks.hydrobatics.HydrobaticsEnv`,
+    all body frame): the attitude error one decision ahead ``e₁`` (3:6), the
+    reference rate ``ω_ref`` (9:12), the hold point ``Δp`` (12:15), and the
+    motion features ``v`` (15:18), ``ω`` (18:21). Pilot axes of the Heavy
+    frame (forward, lateral, throttle, yaw, roll, pitch)::
+
+        [roll, pitch, yaw] = K_a e₁ + K_ω (ω_ref − ω) + f |f|,   f = ω_ref / ω_max
+        [forward, lateral, −throttle] = K_p Δp − K_v v
+
+    (throttle + is up, i.e. −z body). ``ω_max`` is the model's top rate per
+    axis with full stick (4.6, 4.6, 3.9 rad/s, measured on the model); the
+    feed-forward ``f|f|`` holds the reference rate against the quadratic
+    damping that dominates at these rates. Gains from a grid over 3 rad/s
+    rolls and spins in ±0.3 m/s currents (success first, then drift):
+    ``K_a = 3, K_ω = 0.3, K_p = 4, K_v = 2``; a larger ``K_ω`` (0.6) fails
+    3-22 % of the rolls (ends tilted).
+    """
+
+    def __init__(self, model: VehicleModel, k_att: float = 3.0, k_rate: float = 0.3, k_pos: float = 4.0, k_vel: float = 2.0,
+                 max_rate: tuple[float, float, float] = (4.6, 4.6, 3.9)):
+        super().__init__()
+        if tuple(model.action_names) != ("forward", "lateral", "throttle", "yaw", "roll", "pitch"):
+            raise ValueError("AttitudePD drives the Heavy frame's six pilot axes (bluerov2_6dof, frame='vectored_6dof', "
+                             f"action_mode='pilot'), not {model.action_names}")
+        self.k_att, self.k_rate, self.k_pos, self.k_vel = k_att, k_rate, k_pos, k_vel
+        self.register_buffer("max_rate", torch.tensor(max_rate))
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        e1, w_ref = observation[..., 3:6], observation[..., 9:12]
+        dp, v, w = observation[..., 12:15], observation[..., 15:18], observation[..., 18:21]
+        ff = w_ref / self.max_rate.to(w_ref)
+        rpy = self.k_att * e1 + self.k_rate * (w_ref - w) + ff * ff.abs()
+        f = self.k_pos * dp - self.k_vel * v
+        return torch.stack((f[..., 0], f[..., 1], -f[..., 2], rpy[..., 2], rpy[..., 0], rpy[..., 1]), -1).clamp(-1.0, 1.0)
+
+
+def AttitudePD(model: VehicleModel, **gains) -> TensorDictModule:
+    """The hydrobatics baseline as a TorchRL policy module (hydrobatics env only)."""
+    return TensorDictModule(AttitudePDCore(model, **gains), in_keys=["observation"], out_keys=["action"])
+
+
 #: baseline name -> factory(model) -> TensorDictModule
-BASELINES = {"report_pid": ReportPID, "los": LOSTracker}
+BASELINES = {"report_pid": ReportPID, "los": LOSTracker, "attitude_pd": AttitudePD}
 
 
 def make_baseline(name: str, model: VehicleModel) -> TensorDictModule:

@@ -44,7 +44,7 @@ def _check(name: str, value, lo=None, hi=None, integer=False):
 class EnvConfig:
     """Task and vehicle."""
 
-    task: Literal["waypoint", "pipeline", "tracking"] = "waypoint"
+    task: Literal["waypoint", "pipeline", "tracking", "hydrobatics"] = "waypoint"
     """task name (envs.list_tasks())"""
     model: Literal["bluerov2_4dof", "bluerov2_6dof", "auv_3dof"] = "bluerov2_4dof"
     """vehicle model (envs.list_models()); the pipeline task flies the paper's auv_3dof"""
@@ -62,10 +62,16 @@ class EnvConfig:
     """pipeline task only: track name(s), comma-separated, cycled over the batch (default 'analysis')"""
     shapes: Optional[str] = None
     """tracking task only: trajectory shape(s), comma-separated, cycled over the batch (default 'line')"""
+    manoeuvres: Optional[str] = None
+    """hydrobatics task only: manoeuvre(s) from roll, pitch, yaw, comma-separated, cycled over the batch (default 'roll,yaw')"""
+    rate_range: Optional[tuple[float, float]] = None
+    """hydrobatics task only: low and high peak rate of the 360° reference (rad/s; default 2 3.5)"""
+    action_mode: Optional[Literal["pilot", "thrusters"]] = None
+    """6-DOF only: 'pilot' (ArduSub's pilot axes through its mixer, default) or 'thrusters' (one output per thruster)"""
     current_max: float = 0.0
-    """tracking task, 6-DOF: random horizontal current per element, up to this (m/s)"""
+    """tracking and hydrobatics tasks, 6-DOF: random horizontal current per element, up to this (m/s)"""
     randomise: float = 0.0
-    """tracking task: domain randomisation of mass/damping/thrust, ± this fraction"""
+    """tracking and hydrobatics tasks: domain randomisation of mass/damping/thrust, ± this fraction"""
     device: str = "cpu"
     """torch device of the env, e.g. cpu or cuda"""
 
@@ -75,9 +81,13 @@ class EnvConfig:
         if self.model == "bluerov2_6dof":
             if self.disturbance is not None:
                 raise ValueError("--disturbance applies to bluerov2_4dof only")
-            return {"frame": self.frame or "vectored"}
-        if self.frame is not None:
-            raise ValueError(f"--frame applies to bluerov2_6dof only, not {self.model}")
+            if self.task == "hydrobatics" and self.frame not in (None, "vectored_6dof"):
+                raise ValueError("the hydrobatics task flies the Heavy frame (--frame vectored_6dof)")
+            frame = "vectored_6dof" if self.task == "hydrobatics" else (self.frame or "vectored")
+            return {"frame": frame, **({"action_mode": self.action_mode} if self.action_mode else {})}
+        for flag, value in (("--frame", self.frame), ("--action-mode", self.action_mode)):
+            if value is not None:
+                raise ValueError(f"{flag} applies to bluerov2_6dof only, not {self.model}")
         return {"disturbance": True if self.disturbance is None else self.disturbance}
 
     def make(self, batch_size: int, seed: int):
@@ -97,12 +107,26 @@ class EnvConfig:
             raise ValueError(f"task {self.task!r} with model {self.model!r}: the pipeline task flies auv_3dof (--model auv_3dof), "
                              "the waypoint task a BlueROV2 model")
         if self.task == "pipeline":
-            if self.frame is not None or self.disturbance is not None or self.reward is not None or self.estimate:
-                raise ValueError("--frame, --disturbance, --reward and --estimate do not apply to the pipeline task")
+            if (self.frame is not None or self.disturbance is not None or self.reward is not None or self.estimate
+                    or self.action_mode is not None):
+                raise ValueError("--frame, --action-mode, --disturbance, --reward and --estimate do not apply to the pipeline task")
             return envs.make("pipeline", batch_size=[int(batch_size)], device=self.device, seed=seed,
                              track=(self.track or "analysis").split(","))
         if self.track is not None:
             raise ValueError("--track applies to the pipeline task only")
+        hydro = {"manoeuvres": self.manoeuvres, "rate_range": self.rate_range}
+        if self.task == "hydrobatics":
+            if self.model != "bluerov2_6dof":
+                raise ValueError("the hydrobatics task flies the Heavy BlueROV2: --model bluerov2_6dof")
+            if self.estimate or self.reward is not None or self.shapes is not None:
+                raise ValueError("--estimate, --reward and --shapes do not apply to the hydrobatics task")
+            return envs.make("hydrobatics", model=self.model, batch_size=[int(batch_size)], device=self.device, seed=seed,
+                             current_max=self.current_max, randomise=self.randomise,
+                             **({"manoeuvres": self.manoeuvres.split(",")} if self.manoeuvres else {}),
+                             **({"rate_range": tuple(self.rate_range)} if self.rate_range is not None else {}),
+                             **self.model_options())
+        if any(v is not None for v in hydro.values()):
+            raise ValueError("--manoeuvres and --rate-range apply to the hydrobatics task only")
         if self.task == "tracking":
             if self.estimate or self.reward is not None:
                 raise ValueError("--estimate and --reward do not apply to the tracking task")
@@ -110,7 +134,7 @@ class EnvConfig:
                              shapes=(self.shapes or "line").split(","), current_max=self.current_max,
                              randomise=self.randomise, **self.model_options())
         if self.shapes is not None or self.current_max or self.randomise:
-            raise ValueError("--shapes, --current-max and --randomise apply to the tracking task only")
+            raise ValueError("--shapes, --current-max and --randomise apply to the tracking and hydrobatics tasks only")
         extra = {"estimate": True} if self.estimate else {}
         return envs.make(
             self.task, model=self.model, batch_size=[int(batch_size)], device=self.device,

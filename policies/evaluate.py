@@ -13,7 +13,7 @@ import time
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["run_episodes", "episode_metrics", "evaluate", "tracking_metrics"]
+__all__ = ["run_episodes", "episode_metrics", "evaluate", "tracking_metrics", "hydrobatics_metrics"]
 
 
 @torch.no_grad()
@@ -97,4 +97,66 @@ def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor, dt: float |
         out["heading_rms_rad"] = round(float(((he**2 * alive).sum(-1) / alive.sum(-1)).sqrt().mean()), 4)
     if dt is not None:
         out["time_s"] = round(out["mean_length"] * dt, 2)
+    return out
+
+
+def hydrobatics_metrics(rollout: TensorDictBase, env) -> dict:
+    """Per-manoeuvre figures of a ``[B, T]`` rollout of :class:`envs.tasks.hydrobatics.HydrobaticsEnv`.
+
+    For each manoeuvre name of ``env`` (a dict of them): ``episodes``,
+    ``success_rate`` (the env's test: a full revolution within 10°, level
+    and on the start heading within 10°, drift never above the limit),
+    ``twist_end_deg`` (mean, min, max of the final rotation about the axis),
+    ``tilt_end_deg`` and ``heading_end_deg`` (mean and max of the final
+    |value|), ``drift_max_m`` (mean and max over episodes of each episode's
+    largest drift), ``drift_end_m`` (mean), ``attitude_error_max_deg``
+    (mean of each episode's largest reference error), ``time_s`` (mean time
+    until the revolution is done: twist within 10° of ±360° and tilt within
+    10° of level, over the episodes that get there) and ``reference_s``
+    (mean duration of the commanded revolution, 2π/ω + ramp).
+    """
+    import math
+
+    done = rollout["next", "done"].squeeze(-1)
+    B, T = done.shape
+    first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
+    at = first.unsqueeze(-1)
+    alive = torch.arange(T, device=done.device).expand(B, T) <= at
+
+    def series(key):
+        return rollout["next", key].squeeze(-1).detach().double()
+
+    def last(key):
+        return series(key).gather(1, at).squeeze(-1)
+
+    twist, tilt = series("twist"), series("tilt")
+    sign = torch.sign(rollout["rate"][:, 0, 0].double())
+    tol = math.radians(10.0)
+    complete = ((twist - sign.unsqueeze(-1) * 2 * math.pi).abs() <= tol) & (tilt <= tol) & alive
+    reached = complete.any(-1)
+    t_done = (complete.double().argmax(-1) + 1).double() * env.model.dt
+    rate = rollout["rate"][:, 0, 0].double().abs()
+    reference = 2 * math.pi / rate + env.ramp_s
+    drift_max = last("drift_max")
+    err_max = torch.where(alive, series("attitude_error"), torch.zeros_like(twist)).max(-1).values
+    success = rollout["next", "success"].squeeze(-1).gather(1, at).squeeze(-1)
+    deg = math.degrees
+    out = {}
+    for name in dict.fromkeys(env.manoeuvre_names):
+        sel = torch.tensor([n == name for n in env.manoeuvre_names], device=done.device)
+        tw = last("twist")[sel].abs()
+        out[name] = {
+            "episodes": int(sel.sum()),
+            "success_rate": round(float(success[sel].double().mean()), 4),
+            "twist_end_deg": {"mean": round(deg(float(tw.mean())), 2), "min": round(deg(float(tw.min())), 2),
+                              "max": round(deg(float(tw.max())), 2)},
+            "tilt_end_deg": {"mean": round(deg(float(last("tilt")[sel].mean())), 2), "max": round(deg(float(last("tilt")[sel].max())), 2)},
+            "heading_end_deg": {"mean": round(deg(float(last("heading")[sel].abs().mean())), 2),
+                                "max": round(deg(float(last("heading")[sel].abs().max())), 2)},
+            "drift_max_m": {"mean": round(float(drift_max[sel].mean()), 4), "max": round(float(drift_max[sel].max()), 4)},
+            "drift_end_m": round(float(last("drift")[sel].mean()), 4),
+            "attitude_error_max_deg": round(deg(float(err_max[sel].mean())), 2),
+            "time_s": round(float(t_done[sel & reached].mean()), 2) if bool((sel & reached).any()) else None,
+            "reference_s": round(float(reference[sel].mean()), 2),
+        }
     return out

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-__all__ = ["plot_waypoint_trajectories", "plot_learning_curve"]
+__all__ = ["plot_waypoint_trajectories", "plot_learning_curve", "plot_tracking", "plot_hydrobatics"]
 
 
 def _save(fig, path: Path) -> Path:
@@ -117,3 +117,56 @@ def plot_tracking(shapes: dict, out: Path, title: str = "") -> Path:
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return Path(out)
+
+
+def plot_hydrobatics(manoeuvres: dict, out: Path, title: str = "", limit_m: float = 0.5) -> Path:
+    """One row per manoeuvre: revolution, attitude, drift vs time, and a 3-D filmstrip of the policy's attitude.
+
+    ``manoeuvres[name] = {controller: {"t": [T] s, "twist": [T] rad, "reference": [T] rad,
+    "tilt": [T] rad, "attitude_error": [T] rad, "drift": [T] m, "rotmat": [T, 3, 3] body->NED}}``.
+    The filmstrip draws the body axes (x forward red, y starboard green, z down
+    blue) of the first controller every 0.3 s, spaced along the time axis.
+    """
+    import numpy as np
+
+    n = len(manoeuvres)
+    fig = plt.figure(figsize=(20, 3.8 * n))
+    grid = fig.add_gridspec(n, 4, width_ratios=[1, 1, 1, 1.6])
+    colours = {"policy": "tab:blue", "attitude_pd": "tab:orange"}
+    for i, (name, runs) in enumerate(manoeuvres.items()):
+        axes = [fig.add_subplot(grid[i, k]) for k in range(3)]
+        for ctrl, d in runs.items():
+            c = colours.get(ctrl)
+            axes[0].plot(d["t"], np.degrees(d["twist"]), color=c, label=ctrl)
+            axes[1].plot(d["t"], np.degrees(d["tilt"]), color=c, label=f"{ctrl}: tilt")
+            axes[1].plot(d["t"], np.degrees(d["attitude_error"]), color=c, ls=":", label=f"{ctrl}: reference error")
+            axes[2].plot(d["t"], d["drift"], color=c, label=ctrl)
+        first = next(iter(runs.values()))
+        axes[0].plot(first["t"], np.degrees(first["reference"]), "k--", lw=1, label="reference")
+        axes[0].set_ylabel(f"{name}: rotation about the axis (°)")
+        axes[1].set_ylabel("angle (°)")
+        axes[2].axhline(limit_m, color="r", lw=0.8, ls="--", label=f"{limit_m} m limit")
+        axes[2].set_ylabel("position drift (m)")
+        for ax in axes:
+            ax.set_xlabel("time (s)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        film = fig.add_subplot(grid[i, 3], projection="3d")
+        d = first
+        step = max(1, int(round(0.3 / max(float(d["t"][1] - d["t"][0]), 1e-6)))) if len(d["t"]) > 1 else 1
+        for k in range(0, len(d["t"]), step):
+            R = d["rotmat"][k]
+            origin = np.array([0.0, float(d["t"][k]), 0.0])  # spaced along "east" by time
+            for j, col in enumerate(("r", "g", "b")):
+                tip = origin + 0.35 * R[:, j]
+                film.plot([origin[1], tip[1]], [origin[0], tip[0]], [origin[2], tip[2]], color=col, lw=1.5)
+        film.set_xlabel("time (s) →")
+        film.set_ylabel("north")
+        film.set_zlabel("down")
+        film.invert_zaxis()
+        film.set_title(f"{next(iter(runs))}: body axes every {step * (float(d['t'][1] - d['t'][0]) if len(d['t']) > 1 else 0):.1f} s",
+                       fontsize=8)
+        film.set_box_aspect((max(float(d["t"][-1]), 1.0), 0.8, 0.8), zoom=1.25)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, Path(out))

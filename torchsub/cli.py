@@ -108,7 +108,7 @@ def rollout_cmd(
 
 
 def train_cmd(
-    task: tyro.conf.Positional[Literal["waypoint", "pipeline", "tracking"]],
+    task: tyro.conf.Positional[Literal["waypoint", "pipeline", "tracking", "hydrobatics"]],
     out: Path,
     cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig(),
     resume: bool = False,
@@ -139,11 +139,14 @@ def eval_cmd(
     run: tyro.conf.Positional[Path],
     episodes: int = 1000,
     seed: int = 12345,
-    baselines: tuple[Literal["report_pid", "los"], ...] = (),
+    baselines: tuple[Literal["report_pid", "los", "attitude_pd"], ...] = (),
     preset: Optional[Literal["report", "report_code"]] = None,
     estimate: bool = False,
     shapes: Optional[str] = None,
     trajectory: Optional[Literal["helix", "lemniscate", "square", "line"]] = None,
+    manoeuvres: Optional[str] = None,
+    rate: Optional[float] = None,
+    current_max: Optional[float] = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     threads: int = 1,
 ) -> None:
@@ -153,12 +156,16 @@ def eval_cmd(
         run: a run directory written by `torchsub train`, or a policy file written by `torchsub export` (.pt or its .json).
         episodes: number of evaluation episodes.
         seed: env seed: the same seed gives the same goals (and disturbances) to every controller.
-        baselines: classic controllers to evaluate on the same episodes ('los' on the tracking task only).
+        baselines: classic controllers to evaluate on the same episodes ('los' on the tracking task only,
+            'attitude_pd' on the hydrobatics task only).
         preset: evaluate on another goal preset than the run was trained on.
         estimate: observe a navigation filter's estimate (simulated IMU, depth, USBL) instead of the true state.
         shapes: tracking runs: evaluate on these trajectory shapes (comma-separated) instead of the trained ones.
         trajectory: tracking runs: one shape; prints {"trajectory", "controllers": {policy, los, report_pid}} with
             completion, cross-track RMS and max, heading RMS and time for each, on the same episodes.
+        manoeuvres: hydrobatics runs: evaluate these manoeuvres (comma-separated from roll, pitch, yaw).
+        rate: hydrobatics runs: fix the reference's peak rate (rad/s) instead of the trained range.
+        current_max: tracking and hydrobatics runs: evaluate in currents up to this (m/s) instead of the trained ones.
         json_output: print one JSON object (otherwise a short summary).
         threads: torch CPU threads.
     """
@@ -177,7 +184,13 @@ def eval_cmd(
         if shapes is not None:
             raise ValueError("give --trajectory or --shapes, not both")
         shapes, baselines = trajectory, tuple(dict.fromkeys((*baselines, "los", "report_pid")))
-    overrides = {k: v for k, v in (("preset", preset), ("estimate", estimate or None), ("shapes", shapes)) if v is not None}
+    if rate is not None:
+        if not (isinstance(rate, (int, float)) and rate > 0):
+            raise ValueError(f"--rate must be a positive rate in rad/s, got {rate!r}")
+        rate = (float(rate), float(rate))
+    overrides = {k: v for k, v in (("preset", preset), ("estimate", estimate or None), ("shapes", shapes),
+                                   ("manoeuvres", manoeuvres), ("rate_range", rate), ("current_max", current_max))
+                 if v is not None}
     if run.is_file():  # an exported policy: normalisation is inside it, the env is the manifest's
         env_cfg, policy, manifest = _exported_policy(run)
         env_cfg = dataclasses.replace(env_cfg, **overrides)
@@ -199,6 +212,10 @@ def eval_cmd(
             track = tracking_metrics(rollout, base.ref_len, base.model.dt)
             track.pop("per_episode")
             out.update({k: v for k, v in track.items() if k not in out})
+        if env_cfg.task == "hydrobatics":  # per-manoeuvre revolution, level, drift and time figures
+            from policies.evaluate import hydrobatics_metrics
+
+            out["manoeuvres"] = hydrobatics_metrics(rollout, getattr(e, "base_env", e))
         return out
 
     with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -271,6 +288,9 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
     if cfg.env.task == "tracking":
         print(json.dumps(_plot_tracking_run(run, cfg, actor, loc, scale, seed), indent=2))
         return
+    if cfg.env.task == "hydrobatics":
+        print(json.dumps(_plot_hydrobatics_run(run, cfg, actor, loc, scale, seed), indent=2))
+        return
     if cfg.env.task != "waypoint":  # pipeline runs: the learning curve here, their paths in `torchsub paper`
         rows = read_progress(run / "progress.csv")
         if not rows:
@@ -289,32 +309,42 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
     print(json.dumps(paths, indent=2))
 
 
+def _one_episode(cfg, controller: str, seed: int, actor, loc, scale):
+    """One deterministic episode of ``controller`` ('policy' or a baseline name) on ``cfg``'s env: ``(rollout, base env, length)``."""
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from policies.evaluate import run_episodes
+    from policies.train import build_env
+
+    if controller == "policy":
+        env = build_env(cfg, 1, seed, loc, scale, train=False)
+        base, pol = env.base_env, actor
+    else:
+        env = base = cfg.env.make(1, seed)
+        pol = _baseline_policy(controller, env)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        r = run_episodes(env, pol)
+    done = r["next", "done"][0, :, 0]
+    end = int(done.float().argmax()) + 1 if bool(done.any()) else done.shape[0]
+    return r, base, end
+
+
 def _plot_tracking_run(run: Path, cfg, actor, loc, scale, seed: int) -> dict:
     """One episode per shape for the policy and both classic trackers -> tracking.png (+ the learning curve)."""
     import dataclasses
 
     import torch
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from policies.evaluate import run_episodes
     from policies.plots import plot_learning_curve, plot_tracking
-    from policies.train import build_env, read_progress
+    from policies.train import read_progress
 
     shapes = {}
     for shape in ("line", "square", "lemniscate", "helix"):
         c = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, shapes=shape))
         paths = {}
         for name in ("policy", "los", "report_pid"):
-            if name == "policy":
-                env = build_env(c, 1, seed, loc, scale, train=False)
-                base, pol = env.base_env, actor
-            else:
-                env = base = c.env.make(1, seed)
-                pol = _baseline_policy(name, env)
-            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                r = run_episodes(env, pol)
-            done = r["next", "done"][0, :, 0]
-            end = int(done.float().argmax()) + 1 if bool(done.any()) else done.shape[0]
+            r, base, end = _one_episode(c, name, seed, actor, loc, scale)
             states = torch.cat((r["state"][0, :1], r["next", "state"][0, :end]))
             paths[name] = base.model.navigation(states)["position_ned"].numpy()
         ref = base.ref_ned[0, : int(base.ref_len[0])].numpy()
@@ -324,6 +354,37 @@ def _plot_tracking_run(run: Path, cfg, actor, loc, scale, seed: int) -> dict:
     rows = read_progress(run / "progress.csv")
     if rows:
         out["learning_curve"] = str(plot_learning_curve(rows, run / "learning_curve.png", title=f"{cfg.algo} tracking"))
+    return out
+
+
+def _plot_hydrobatics_run(run: Path, cfg, actor, loc, scale, seed: int) -> dict:
+    """One episode per manoeuvre for the policy and the attitude PD (pilot axes only) -> hydrobatics.png."""
+    import dataclasses
+
+    from envs.gnc import quat_to_rotmat
+    from policies.plots import plot_hydrobatics, plot_learning_curve
+    from policies.train import read_progress
+
+    names = (cfg.env.manoeuvres or "roll,yaw").split(",")
+    controllers = ["policy"] + (["attitude_pd"] if (cfg.env.action_mode or "pilot") == "pilot" else [])
+    panels = {}
+    for name in names:
+        c = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, manoeuvres=name))
+        panels[name] = {}
+        for ctrl in controllers:
+            r, base, end = _one_episode(c, ctrl, seed, actor, loc, scale)
+            nxt = r["next"][0, :end]
+            t = (nxt["step_count"][:, 0].double() * base.model.dt)
+            theta, _ = base.reference(t.to(base.dtype_), r["rate"][0, :end, 0])
+            panels[name][ctrl] = {"t": t.numpy(), "twist": nxt["twist"][:, 0].numpy(), "reference": theta.numpy(),
+                                  "tilt": nxt["tilt"][:, 0].numpy(), "attitude_error": nxt["attitude_error"][:, 0].numpy(),
+                                  "drift": nxt["drift"][:, 0].numpy(), "rotmat": quat_to_rotmat(nxt["state"][:, 3:7]).numpy()}
+    out = {"hydrobatics": str(plot_hydrobatics(panels, run / "hydrobatics.png", title=f"{cfg.algo} hydrobatics, Heavy BlueROV2 "
+                                               f"({cfg.env.action_mode or 'pilot'} actions, current ±{cfg.env.current_max} m/s, "
+                                               f"±{cfg.env.randomise:.0%} parameters)"))}
+    rows = read_progress(run / "progress.csv")
+    if rows:
+        out["learning_curve"] = str(plot_learning_curve(rows, run / "learning_curve.png", title=f"{cfg.algo} hydrobatics"))
     return out
 
 

@@ -50,10 +50,8 @@ from typing import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase
 
-from ._specs import done_spec, generator
+from ._specs import SeededTaskEnv
 
 from ..gnc import ssa
 from ..trajectories import SHAPES, trajectory
@@ -61,11 +59,7 @@ from ..vehicles.base import VehicleModel, sanitize_action
 
 __all__ = ["TrackingEnv"]
 
-_SCALED = {"bluerov2_6dof": ("mass", "linear_damping", "quadratic_damping", "thrust_scale"),
-           "bluerov2_4dof": ("lin", "quad", "gain")}
-
-
-class TrackingEnv(EnvBase):
+class TrackingEnv(SeededTaskEnv):
     """Batched trajectory tracking (module docstring).
 
     Args:
@@ -136,39 +130,8 @@ class TrackingEnv(EnvBase):
         return 3 * len(self.lookahead) + 1 + len(self.model.motion_feature_names)
 
     def _make_specs(self):
-        B, dev, dt = self.batch_size, self.device, self.dtype_
-
-        def unb(*shape, dtype=dt):
-            return Unbounded(shape=(*B, *shape), device=dev, dtype=dtype)
-
-        def from_td(td):
-            return Composite({k: from_td(v) if isinstance(v, TensorDictBase) else Unbounded(shape=v.shape, dtype=v.dtype, device=dev)
-                              for k, v in td.items()}, shape=td.shape, device=dev)
-
-        def state():  # fresh spec objects for each Composite (a spec may belong to one graph only)
-            return dict(state=unb(self.model.state_dim), progress=unb(1, dtype=torch.int64), cross_track=unb(1), goal=unb(4),
-                        heading_error=unb(1),
-                        step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64, device=dev),
-                        params=from_td(self.params))
-
-        self.observation_spec = Composite(observation=unb(self.observation_dim), success=unb(1, dtype=torch.bool),
-                                          success_position=unb(1, dtype=torch.bool), **state(), shape=B, device=dev)
-        self.state_spec = Composite(**state(), shape=B, device=dev)
-        self.action_spec = Bounded(-1.0, 1.0, shape=(*B, self.model.action_dim), dtype=dt, device=dev)
-        self.reward_spec = unb(1)
-        self.done_spec = done_spec(B, dev)
-
-    def _set_seed(self, seed):
-        self.rng = generator(self.device, seed)
-
-    def rng_state(self) -> dict:
-        """The generator state and the current per-element parameters (for exact checkpoint/resume)."""
-        return {"reset": self.rng.get_state(), "params": self.params.clone()}
-
-    def set_rng_state(self, state: dict) -> None:
-        self.rng.set_state(state["reset"])
-        if "params" in state:
-            self.params.update_(state["params"])
+        u = self._unbounded
+        super()._make_specs(lambda: dict(progress=u(1, dtype=torch.int64), cross_track=u(1), goal=u(4), heading_error=u(1)))
 
     # ------------------------------------------------------------------ geometry
     def _gather(self, t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -213,21 +176,8 @@ class TrackingEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         B, dev, dt = self.batch_size[0], self.device, self.dtype_
 
-        def u(lo, hi, *shape):
-            return lo + (hi - lo) * torch.rand((B, *shape), generator=self.rng, device=dev, dtype=dt)
-
-        params = self.base_params.clone()
-        if self.randomise:
-            for k in _SCALED.get(self.model.name, ()):
-                v = params[k]
-                params[k] = v * u(1 - self.randomise, 1 + self.randomise, *v.shape[1:])
-        if self.current_max and "current" in params.keys():
-            params["current"] = torch.cat((u(-self.current_max, self.current_max, 2), torch.zeros(B, 1, device=dev, dtype=dt)), -1)
-        mask = tensordict.get("_reset", None) if tensordict is not None else None
-        mask = torch.ones(B, dtype=torch.bool, device=dev) if mask is None else mask.reshape(B)
-        for k in params.keys(include_nested=True, leaves_only=True):  # only the elements being reset
-            new, old = params[k], self.params[k]
-            old.copy_(torch.where(mask.reshape(B, *([1] * (new.dim() - 1))), new, old))
+        u = self._uniform
+        self._redraw_params(tensordict)
         yaw = self.ref_yaw[:, 0] + u(-0.2, 0.2)
         n_vel = len(self.model.motion_feature_names) if self.model.name == "bluerov2_4dof" else 6
         velocity = u(-self.init_speed, self.init_speed, n_vel)

@@ -1,0 +1,263 @@
+"""Hydrobatics (SPEC B's stated aim): a full 360° roll, pitch loop or yaw spin in place, batched TorchRL env.
+
+Description
+    The Heavy BlueROV2 (:class:`~envs.vehicles.bluerov2_6dof.BlueROV2_6DOF`,
+    ``frame="vectored_6dof"``, 8 thrusters: the only frame whose allocation
+    reaches all six axes) starts near level at rest and must turn one full
+    revolution about one body axis (``roll``: the barrel roll; ``pitch``: a
+    loop; ``yaw``: a spin) while holding its position, then come back level
+    and stay there. Each element's manoeuvre is fixed (cycled from
+    ``manoeuvres``); its direction (±) and peak rate are drawn at every reset.
+    Actions are the model's: 6 pilot axes (ArduSub's Heavy-frame mixer, what
+    ``MANUAL_CONTROL`` with its roll/pitch extensions drives) or 8 raw
+    thruster outputs (``action_mode="thrusters"``).
+
+Reference (the manoeuvre command, like a pilot's stick)
+    ``q_ref(t) = q_L ⊗ exp(½ θ_ref(t) n)`` with ``q_L`` level at the start heading,
+    ``n`` the manoeuvre's body axis, and ``θ_ref`` a trapezoidal profile:
+    rate ramps to ``±ω`` in ``ramp_s`` (0.4 s), holds, ramps down, ending
+    at ``±2π`` at ``T = 2π/ω + ramp_s``; then ``hold_s`` (2 s) of holding
+    level. ``ω`` is U(``rate_range``) rad/s (default 2–3.5; the model's top
+    rates with full stick are 4.6 rad/s roll, 4.6 pitch, 3.9 yaw).
+
+Observation ``[B, 25]`` (all body frame, SI units, radians)
+    attitude error ``log(q⁻¹ ⊗ q_ref)`` now, one and three decisions ahead
+    (3 × 3), the reference rate ``θ̇_ref n`` (3), the hold point relative to
+    the vehicle ``R(q)ᵀ(p₀ − p)`` (3), the model's motion features
+    ``(u, v, w, p, q, r, gravity in body)`` (9), and the fraction of the
+    revolution still to go (1).
+
+Measured outputs (what the success test and the metrics read)
+    ``twist``: the rotation about ``n`` since the start, from the swing-twist
+    decomposition of ``q_L⁻¹ ⊗ q`` (twist angle ``2 atan2(q_v·n, q_w)``),
+    unwrapped step to step, so it counts whole revolutions (rad); ``tilt``:
+    angle between the body z axis and down (rad; 0 is level, upright);
+    ``heading``: yaw change since the start, wrapped (rad);
+    ``drift``: ``‖p − p₀‖`` (m); ``attitude_error``: ``‖log(q⁻¹ ⊗ q_ref)‖``.
+
+Reward (per decision)
+    ``exp(−(e/0.3)²) + ½ exp(−(e/0.05)²) − ½ e + exp(−(d/0.3)²) − d − 0.05 ‖ω − ω_ref‖²
+    − 0.01 ‖a‖²`` with ``e`` the attitude error (rad), ``d`` the drift (m) and
+    ``ω`` the body rates (rad/s); ``−20`` on failure.
+
+Termination / truncation
+    ``terminated`` on failure: attitude error above ``fail_attitude``
+    (1.5 rad), drift above ``fail_drift`` (1.5 m) or a non-finite state.
+    ``truncated`` when the element's manoeuvre and hold are over
+    (``ceil((T + hold_s)/dt)`` decisions). ``success`` (at that last step):
+    ``|twist ∓ 2π| ≤ 10°`` (a full revolution, in the commanded direction),
+    ``tilt ≤ 10°`` and heading within 10° of the start (ends level, facing
+    where it started), and the largest drift of the episode ≤ ``drift_limit``
+    (0.5 m, the issue's bound); ``success_position``: that drift bound alone.
+
+Randomisation (per element, at every reset, from the env's generator)
+    start roll/pitch U(±``init_tilt``) rad (0.05), body velocities
+    U(±``init_speed``) (0.05 m/s, rad/s), heading U(±π); currents and
+    domain randomisation as the tracking task (``current_max``,
+    ``randomise``; :func:`envs.tasks._specs.draw_params`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from ..gnc import (euler_to_quat, quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate_inverse, quat_to_euler,
+                   quat_to_rotvec, ssa)
+from ..vehicles.base import sanitize_action
+from ._specs import SeededTaskEnv
+
+__all__ = ["HydrobaticsEnv", "MANOEUVRES"]
+
+#: manoeuvre name -> body axis index (x: roll, y: pitch, z: yaw)
+MANOEUVRES = {"roll": 0, "pitch": 1, "yaw": 2}
+_TOL = math.radians(10.0)
+
+
+class HydrobaticsEnv(SeededTaskEnv):
+    """Batched 360° manoeuvres in place (module docstring).
+
+    Args:
+        model: a ``bluerov2_6dof`` model on the Heavy frame (``frame="vectored_6dof"``).
+        batch_size: ``[B]``.
+        manoeuvres: name(s) from :data:`MANOEUVRES`, cycled over the batch.
+        rate_range: (low, high) peak rate of the reference (rad/s); equal values fix it.
+        directions: revolution signs drawn from (``(1, -1)``: both ways).
+        ramp_s, hold_s: reference ramp time and the level hold after it (s).
+        fail_attitude, fail_drift: failure thresholds (rad, m).
+        drift_limit: the largest drift a success may have (m).
+        current_max, randomise: as :class:`~envs.tasks.tracking.TrackingEnv`.
+        init_tilt, init_speed: start roll/pitch (rad) and body velocity (m/s, rad/s) ranges.
+    """
+
+    batch_locked = True
+
+    def __init__(self, model, batch_size: Sequence[int] = (1,), device=None, *,
+                 manoeuvres: str | Sequence[str] = ("roll", "yaw"), rate_range: Sequence[float] = (2.0, 3.5),
+                 directions: Sequence[int] = (1, -1), ramp_s: float = 0.4, hold_s: float = 2.0,
+                 fail_attitude: float = 1.5, fail_drift: float = 1.5, drift_limit: float = 0.5,
+                 current_max: float = 0.0, randomise: float = 0.0, init_tilt: float = 0.05, init_speed: float = 0.05,
+                 dtype: torch.dtype = torch.float32, seed: int | None = None):
+        batch_size = torch.Size(batch_size)
+        if len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
+        if getattr(model, "name", None) != "bluerov2_6dof" or getattr(model, "frame", None) != "vectored_6dof":
+            raise ValueError("hydrobatics needs the 6-DOF model on the Heavy frame (model='bluerov2_6dof', "
+                             "frame='vectored_6dof'): the standard frame cannot command pitch")
+        names = [manoeuvres] if isinstance(manoeuvres, str) else list(manoeuvres)
+        if not names or any(n not in MANOEUVRES for n in names):
+            raise ValueError(f"manoeuvres must be names from {sorted(MANOEUVRES)}, got {manoeuvres!r}")
+        rate_range = tuple(float(r) for r in rate_range)
+        if len(rate_range) != 2 or not all(math.isfinite(r) and 0.1 <= r <= 20.0 for r in rate_range) or rate_range[0] > rate_range[1]:
+            raise ValueError(f"rate_range must be (low, high) rad/s with 0.1 <= low <= high <= 20, got {rate_range!r}")
+        directions = tuple(directions)
+        if not directions or any(d not in (1, -1) for d in directions):
+            raise ValueError(f"directions must be a non-empty subset of (1, -1), got {directions!r}")
+        for name, value, lo, hi in (("ramp_s", ramp_s, 0.0, 10.0), ("hold_s", hold_s, 0.0, 60.0),
+                                    ("fail_attitude", fail_attitude, 0.1, math.pi), ("fail_drift", fail_drift, 0.1, 50.0),
+                                    ("drift_limit", drift_limit, 0.01, 50.0), ("current_max", current_max, 0.0, 2.0),
+                                    ("randomise", randomise, 0.0, 0.5), ("init_tilt", init_tilt, 0.0, 1.0),
+                                    ("init_speed", init_speed, 0.0, 1.0)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
+                raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
+        if ramp_s > 0 and rate_range[1] > 2 * math.pi / ramp_s:
+            raise ValueError(f"rate_range high {rate_range[1]} rad/s turns more than 2π within the {ramp_s} s ramp; "
+                             f"keep it <= {2 * math.pi / ramp_s:.2f}")
+        super().__init__(device=device, batch_size=batch_size)
+        self.model, self.dtype_ = model, dtype
+        self.rate_range, self.directions = rate_range, directions
+        self.ramp_s, self.hold_s = float(ramp_s), float(hold_s)
+        self.fail_attitude, self.fail_drift, self.drift_limit = float(fail_attitude), float(fail_drift), float(drift_limit)
+        self.current_max, self.randomise = float(current_max), float(randomise)
+        self.init_tilt, self.init_speed = float(init_tilt), float(init_speed)
+        self.manoeuvre_names = [names[i % len(names)] for i in range(batch_size[0])]
+        idx = torch.tensor([MANOEUVRES[n] for n in self.manoeuvre_names], device=self.device)
+        self.axis = torch.nn.functional.one_hot(idx, 3).to(dtype)  # [B, 3], body frame of the start attitude
+        self.max_steps = self._steps(torch.tensor(rate_range[0])).item()
+        self.base_params = model.default_params(batch_size, device=self.device, dtype=dtype)
+        self.params = self.base_params.clone()
+        self._make_specs()
+        self.set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
+
+    observation_dim = 25
+
+    def _steps(self, rate: torch.Tensor) -> torch.Tensor:
+        """Decisions of an episode whose reference peaks at ``|rate|`` (rad/s)."""
+        duration = 2 * math.pi / rate.abs() + self.ramp_s + self.hold_s
+        return torch.ceil(duration / self.model.dt - 1e-6).to(torch.int64)
+
+    def reference(self, t: torch.Tensor, rate: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``θ_ref(t)``, ``θ̇_ref(t)`` (rad, rad/s) of the trapezoidal profile; ``t``, signed peak ``rate``: ``[B]``."""
+        w, ta = rate.abs(), self.ramp_s
+        cruise = 2 * math.pi / w - ta  # time at full rate (>= 0: rate_range keeps 2π/ω above the ramp)
+        T = cruise + 2 * ta
+        t = t.clamp(0.0)
+        if ta > 0:
+            up = 0.5 * w / ta * t.clamp(max=ta) ** 2
+            mid = w * torch.minimum((t - ta).clamp_min(0.0), cruise)
+            td = (t - ta - cruise).clamp(0.0, ta)  # time into the ramp down
+            down = w * td - 0.5 * w / ta * td**2
+            theta = up + mid + down
+            rate_now = torch.where(t < ta, w * t / ta, torch.where(t < ta + cruise, w, (w * (T - t) / ta).clamp_min(0.0)))
+        else:
+            theta = w * t.clamp(max=2 * math.pi / w)
+            rate_now = torch.where(t < 2 * math.pi / w, w, torch.zeros_like(w))
+        return torch.sign(rate) * theta.clamp(max=2 * math.pi), torch.sign(rate) * rate_now
+
+    def _make_specs(self):
+        u = self._unbounded
+        super()._make_specs(lambda: dict(start=u(7), rate=u(1), twist=u(1), tilt=u(1), heading=u(1), drift=u(1),
+                                        drift_max=u(1), attitude_error=u(1)))
+
+    # ------------------------------------------------------------------ geometry
+    @staticmethod
+    def _level(q: torch.Tensor) -> torch.Tensor:
+        """The level attitude ``[B, 4]`` (zero roll and pitch) with the heading of ``q``."""
+        yaw = quat_to_euler(q)[:, 2]
+        zero = torch.zeros_like(yaw)
+        return euler_to_quat(torch.stack((zero, zero, yaw), -1))
+
+    def _measure(self, state, start, rate, step_count, twist_old=None):
+        """Observation and the measured outputs of ``state`` at decision ``step_count``."""
+        m = self.model
+        q, q0, p0 = state[:, 3:7], start[:, 3:7], start[:, 0:3]
+        q_level = self._level(q0)
+        r = rate.squeeze(-1)
+        q_inv = quat_conjugate(q)
+        dt = m.dt
+        t = step_count.squeeze(-1).to(self.dtype_) * dt
+        errors = []
+        for ahead in (0, 1, 3):
+            theta, _ = self.reference(t + ahead * dt, r)
+            q_ref = quat_multiply(q_level, quat_from_axis_angle(self.axis, theta))
+            errors.append(quat_to_rotvec(quat_multiply(q_inv, q_ref)))
+        theta, theta_dot = self.reference(t, r)
+        rel = quat_multiply(quat_conjugate(q_level), q)
+        raw = 2 * torch.atan2((rel[:, 1:] * self.axis).sum(-1), rel[:, 0])  # twist about the axis, wrapped
+        twist = raw if twist_old is None else twist_old.squeeze(-1) + ssa(raw - twist_old.squeeze(-1))
+        down = quat_rotate_inverse(q, q.new_tensor([0.0, 0.0, 1.0]))
+        tilt = torch.acos(down[:, 2].clamp(-1.0, 1.0))
+        offset = p0 - m.position(state)
+        drift = offset.norm(dim=-1)
+        to_go = (2 * math.pi - theta.abs()) / (2 * math.pi)
+        obs = torch.cat((*errors, self.axis * theta_dot.unsqueeze(-1), quat_rotate_inverse(q, offset), m.motion_features(state),
+                         to_go.unsqueeze(-1)), -1)
+        heading = ssa(m.yaw(state) - quat_to_euler(q0)[:, 2])
+        out = {"twist": twist, "tilt": tilt, "heading": heading, "drift": drift, "attitude_error": errors[0].norm(dim=-1)}
+        return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0), {k: v.unsqueeze(-1) for k, v in out.items()}
+
+    # ------------------------------------------------------------------ reset/step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B, dev, dt = self.batch_size[0], self.device, self.dtype_
+
+        u = self._uniform
+        self._redraw_params(tensordict)
+        euler = torch.cat((u(-self.init_tilt, self.init_tilt, 2), u(-math.pi, math.pi, 1)), -1)
+        q0 = euler_to_quat(euler)
+        velocity = u(-self.init_speed, self.init_speed, 6)
+        state = torch.cat((torch.zeros(B, 3, device=dev, dtype=dt), q0, velocity), -1)
+        signs = torch.tensor(self.directions, device=dev, dtype=dt)
+        sign = signs[torch.randint(len(signs), (B,), generator=self.rng, device=dev)]
+        rate = (sign * u(*self.rate_range)).unsqueeze(-1)
+        start = state[:, :7].clone()
+        step_count = torch.zeros(B, 1, dtype=torch.int64, device=dev)
+        obs, out = self._measure(state, start, rate, step_count)
+        false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
+        return TensorDict({"state": state, "start": start, "rate": rate, **out, "drift_max": out["drift"].clone(),
+                           "step_count": step_count, "params": self.params, "observation": obs, "success": false,
+                           "success_position": false.clone(), "done": false.clone(), "terminated": false.clone(),
+                           "truncated": false.clone()}, batch_size=self.batch_size, device=dev)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        m = self.model
+        action = tensordict["action"]
+        m.check_action(action, self.batch_size)
+        action = sanitize_action(action)
+        state = m.step(tensordict["state"], action, tensordict["params"])
+        start, rate = tensordict["start"], tensordict["rate"]
+        step_count = tensordict["step_count"] + 1
+        obs, out = self._measure(state, start, rate, step_count, tensordict["twist"])
+        e, d = out["attitude_error"].squeeze(-1), out["drift"].squeeze(-1)
+        drift_max = torch.maximum(tensordict["drift_max"], out["drift"])
+        failed = ~torch.isfinite(state).all(-1) | ~(e <= self.fail_attitude) | ~(d <= self.fail_drift)
+        over = step_count.squeeze(-1) >= self._steps(rate.squeeze(-1))
+        truncated = over & ~failed
+        full_turn = (out["twist"].squeeze(-1) - torch.sign(rate.squeeze(-1)) * 2 * math.pi).abs() <= _TOL
+        level = (out["tilt"].squeeze(-1) <= _TOL) & (out["heading"].squeeze(-1).abs() <= _TOL)
+        held = drift_max.squeeze(-1) <= self.drift_limit
+        success = truncated & full_turn & level & held
+        e, d = torch.nan_to_num(e, nan=math.pi), torch.nan_to_num(d, nan=self.fail_drift)
+        rate_error = state[:, 10:13] - obs[:, 9:12]  # body rates minus the reference rate
+        reward = (torch.exp(-(e / 0.3) ** 2) + 0.5 * torch.exp(-(e / 0.05) ** 2) - 0.5 * e + torch.exp(-(d / 0.3) ** 2) - d
+                  - 0.05 * torch.nan_to_num(rate_error, nan=0.0).square().sum(-1).clamp(max=100.0)
+                  - 0.01 * (action * action).sum(-1) - 20.0 * failed.to(e.dtype))
+        terminated = failed.unsqueeze(-1)
+        return TensorDict({"state": state, "start": start, "rate": rate, **out, "drift_max": drift_max,
+                           "step_count": step_count, "params": tensordict["params"], "observation": obs,
+                           "reward": reward.unsqueeze(-1), "success": success.unsqueeze(-1),
+                           "success_position": (truncated & held).unsqueeze(-1), "done": terminated | truncated.unsqueeze(-1),
+                           "terminated": terminated, "truncated": truncated.unsqueeze(-1)},
+                          batch_size=self.batch_size, device=self.device)
