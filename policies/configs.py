@@ -40,6 +40,12 @@ def _check(name: str, value, lo=None, hi=None, integer=False):
         raise ValueError(f"{name} must be a finite {'integer' if integer else 'number'}{rng}, got {value!r}")
 
 
+#: EnvConfig options that belong to some tasks only
+_TASK_ONLY = {"track": ("pipeline",), "shapes": ("tracking",), "sensor_noise": ("tracking",),
+              "manoeuvres": ("hydrobatics",), "rate_range": ("hydrobatics",),
+              "current_max": ("tracking", "hydrobatics"), "randomise": ("tracking", "hydrobatics")}
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Task and vehicle."""
@@ -72,6 +78,8 @@ class EnvConfig:
     """tracking and hydrobatics tasks, 6-DOF: random horizontal current per element, up to this (m/s)"""
     randomise: float = 0.0
     """tracking and hydrobatics tasks: domain randomisation of mass/damping/thrust, ± this fraction"""
+    sensor_noise: float = 0.0
+    """tracking task only: observation noise as a multiple of the nominal sensor model (envs.tasks.tracking.SENSOR_SIGMA)"""
     device: str = "cpu"
     """torch device of the env, e.g. cpu or cuda"""
 
@@ -103,6 +111,9 @@ class EnvConfig:
             raise ValueError(f"--device {self.device!r} is not a torch device") from None
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"--device {self.device!r}: CUDA is not available on this machine")
+        for name, tasks in _TASK_ONLY.items():  # an option of another task would be silently lost
+            if getattr(self, name) not in (None, 0, 0.0) and self.task not in tasks:
+                raise ValueError(f"--{name.replace('_', '-')} applies to the {' and '.join(tasks)} task{'s' * (len(tasks) > 1)} only")
         if (self.task == "pipeline") != (self.model == "auv_3dof"):
             raise ValueError(f"task {self.task!r} with model {self.model!r}: the pipeline task flies auv_3dof (--model auv_3dof), "
                              "the waypoint task a BlueROV2 model")
@@ -112,29 +123,23 @@ class EnvConfig:
                 raise ValueError("--frame, --action-mode, --disturbance, --reward and --estimate do not apply to the pipeline task")
             return envs.make("pipeline", batch_size=[int(batch_size)], device=self.device, seed=seed,
                              track=(self.track or "analysis").split(","))
-        if self.track is not None:
-            raise ValueError("--track applies to the pipeline task only")
-        hydro = {"manoeuvres": self.manoeuvres, "rate_range": self.rate_range}
         if self.task == "hydrobatics":
             if self.model != "bluerov2_6dof":
                 raise ValueError("the hydrobatics task flies the Heavy BlueROV2: --model bluerov2_6dof")
-            if self.estimate or self.reward is not None or self.shapes is not None:
-                raise ValueError("--estimate, --reward and --shapes do not apply to the hydrobatics task")
+            if self.estimate or self.reward is not None:
+                raise ValueError("--estimate and --reward do not apply to the hydrobatics task")
             return envs.make("hydrobatics", model=self.model, batch_size=[int(batch_size)], device=self.device, seed=seed,
                              current_max=self.current_max, randomise=self.randomise,
                              **({"manoeuvres": self.manoeuvres.split(",")} if self.manoeuvres else {}),
                              **({"rate_range": tuple(self.rate_range)} if self.rate_range is not None else {}),
                              **self.model_options())
-        if any(v is not None for v in hydro.values()):
-            raise ValueError("--manoeuvres and --rate-range apply to the hydrobatics task only")
         if self.task == "tracking":
             if self.estimate or self.reward is not None:
                 raise ValueError("--estimate and --reward do not apply to the tracking task")
             return envs.make("tracking", model=self.model, batch_size=[int(batch_size)], device=self.device, seed=seed,
                              shapes=(self.shapes or "line").split(","), current_max=self.current_max,
+                             sensor_noise=self.sensor_noise,
                              randomise=self.randomise, **self.model_options())
-        if self.shapes is not None or self.current_max or self.randomise:
-            raise ValueError("--shapes, --current-max and --randomise apply to the tracking and hydrobatics tasks only")
         extra = {"estimate": True} if self.estimate else {}
         return envs.make(
             self.task, model=self.model, batch_size=[int(batch_size)], device=self.device,

@@ -96,3 +96,22 @@ def test_tracking_plot_draws_every_controller(tmp_path):
               "line": {"reference": np.stack((np.linspace(0, 3, 30), np.zeros(30), np.zeros(30)), -1), "paths": {}}}
     out = plot_tracking(shapes, tmp_path / "t.png", title="test")
     assert out.stat().st_size > 20_000
+
+
+def test_sensor_noise_reaches_the_observation_only():
+    from envs.tasks.tracking import SENSOR_SIGMA
+
+    clean = envs.make("tracking", model="bluerov2_6dof", batch_size=[4096], shapes="square", seed=5)
+    noisy = envs.make("tracking", model="bluerov2_6dof", batch_size=[4096], shapes="square", seed=5, sensor_noise=2.0)
+    a, b = clean.reset(), noisy.reset()
+    assert torch.equal(a["state"], b["state"]) and torch.equal(a["heading_error"], b["heading_error"])  # truth untouched
+    k = 3 * len(clean.lookahead)
+    feature_noise = (b["observation"] - a["observation"])[:, k + 1:]
+    expected = 2.0 * torch.tensor([SENSOR_SIGMA[n] for n in clean.model.motion_feature_names])
+    assert torch.allclose(feature_noise.std(0), expected, rtol=0.1), (feature_noise.std(0), expected)
+    # the position error shifts every look-ahead point alike (one fix per step), 2 x 0.05 m per axis
+    shift = (b["observation"] - a["observation"])[:, 2:k:3]  # the z of each point (heading noise rotates x, y only)
+    assert torch.allclose(shift.std(0), torch.full((len(clean.lookahead),), 0.1), rtol=0.1)
+    assert torch.allclose(shift[:, 0], shift[:, -1], atol=1e-5)
+    with pytest.raises(ValueError, match="sensor_noise"):
+        envs.make("tracking", batch_size=[1], sensor_noise=-1.0)

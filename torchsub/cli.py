@@ -147,6 +147,7 @@ def eval_cmd(
     manoeuvres: Optional[str] = None,
     rate: Optional[float] = None,
     current_max: Optional[float] = None,
+    sensor_noise: Optional[float] = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     threads: int = 1,
 ) -> None:
@@ -166,6 +167,7 @@ def eval_cmd(
         manoeuvres: hydrobatics runs: evaluate these manoeuvres (comma-separated from roll, pitch, yaw).
         rate: hydrobatics runs: fix the reference's peak rate (rad/s) instead of the trained range.
         current_max: tracking and hydrobatics runs: evaluate in currents up to this (m/s) instead of the trained ones.
+        sensor_noise: tracking runs: observation noise, a multiple of the nominal sensor model, instead of the trained one.
         json_output: print one JSON object (otherwise a short summary).
         threads: torch CPU threads.
     """
@@ -189,7 +191,8 @@ def eval_cmd(
             raise ValueError(f"--rate must be a positive rate in rad/s, got {rate!r}")
         rate = (float(rate), float(rate))
     overrides = {k: v for k, v in (("preset", preset), ("estimate", estimate or None), ("shapes", shapes),
-                                   ("manoeuvres", manoeuvres), ("rate_range", rate), ("current_max", current_max))
+                                   ("manoeuvres", manoeuvres), ("rate_range", rate), ("current_max", current_max),
+                                   ("sensor_noise", sensor_noise))
                  if v is not None}
     if run.is_file():  # an exported policy: normalisation is inside it, the env is the manifest's
         env_cfg, policy, manifest = _exported_policy(run)

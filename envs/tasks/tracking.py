@@ -33,6 +33,16 @@ Termination / truncation
     ``fail_distance``). ``truncated``: ``max_steps`` (default: the longest
     path at 0.1 m/s, in decisions).
 
+Sensor noise (``sensor_noise``: a multiple of the nominal model, default 0: off)
+    The observation, not the physics, sees Gaussian errors drawn every step
+    from the env's generator, with standard deviations (× ``sensor_noise``)
+    from :data:`SENSOR_SIGMA`: 0.05 m on the position (per axis; a filtered
+    USBL fix), 0.02 rad on the heading (an AHRS compass), 0.02 m/s on body
+    velocities (a DVL), 0.01 rad/s on body rates (a MEMS gyro) and 0.01 on
+    the gravity direction. These are our nominal values for a BlueROV2 with
+    USBL and DVL, not a vendor's datasheet. Progress, cross-track error,
+    reward and termination use the true state.
+
 Randomisation (per element, drawn at every reset from the env's generator)
     * Start: heading error U(±0.2) rad, body velocities U(±``init_speed``).
     * Ocean current (6-DOF only): north and east U(±``current_max``) m/s, written to
@@ -57,7 +67,11 @@ from ..gnc import ssa
 from ..trajectories import SHAPES, trajectory
 from ..vehicles.base import VehicleModel, sanitize_action
 
-__all__ = ["TrackingEnv"]
+__all__ = ["TrackingEnv", "SENSOR_SIGMA"]
+
+#: nominal sensor noise, one standard deviation (module docstring): position (m), heading (rad), and each motion feature
+SENSOR_SIGMA = {"position": 0.05, "heading": 0.02, "vx": 0.02, "vy": 0.02, "vz": 0.02, "omega": 0.01,
+                "u": 0.02, "v": 0.02, "w": 0.02, "p": 0.01, "q": 0.01, "r": 0.01, "gx": 0.01, "gy": 0.01, "gz": 0.01}
 
 class TrackingEnv(SeededTaskEnv):
     """Batched trajectory tracking (module docstring).
@@ -83,7 +97,7 @@ class TrackingEnv(SeededTaskEnv):
                  shapes: str | Sequence[str] = "line", size: float = 3.0, spacing: float = 0.25,
                  lookahead: Sequence[int] = (1, 2, 4, 6, 8), fail_distance: float = 1.5, current_max: float = 0.0,
                  randomise: float = 0.0, init_speed: float = 0.05, max_steps: int | None = None,
-                 progress_weight: float = 20.0, time_penalty: float = 0.05,
+                 progress_weight: float = 20.0, time_penalty: float = 0.05, sensor_noise: float = 0.0,
                  dtype: torch.dtype = torch.float32, seed: int | None = None):
         batch_size = torch.Size(batch_size)
         if len(batch_size) != 1 or batch_size[0] < 1:
@@ -96,7 +110,8 @@ class TrackingEnv(SeededTaskEnv):
         for name, value, lo, hi in (("size", size, 0.5, 100.0), ("spacing", spacing, 0.05, 5.0),
                                     ("fail_distance", fail_distance, 0.1, 50.0), ("current_max", current_max, 0.0, 2.0),
                                     ("randomise", randomise, 0.0, 0.5), ("init_speed", init_speed, 0.0, 1.0),
-                                    ("progress_weight", progress_weight, 0.0, 1000.0), ("time_penalty", time_penalty, 0.0, 10.0)):
+                                    ("progress_weight", progress_weight, 0.0, 1000.0), ("time_penalty", time_penalty, 0.0, 10.0),
+                                    ("sensor_noise", sensor_noise, 0.0, 10.0)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
                 raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
         if not lookahead or any(int(k) < 1 for k in lookahead):
@@ -106,6 +121,8 @@ class TrackingEnv(SeededTaskEnv):
         self.spacing, self.fail_distance = float(spacing), float(fail_distance)
         self.current_max, self.randomise, self.init_speed = float(current_max), float(randomise), float(init_speed)
         self.progress_weight, self.time_penalty = float(progress_weight), float(time_penalty)
+        self.sensor_noise = float(sensor_noise)
+        self.feature_sigma = torch.tensor([SENSOR_SIGMA[n] for n in model.motion_feature_names], device=self.device, dtype=dtype)
         self.lookahead = torch.tensor([int(k) for k in lookahead], device=self.device)
         self.shape_names = [names[i % len(names)] for i in range(batch_size[0])]
         key = {"helix": "radius", "line": "length"}
@@ -142,16 +159,25 @@ class TrackingEnv(SeededTaskEnv):
         return t.gather(1, idx.unsqueeze(-1).expand(*idx.shape, t.shape[-1]))
 
     def _observe(self, state, progress):
+        """Observation (through the sensor noise, if on) and the true heading error."""
         m = self.model
         pos, yaw = m.position(state), m.yaw(state)
+        features = m.motion_features(state)
+        yaw_true = yaw
+        if self.sensor_noise:
+            def n(*shape):
+                return self.sensor_noise * torch.randn((*self.batch_size, *shape), generator=self.rng, device=self.device,
+                                                       dtype=state.dtype)
+            pos = pos + SENSOR_SIGMA["position"] * n(3)
+            yaw = yaw + SENSOR_SIGMA["heading"] * n()
+            features = features + self.feature_sigma * n(len(self.feature_sigma))
         pts = self._gather(self.ref_pos, progress + self.lookahead.unsqueeze(0))  # [B, K, 3]
         rel = pts - pos.unsqueeze(1)
         c, s = torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)
         body = torch.stack((c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]), -1)
         yaw_ref = self._gather(self.ref_yaw, progress + 1)[:, 0]
-        heading_err = ssa(yaw_ref - yaw)
-        obs = torch.cat((body.flatten(1), heading_err.unsqueeze(-1), m.motion_features(state)), -1)
-        return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0), heading_err
+        obs = torch.cat((body.flatten(1), ssa(yaw_ref - yaw).unsqueeze(-1), features), -1)
+        return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0), ssa(yaw_ref - yaw_true)
 
     def goal(self, progress):
         """The carrot ``[B, 4]`` (model-frame position, yaw): the point ``goal_ahead`` points ahead (for the classic PID)."""
