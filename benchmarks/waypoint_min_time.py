@@ -9,12 +9,15 @@ horizon N = 1, 2, ..., it optimises an open-loop action sequence
 ``a = tanh(z)`` ``[N, 4]`` through the differentiable torch model (Adam,
 ``--iters`` steps, a smooth penalty on the success condition at step N:
 distance < 0.1 m and heading error < 0.2 rad), from ``--restarts``
-starts (one neutral, the others random). The first N for which it
+starts (one neutral, the others random). A sequence counts only if it
+also avoids the env's failures on the way (moving 0.5 m further than the
+start distance, leaving the world). The first N for which it
 finds a sequence that meets the condition is that goal's shortest episode
 found. The optimiser knows the goal (and with ``--disturbance`` the whole
 disturbance sequence) in advance, which no policy does: its mean is the
-length to compare a trained policy against (a local optimiser can miss a
-shorter sequence, so it is an estimate, not a proof). Prints JSON.
+length to compare a trained policy against. Each N found is an upper bound
+on that goal's true minimum; a local optimiser can miss a shorter sequence,
+so the mean is an estimate of the minimum, not a proof of it. Prints JSON.
 """
 
 from __future__ import annotations
@@ -52,14 +55,19 @@ def shortest_episodes(env, iters: int, max_n: int, seed: int, restarts: int = 1)
         init[: len(todo)] = 0.0  # the first start: all neutral
         z = init.requires_grad_(True)
         opt = torch.optim.Adam([z], lr=0.2)
+        d0 = (model.position(s0) - g[:, :3]).norm(dim=-1)
         for it in range(iters + 1):
             s = s0
+            failed = torch.zeros(len(rep), dtype=torch.bool)
             for k in range(n):
                 noise = noise_all[rep, k] if noise_all is not None else None
                 s = model.step(s, torch.tanh(z[:, k]), p, noise)
+                pos = model.position(s).detach()
+                # the env's failures on the way: moving away (d > d0 + 0.5 m) or leaving the world
+                failed |= ((pos - g[:, :3]).norm(dim=-1) > d0 + 0.5) | (pos[:, :2].abs() > 15).any(-1) | (pos[:, 2].abs() > 10)
             d = (model.position(s) - g[:, :3]).norm(dim=-1)
             e = ssa(model.yaw(s) - g[:, 3]).abs()
-            ok = (d < dist) & (e < head)
+            ok = (d < dist) & (e < head) & ~failed
             if it == iters:
                 break
             loss = (torch.relu(d - 0.9 * dist) ** 2 + 0.2 * torch.relu(e - 0.9 * head) ** 2).sum()
@@ -92,8 +100,8 @@ def main() -> None:
         "preset": args.preset, "goals": args.goals, "disturbance": args.disturbance, "iters": args.iters,
         "restarts": args.restarts,
         "found": int(found.sum()),
-        "mean_shortest_steps": round(float(best[found].double().mean()), 2),
-        "median_shortest_steps": float(best[found].double().median()),
+        "mean_shortest_steps": round(float(best[found].double().mean()), 2) if found.any() else None,
+        "median_shortest_steps": float(best[found].double().median()) if found.any() else None,
         "share_at_most_15_steps": round(float((best <= 15).double().mean()), 4),
         "histogram": {int(k): int(v) for k, v in enumerate(hist.tolist()) if v},
         "wall_time_s": round(time.perf_counter() - start, 1),

@@ -16,11 +16,15 @@ Registered ids (v0 = first release; a behaviour change gets a new version):
 ``torchsub/Waypoint-BlueROV2-4DOF-v0``        report's 4-DOF model, ``report`` preset
 ``torchsub/Waypoint-BlueROV2-6DOF-v0``        6-DOF, standard ``vectored`` frame
 ``torchsub/Waypoint-BlueROV2Heavy-6DOF-v0``   6-DOF, Heavy ``vectored_6dof`` frame
+``torchsub/Tracking-BlueROV2-6DOF-v0``        trajectory tracking, 6-DOF ``vectored`` (``shapes=``, ...)
+``torchsub/Hydrobatics-BlueROV2Heavy-v0``     360° manoeuvres, Heavy frame (``manoeuvres=``, ...)
 ============================================  ======================================
 
-Observation and action spaces are ``Box`` float32 with the layouts of
-:class:`envs.tasks.waypoint.WaypointEnv`; ``info`` carries ``success``,
-``success_position`` and ``distance`` (m).
+Observation and action spaces are ``Box`` float32 with the layouts of the
+task env (:mod:`envs.tasks`); ``info`` carries ``success``,
+``success_position`` and the task's figures: ``distance`` (m, waypoint),
+``cross_track`` and ``heading_error`` (tracking), ``twist``, ``tilt``,
+``heading``, ``drift`` and ``attitude_error`` (hydrobatics).
 """
 
 from __future__ import annotations
@@ -36,6 +40,10 @@ from .registry import make
 __all__ = ["TorchsubGymEnv", "GYM_IDS"]
 
 
+#: per-step figures of each task copied into ``info`` (m, rad)
+_INFO_KEYS = {"tracking": ("cross_track", "heading_error"), "hydrobatics": ("twist", "tilt", "heading", "drift", "attitude_error")}
+
+
 class TorchsubGymEnv(gym.Env):
     """A single-vehicle Gymnasium view of a torchsub TorchRL env."""
 
@@ -43,6 +51,7 @@ class TorchsubGymEnv(gym.Env):
 
     def __init__(self, task: str = "waypoint", **make_kwargs):
         make_kwargs.setdefault("device", "cpu")
+        self._task = task
         self._env = make(task, batch_size=[1], **make_kwargs)
         n_obs = self._env.observation_dim
         n_act = self._env.model.action_dim
@@ -59,9 +68,12 @@ class TorchsubGymEnv(gym.Env):
         return td["observation"][0].to(torch.float32).numpy()
 
     def _info(self, td) -> dict:
-        m = self._env.model
-        d = (td["goal"][0, :3] - m.position(td["state"][0])).norm()
-        return {"success": bool(td["success"][0, 0]), "success_position": bool(td["success_position"][0, 0]), "distance": float(d)}
+        info = {"success": bool(td["success"][0, 0]), "success_position": bool(td["success_position"][0, 0])}
+        if self._task == "waypoint":
+            info["distance"] = float((td["goal"][0, :3] - self._env.model.position(td["state"][0])).norm())
+        for key in _INFO_KEYS.get(self._task, ()):
+            info[key] = float(td[key][0, 0])
+        return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -91,6 +103,8 @@ GYM_IDS = {
     "torchsub/Waypoint-BlueROV2-4DOF-v0": dict(task="waypoint", model="bluerov2_4dof"),
     "torchsub/Waypoint-BlueROV2-6DOF-v0": dict(task="waypoint", model="bluerov2_6dof", frame="vectored"),
     "torchsub/Waypoint-BlueROV2Heavy-6DOF-v0": dict(task="waypoint", model="bluerov2_6dof", frame="vectored_6dof"),
+    "torchsub/Tracking-BlueROV2-6DOF-v0": dict(task="tracking", model="bluerov2_6dof", frame="vectored"),
+    "torchsub/Hydrobatics-BlueROV2Heavy-v0": dict(task="hydrobatics", model="bluerov2_6dof", frame="vectored_6dof"),
 }
 
 for _id, _kwargs in GYM_IDS.items():

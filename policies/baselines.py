@@ -17,7 +17,7 @@ from torch import nn
 from envs.gnc import ssa
 from envs.vehicles.base import VehicleModel
 
-__all__ = ["ReportPID", "LOSTracker", "AttitudePD", "make_baseline", "BASELINES"]
+__all__ = ["ReportPID", "LOSTracker", "AttitudePD", "make_baseline", "BASELINES", "BASELINE_TASKS"]
 
 
 class ReportPIDCore(nn.Module):
@@ -153,7 +153,15 @@ def AttitudePD(model: VehicleModel, **gains) -> TensorDictModule:
 BASELINES = {"report_pid": ReportPID, "los": LOSTracker, "attitude_pd": AttitudePD}
 
 
-def make_baseline(name: str, model: VehicleModel) -> TensorDictModule:
+#: baseline name -> the tasks whose tensordicts it reads (the PID: ``state`` and ``goal``; LOS and the
+#: attitude PD: their task's observation layout)
+BASELINE_TASKS = {"report_pid": ("waypoint", "tracking"), "los": ("tracking",), "attitude_pd": ("hydrobatics",)}
+
+
+def make_baseline(name: str, model: VehicleModel, task: str | None = None) -> TensorDictModule:
+    """Baseline ``name`` for ``model``; with ``task``, refuse a task whose tensordicts it cannot read."""
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; known: {sorted(BASELINES)}")
+    if task is not None and task not in BASELINE_TASKS[name]:
+        raise ValueError(f"baseline {name!r} drives the {' and '.join(BASELINE_TASKS[name])} task(s), not {task!r}")
     return BASELINES[name](model)

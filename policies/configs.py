@@ -114,6 +114,14 @@ class EnvConfig:
         for name, tasks in _TASK_ONLY.items():  # an option of another task would be silently lost
             if getattr(self, name) not in (None, 0, 0.0) and self.task not in tasks:
                 raise ValueError(f"--{name.replace('_', '-')} applies to the {' and '.join(tasks)} task{'s' * (len(tasks) > 1)} only")
+        if self.preset != "report_code" and self.task != "waypoint":
+            raise ValueError("--preset applies to the waypoint task only")
+        for name in ("track", "shapes", "manoeuvres"):
+            value = getattr(self, name)
+            if value is not None and not all(part.strip() for part in value.split(",")):
+                raise ValueError(f"--{name} must be comma-separated names, got {value!r}")
+        if self.current_max and self.model != "bluerov2_6dof":
+            raise ValueError("--current-max needs the 6-DOF model (the 4-DOF model has its identified disturbance instead)")
         if (self.task == "pipeline") != (self.model == "auv_3dof"):
             raise ValueError(f"task {self.task!r} with model {self.model!r}: the pipeline task flies auv_3dof (--model auv_3dof), "
                              "the waypoint task a BlueROV2 model")

@@ -104,9 +104,12 @@ def hydrobatics_metrics(rollout: TensorDictBase, env) -> dict:
     """Per-manoeuvre figures of a ``[B, T]`` rollout of :class:`envs.tasks.hydrobatics.HydrobaticsEnv`.
 
     For each manoeuvre name of ``env`` (a dict of them): ``episodes``,
-    ``success_rate`` (the env's test: a full revolution within 10°, level
-    and on the start heading within 10°, drift never above the limit),
-    ``twist_end_deg`` (mean, min, max of the final rotation about the axis),
+    ``unfinished`` (episodes the rollout cut before their end: scored at
+    their last step, so roll the env's ``max_steps``), ``success_rate`` (the
+    env's test: a full revolution within 10°, level and on the start
+    heading within 10°, drift never above the limit), ``twist_end_deg``
+    (mean, min, max of the final rotation about the axis, signed in the
+    commanded direction),
     ``tilt_end_deg`` and ``heading_end_deg`` (mean and max of the final
     |value|), ``drift_max_m`` (mean and max over episodes of each episode's
     largest drift), ``drift_end_m`` (mean), ``attitude_error_max_deg``
@@ -144,9 +147,10 @@ def hydrobatics_metrics(rollout: TensorDictBase, env) -> dict:
     out = {}
     for name in dict.fromkeys(env.manoeuvre_names):
         sel = torch.tensor([n == name for n in env.manoeuvre_names], device=done.device)
-        tw = last("twist")[sel].abs()
+        tw = (sign * last("twist"))[sel]  # rotation in the commanded direction (a wrong-way turn is negative)
         out[name] = {
             "episodes": int(sel.sum()),
+            "unfinished": int((sel & ~done.any(-1)).sum()),
             "success_rate": round(float(success[sel].double().mean()), 4),
             "twist_end_deg": {"mean": round(deg(float(tw.mean())), 2), "min": round(deg(float(tw.min())), 2),
                               "max": round(deg(float(tw.max())), 2)},

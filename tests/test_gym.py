@@ -15,7 +15,7 @@ def test_gymnasium_check_env_passes(env_id):
 @pytest.mark.parametrize("env_id", sorted(tsgym.GYM_IDS))
 def test_same_seed_same_episode(env_id):
     def run(seed):
-        env = gym.make(env_id, preset="report")
+        env = gym.make(env_id, **({"preset": "report"} if "Waypoint" in env_id else {}))
         obs, _ = env.reset(seed=seed)
         env.action_space.seed(seed)
         out = [obs]
@@ -39,3 +39,14 @@ def test_options_reach_the_torch_env_and_bad_actions_are_refused():
         env.step(np.zeros(4, dtype=np.float32))
     with pytest.raises(ValueError, match="unknown preset"):
         gym.make("torchsub/Waypoint-BlueROV2-4DOF-v0", preset="nope")
+
+
+def test_task_figures_reach_info():
+    env = gym.make("torchsub/Hydrobatics-BlueROV2Heavy-v0", manoeuvres="roll")
+    _, info = env.reset(seed=0)
+    assert {"twist", "tilt", "heading", "drift", "attitude_error", "success"} <= set(info)
+    _, _, _, _, info = env.step(np.zeros(6, dtype=np.float32))
+    assert info["drift"] >= 0.0 and np.isfinite(info["attitude_error"])
+    env = gym.make("torchsub/Tracking-BlueROV2-6DOF-v0", shapes="square")
+    _, info = env.reset(seed=0)
+    assert "cross_track" in info and "distance" not in info

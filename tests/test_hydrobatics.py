@@ -61,7 +61,8 @@ def test_reference_profile_turns_exactly_once_at_the_commanded_rate():
 
 
 @pytest.mark.parametrize("manoeuvre, axis", [("roll", 0), ("pitch", 1), ("yaw", 2)])
-def test_twist_counts_a_full_revolution_through_every_attitude(manoeuvre, axis):
+@pytest.mark.parametrize("sign", [1, -1])
+def test_twist_counts_a_full_revolution_through_every_attitude(manoeuvre, axis, sign):
     """Synthetic states rotated 360° about the axis in 24 steps: the twist ends at 2π (a pitch loop passes
     ±90° pitch, where Euler angles break), tilt returns to 0."""
     env = envs.make("hydrobatics", batch_size=[1], manoeuvres=manoeuvre, seed=0, init_tilt=0.0, **HEAVY)
@@ -72,12 +73,12 @@ def test_twist_counts_a_full_revolution_through_every_attitude(manoeuvre, axis):
     n[0, axis] = 1.0
     twist, tilts = None, []
     for k in range(1, 25):
-        q = quat_multiply(q0, quat_from_axis_angle(n, torch.tensor([k * 2 * math.pi / 24])))
+        q = quat_multiply(q0, quat_from_axis_angle(n, torch.tensor([sign * k * 2 * math.pi / 24])))
         state = torch.cat((start[:, :3], q, torch.zeros(1, 6)), -1)
         _, out = env._measure(state, start, rate, torch.tensor([[k]]), twist)
         twist = out["twist"]
         tilts.append(float(out["tilt"]))
-    assert float(twist) == pytest.approx(2 * math.pi, abs=1e-4)
+    assert float(twist) == pytest.approx(sign * 2 * math.pi, abs=1e-4)
     assert tilts[-1] == pytest.approx(0.0, abs=1e-3)
     if manoeuvre != "yaw":
         assert max(tilts) == pytest.approx(math.pi, abs=1e-3)  # upside down half way
@@ -112,11 +113,13 @@ def test_partial_reset_keeps_the_other_elements():
     env = envs.make("hydrobatics", batch_size=[4], seed=3, current_max=0.2, randomise=0.1, **HEAVY)
     td = env.reset()
     td = env.step(td.set("action", torch.full((4, 6), 0.3)))["next"]
-    before = td.clone()
+    before = td.clone()  # params are shared with env.params (documented): clone to compare
     td.set("_reset", torch.tensor([[True], [False], [False], [False]]))
     after = env.reset(td)
-    for key in ("state", "rate", "start"):
+    for key in ("state", "rate", "start", ("params", "mass"), ("params", "current"), ("params", "thrust_scale")):
         assert torch.equal(after[key][1:], before[key][1:]) and not torch.equal(after[key][0], before[key][0]), key
+    for key in ("twist", "drift_max"):  # the env's own running measures, kept for the elements not reset
+        assert torch.equal(after[key][1:], before[key][1:]), key
     assert int(after["step_count"][0]) == 0 and int(after["step_count"][1]) == 1
 
 
@@ -148,6 +151,16 @@ def test_hydrobatics_bad_input():
         EnvConfig(task="tracking", manoeuvres="roll").make(2, 0)
     with pytest.raises(ValueError, match="Heavy frame"):  # the PD needs the six pilot axes
         make_baseline("attitude_pd", envs.make_model("bluerov2_6dof"))
+    heavy = envs.make_model("bluerov2_6dof", frame="vectored_6dof")
+    for name, task in (("attitude_pd", "tracking"), ("los", "hydrobatics"), ("report_pid", "hydrobatics")):
+        with pytest.raises(ValueError, match="drives the"):  # it would read another task's observation layout
+            make_baseline(name, heavy, task)
+    for kw, match in ((dict(task="hydrobatics", model="bluerov2_6dof", preset="report"), "--preset"),
+                      (dict(task="hydrobatics", model="bluerov2_6dof", manoeuvres="roll,"), "comma-separated"),
+                      (dict(task="tracking", current_max=0.3), "6-DOF"),
+                      (dict(task="hydrobatics", model="bluerov2_6dof", sensor_noise=1.0), "tracking task only")):
+        with pytest.raises(ValueError, match=match):
+            EnvConfig(**kw).make(2, 0)
 
 
 def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
@@ -163,7 +176,7 @@ def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
     assert m["success_rate"] >= 0.9, m
     ev = _cli_json(["eval", str(run), "--episodes", "32", "--rate", "3", "--baselines", "attitude_pd", "--json"])
     roll = ev["manoeuvres"]["roll"]
-    assert roll["success_rate"] >= 0.9 and abs(roll["twist_end_deg"]["mean"] - 360) <= 10, roll
+    assert roll["success_rate"] >= 0.9 and abs(roll["twist_end_deg"]["mean"] - 360) <= 10 and roll["unfinished"] == 0, roll
     assert roll["drift_max_m"]["max"] <= 0.5 and roll["tilt_end_deg"]["mean"] <= 10
     assert ev["baselines"]["attitude_pd"]["manoeuvres"]["roll"]["success_rate"] == 1.0
     out = _cli_json(["plot", str(run)])

@@ -115,3 +115,21 @@ def test_sensor_noise_reaches_the_observation_only():
     assert torch.allclose(shift[:, 0], shift[:, -1], atol=1e-5)
     with pytest.raises(ValueError, match="sensor_noise"):
         envs.make("tracking", batch_size=[1], sensor_noise=-1.0)
+
+
+def test_noise_at_a_step_does_not_depend_on_other_elements_resetting():
+    """Per-step noise (4-DOF disturbance, sensor noise) comes from its own stream, one whole-batch draw per step:
+    controllers compared on one seed see the same noise in their first episodes, whenever others reset."""
+    def first_episode_obs(reset_early):
+        env = envs.make("tracking", model="bluerov2_4dof", batch_size=[2], shapes="line", seed=3, sensor_noise=1.0)
+        td = env.reset()
+        out = []
+        for t in range(6):
+            td = env.step(td.set("action", torch.full((2, 4), 0.5)))["next"]
+            out.append(td["observation"][1].clone())
+            if reset_early and t == 2:  # element 0 restarts; element 1 keeps its episode
+                td.set("_reset", torch.tensor([[True], [False]]))
+                td = env.reset(td)
+        return torch.stack(out)
+
+    assert torch.equal(first_episode_obs(False), first_episode_obs(True))

@@ -55,13 +55,15 @@ def _baseline_policy(name: str, env):
     import torch
     from torchrl.envs.utils import RandomPolicy
 
+    import envs
     from policies import make_baseline
 
     if name == "random":
         return RandomPolicy(env.action_spec)
     if name == "zero":
         return lambda td: td.set("action", torch.zeros(env.action_spec.shape, dtype=env.action_spec.dtype, device=env.device))
-    return make_baseline(name, env.model)
+    task = next((t for t, cls in envs.TASKS.items() if type(env) is cls), None)
+    return make_baseline(name, env.model, task)
 
 
 def rollout_cmd(
@@ -196,11 +198,15 @@ def eval_cmd(
                  if v is not None}
     if run.is_file():  # an exported policy: normalisation is inside it, the env is the manifest's
         env_cfg, policy, manifest = _exported_policy(run)
+        if rate is not None and env_cfg.task != "hydrobatics":
+            raise ValueError("--rate applies to hydrobatics runs (torchsub train hydrobatics)")
         env_cfg = dataclasses.replace(env_cfg, **overrides)
         env = env_cfg.make(episodes, seed)
         label = f"{manifest['algo']} (exported {run})"
     else:
         cfg, policy, loc, scale = load_run(run)
+        if rate is not None and cfg.env.task != "hydrobatics":
+            raise ValueError("--rate applies to hydrobatics runs (torchsub train hydrobatics)")
         cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, **overrides))
         env_cfg = cfg.env
         env = build_env(cfg, episodes, seed, loc, scale, train=False)

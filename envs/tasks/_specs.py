@@ -99,13 +99,19 @@ class SeededTaskEnv(EnvBase):
         return mask
 
     def _set_seed(self, seed):
+        # Two streams, as the waypoint env: resets draw from ``rng``; per-step noise (dynamics, sensors) from
+        # ``noise_rng``, one whole-batch draw per step, so every controller evaluated on the same seed sees the
+        # same noise at the same step of its first episode, whenever other elements reset.
         self.rng = generator(self.device, seed)
+        self.noise_rng = generator(self.device, (int(seed) * 0x9E3779B1 + 0x632BE5AB) % (2**63))
 
     def rng_state(self) -> dict:
-        """The generator state and the current per-element parameters (for exact checkpoint/resume)."""
-        return {"reset": self.rng.get_state(), "params": self.params.clone()}
+        """Both generator states and the current per-element parameters (for exact checkpoint/resume)."""
+        return {"reset": self.rng.get_state(), "noise": self.noise_rng.get_state(), "params": self.params.clone()}
 
     def set_rng_state(self, state: dict) -> None:
         self.rng.set_state(state["reset"])
+        if "noise" in state:
+            self.noise_rng.set_state(state["noise"])
         if "params" in state:
             self.params.update_(state["params"])

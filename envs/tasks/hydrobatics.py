@@ -22,7 +22,8 @@ Reference (the manoeuvre command, like a pilot's stick)
 
 Observation ``[B, 25]`` (all body frame, SI units, radians)
     attitude error ``log(q⁻¹ ⊗ q_ref)`` now, one and three decisions ahead
-    (3 × 3), the reference rate ``θ̇_ref n`` (3), the hold point relative to
+    (3 × 3), the reference rate ``θ̇_ref n`` rotated from the reference into
+    the body frame (``R(q⁻¹ ⊗ q_ref) θ̇_ref n``, 3), the hold point relative to
     the vehicle ``R(q)ᵀ(p₀ − p)`` (3), the model's motion features
     ``(u, v, w, p, q, r, gravity in body)`` (9), and the fraction of the
     revolution still to go (1).
@@ -38,7 +39,7 @@ Measured outputs (what the success test and the metrics read)
 Reward (per decision)
     ``exp(−(e/0.3)²) + ½ exp(−(e/0.05)²) − ½ e + exp(−(d/0.3)²) − d − 0.05 ‖ω − ω_ref‖²
     − 0.01 ‖a‖²`` with ``e`` the attitude error (rad), ``d`` the drift (m) and
-    ``ω`` the body rates (rad/s); ``−20`` on failure.
+    ``ω`` the body rates (rad/s; the rate term capped at 100); ``−20`` on failure.
 
 Termination / truncation
     ``terminated`` on failure: attitude error above ``fail_attitude``
@@ -65,7 +66,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from ..gnc import (euler_to_quat, quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate_inverse, quat_to_euler,
+from ..gnc import (euler_to_quat, quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate, quat_rotate_inverse, quat_to_euler,
                    quat_to_rotvec, ssa)
 from ..vehicles.base import sanitize_action
 from ._specs import SeededTaskEnv
@@ -193,8 +194,12 @@ class HydrobaticsEnv(SeededTaskEnv):
         for ahead in (0, 1, 3):
             theta, _ = self.reference(t + ahead * dt, r)
             q_ref = quat_multiply(q_level, quat_from_axis_angle(self.axis, theta))
-            errors.append(quat_to_rotvec(quat_multiply(q_inv, q_ref)))
+            q_err = quat_multiply(q_inv, q_ref)  # reference attitude seen from the body
+            if ahead == 0:
+                q_err_now = q_err
+            errors.append(quat_to_rotvec(q_err))
         theta, theta_dot = self.reference(t, r)
+        rate_ref = quat_rotate(q_err_now, self.axis * theta_dot.unsqueeze(-1))  # θ̇ n, from the reference into the body frame
         rel = quat_multiply(quat_conjugate(q_level), q)
         raw = 2 * torch.atan2((rel[:, 1:] * self.axis).sum(-1), rel[:, 0])  # twist about the axis, wrapped
         twist = raw if twist_old is None else twist_old.squeeze(-1) + ssa(raw - twist_old.squeeze(-1))
@@ -203,7 +208,7 @@ class HydrobaticsEnv(SeededTaskEnv):
         offset = p0 - m.position(state)
         drift = offset.norm(dim=-1)
         to_go = (2 * math.pi - theta.abs()) / (2 * math.pi)
-        obs = torch.cat((*errors, self.axis * theta_dot.unsqueeze(-1), quat_rotate_inverse(q, offset), m.motion_features(state),
+        obs = torch.cat((*errors, rate_ref, quat_rotate_inverse(q, offset), m.motion_features(state),
                          to_go.unsqueeze(-1)), -1)
         heading = ssa(m.yaw(state) - quat_to_euler(q0)[:, 2])
         out = {"twist": twist, "tilt": tilt, "heading": heading, "drift": drift, "attitude_error": errors[0].norm(dim=-1)}
@@ -249,7 +254,8 @@ class HydrobaticsEnv(SeededTaskEnv):
         level = (out["tilt"].squeeze(-1) <= _TOL) & (out["heading"].squeeze(-1).abs() <= _TOL)
         held = drift_max.squeeze(-1) <= self.drift_limit
         success = truncated & full_turn & level & held
-        e, d = torch.nan_to_num(e, nan=math.pi), torch.nan_to_num(d, nan=self.fail_drift)
+        e = torch.nan_to_num(e, nan=math.pi, posinf=math.pi)
+        d = torch.nan_to_num(d, nan=self.fail_drift, posinf=self.fail_drift)
         rate_error = state[:, 10:13] - obs[:, 9:12]  # body rates minus the reference rate
         reward = (torch.exp(-(e / 0.3) ** 2) + 0.5 * torch.exp(-(e / 0.05) ** 2) - 0.5 * e + torch.exp(-(d / 0.3) ** 2) - d
                   - 0.05 * torch.nan_to_num(rate_error, nan=0.0).square().sum(-1).clamp(max=100.0)

@@ -35,7 +35,7 @@ Termination / truncation
 
 Sensor noise (``sensor_noise``: a multiple of the nominal model, default 0: off)
     The observation, not the physics, sees Gaussian errors drawn every step
-    from the env's generator, with standard deviations (× ``sensor_noise``)
+    from the env's noise generator (resets: from its reset generator), with standard deviations (× ``sensor_noise``)
     from :data:`SENSOR_SIGMA`: 0.05 m on the position (per axis; a filtered
     USBL fix), 0.02 rad on the heading (an AHRS compass), 0.02 m/s on body
     velocities (a DVL), 0.01 rad/s on body rates (a MEMS gyro) and 0.01 on
@@ -158,15 +158,15 @@ class TrackingEnv(SeededTaskEnv):
             return t.gather(1, idx)
         return t.gather(1, idx.unsqueeze(-1).expand(*idx.shape, t.shape[-1]))
 
-    def _observe(self, state, progress):
-        """Observation (through the sensor noise, if on) and the true heading error."""
+    def _observe(self, state, progress, rng):
+        """Observation (through the sensor noise drawn from ``rng``, if on) and the true heading error."""
         m = self.model
         pos, yaw = m.position(state), m.yaw(state)
         features = m.motion_features(state)
         yaw_true = yaw
         if self.sensor_noise:
             def n(*shape):
-                return self.sensor_noise * torch.randn((*self.batch_size, *shape), generator=self.rng, device=self.device,
+                return self.sensor_noise * torch.randn((*self.batch_size, *shape), generator=rng, device=self.device,
                                                        dtype=state.dtype)
             pos = pos + SENSOR_SIGMA["position"] * n(3)
             yaw = yaw + SENSOR_SIGMA["heading"] * n()
@@ -209,7 +209,7 @@ class TrackingEnv(SeededTaskEnv):
         velocity = u(-self.init_speed, self.init_speed, n_vel)
         state = self.model.initial_state(self.ref_pos[:, 0].clone(), yaw, velocity)
         progress = torch.zeros(B, 1, dtype=torch.int64, device=dev)
-        obs, heading_err = self._observe(state, progress)
+        obs, heading_err = self._observe(state, progress, self.rng)  # a reset's noise: from the reset stream
         false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
         return TensorDict({"state": state, "progress": progress, "cross_track": torch.zeros(B, 1, device=dev, dtype=dt),
                            "goal": self.goal(progress), "heading_error": heading_err.unsqueeze(-1),
@@ -224,11 +224,11 @@ class TrackingEnv(SeededTaskEnv):
         action = sanitize_action(action)
         noise = None
         if m.noise_dim:  # the 4-DOF model's identified disturbance, from the env's own generator
-            noise = torch.randn((*self.batch_size, m.noise_dim), generator=self.rng, device=self.device, dtype=self.dtype_)
+            noise = torch.randn((*self.batch_size, m.noise_dim), generator=self.noise_rng, device=self.device, dtype=self.dtype_)
         state = m.step(tensordict["state"], action, tensordict["params"], noise)
         progress_old = tensordict["progress"]
         progress, e = self._progress(m.position(state), progress_old)
-        obs, heading_err = self._observe(state, progress)
+        obs, heading_err = self._observe(state, progress, self.noise_rng)
         complete = (progress.squeeze(-1) >= self.ref_len - 1) & (e < 0.3)
         failed = ~torch.isfinite(e) | (e > self.fail_distance)
         failed = failed & ~complete
