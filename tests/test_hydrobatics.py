@@ -164,16 +164,16 @@ def test_hydrobatics_bad_input():
 
 
 def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
-    """TorchRL PPO through the training loop, 600 k frames (about 15 s): rolls both ways, ends level, holds position.
+    """TorchRL PPO through the training loop, 1 M frames (about 30 s): rolls both ways, ends level, holds position.
     Then the CLI's eval (per-manoeuvre figures, the PD on the same episodes) and plot."""
     from policies.configs import EnvConfig, TrainConfig
     from policies.train import train
 
     run = tmp_path / "run"
-    cfg = TrainConfig(algo="ppo", frames=600_000, num_envs=512, eval_episodes=64, seed=0,
+    cfg = TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=64, seed=0,
                       env=EnvConfig(task="hydrobatics", model="bluerov2_6dof", manoeuvres="roll"))
     m = train(cfg, run, progress=False)
-    assert m["success_rate"] >= 0.9, m
+    assert m["success_rate"] >= 0.9, m  # measured: 1.0 (600 k frames: 0.30, ending up to 10.4° from level)
     ev = _cli_json(["eval", str(run), "--episodes", "32", "--rate", "3", "--baselines", "attitude_pd", "--json"])
     roll = ev["manoeuvres"]["roll"]
     assert roll["success_rate"] >= 0.9 and abs(roll["twist_end_deg"]["mean"] - 360) <= 10 and roll["unfinished"] == 0, roll
