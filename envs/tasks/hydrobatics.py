@@ -66,8 +66,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from ..gnc import (euler_to_quat, quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate, quat_rotate_inverse, quat_to_euler,
-                   quat_to_rotvec, ssa)
+from ..gnc import (euler_to_quat, quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate, quat_rotate_inverse, quat_to_rotvec, ssa)
 from ..vehicles.base import sanitize_action
 from ._specs import SeededTaskEnv
 
@@ -137,6 +136,7 @@ class HydrobaticsEnv(SeededTaskEnv):
         self.manoeuvre_names = [names[i % len(names)] for i in range(batch_size[0])]
         idx = torch.tensor([MANOEUVRES[n] for n in self.manoeuvre_names], device=self.device)
         self.axis = torch.nn.functional.one_hot(idx, 3).to(dtype)  # [B, 3], body frame of the start attitude
+        self._e3 = torch.tensor([0.0, 0.0, 1.0], device=self.device, dtype=dtype)  # NED down
         self.max_steps = self._steps(torch.tensor(rate_range[0])).item()
         self.base_params = model.default_params(batch_size, device=self.device, dtype=dtype)
         self.params = self.base_params.clone()
@@ -174,43 +174,35 @@ class HydrobaticsEnv(SeededTaskEnv):
                                         drift_max=u(1), attitude_error=u(1)))
 
     # ------------------------------------------------------------------ geometry
-    @staticmethod
-    def _level(q: torch.Tensor) -> torch.Tensor:
-        """The level attitude ``[B, 4]`` (zero roll and pitch) with the heading of ``q``."""
-        yaw = quat_to_euler(q)[:, 2]
-        zero = torch.zeros_like(yaw)
-        return euler_to_quat(torch.stack((zero, zero, yaw), -1))
-
     def _measure(self, state, start, rate, step_count, twist_old=None):
-        """Observation and the measured outputs of ``state`` at decision ``step_count``."""
+        """Observation and the measured outputs of ``state`` at decision ``step_count``.
+
+        ``start [B, 7]``: the hold point (NED, m) and ``q_L``, level at the start heading.
+        """
         m = self.model
-        q, q0, p0 = state[:, 3:7], start[:, 3:7], start[:, 0:3]
-        q_level = self._level(q0)
+        q, q_level, p0 = state[:, 3:7], start[:, 3:7], start[:, 0:3]
         r = rate.squeeze(-1)
         q_inv = quat_conjugate(q)
         dt = m.dt
         t = step_count.squeeze(-1).to(self.dtype_) * dt
-        errors = []
-        for ahead in (0, 1, 3):
-            theta, _ = self.reference(t + ahead * dt, r)
-            q_ref = quat_multiply(q_level, quat_from_axis_angle(self.axis, theta))
-            q_err = quat_multiply(q_inv, q_ref)  # reference attitude seen from the body
-            if ahead == 0:
-                q_err_now = q_err
-            errors.append(quat_to_rotvec(q_err))
         theta, theta_dot = self.reference(t, r)
-        rate_ref = quat_rotate(q_err_now, self.axis * theta_dot.unsqueeze(-1))  # θ̇ n, from the reference into the body frame
+        q_errs = []  # the reference attitude seen from the body, now and 1, 3 decisions ahead
+        for ahead in (0, 1, 3):
+            th = theta if ahead == 0 else self.reference(t + ahead * dt, r)[0]
+            q_errs.append(quat_multiply(q_inv, quat_multiply(q_level, quat_from_axis_angle(self.axis, th))))
+        errors = [quat_to_rotvec(e) for e in q_errs]
+        rate_ref = quat_rotate(q_errs[0], self.axis * theta_dot.unsqueeze(-1))  # θ̇ n, from the reference into the body frame
         rel = quat_multiply(quat_conjugate(q_level), q)
         raw = 2 * torch.atan2((rel[:, 1:] * self.axis).sum(-1), rel[:, 0])  # twist about the axis, wrapped
         twist = raw if twist_old is None else twist_old.squeeze(-1) + ssa(raw - twist_old.squeeze(-1))
-        down = quat_rotate_inverse(q, q.new_tensor([0.0, 0.0, 1.0]))
+        down = quat_rotate_inverse(q, self._e3)
         tilt = torch.acos(down[:, 2].clamp(-1.0, 1.0))
         offset = p0 - m.position(state)
         drift = offset.norm(dim=-1)
         to_go = (2 * math.pi - theta.abs()) / (2 * math.pi)
         obs = torch.cat((*errors, rate_ref, quat_rotate_inverse(q, offset), m.motion_features(state),
                          to_go.unsqueeze(-1)), -1)
-        heading = ssa(m.yaw(state) - quat_to_euler(q0)[:, 2])
+        heading = ssa(m.yaw(state) - 2 * torch.atan2(q_level[:, 3], q_level[:, 0]))  # q_L = [cos ψ/2, 0, 0, sin ψ/2]
         out = {"twist": twist, "tilt": tilt, "heading": heading, "drift": drift, "attitude_error": errors[0].norm(dim=-1)}
         return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0), {k: v.unsqueeze(-1) for k, v in out.items()}
 
@@ -221,13 +213,14 @@ class HydrobaticsEnv(SeededTaskEnv):
         u = self._uniform
         self._redraw_params(tensordict)
         euler = torch.cat((u(-self.init_tilt, self.init_tilt, 2), u(-math.pi, math.pi, 1)), -1)
-        q0 = euler_to_quat(euler)
         velocity = u(-self.init_speed, self.init_speed, 6)
-        state = torch.cat((torch.zeros(B, 3, device=dev, dtype=dt), q0, velocity), -1)
+        position = torch.zeros(B, 3, device=dev, dtype=dt)
+        state = torch.cat((position, euler_to_quat(euler), velocity), -1)
+        q_level = euler_to_quat(torch.cat((torch.zeros_like(euler[:, :2]), euler[:, 2:]), -1))
         signs = torch.tensor(self.directions, device=dev, dtype=dt)
         sign = signs[torch.randint(len(signs), (B,), generator=self.rng, device=dev)]
         rate = (sign * u(*self.rate_range)).unsqueeze(-1)
-        start = state[:, :7].clone()
+        start = torch.cat((position, q_level), -1)
         step_count = torch.zeros(B, 1, dtype=torch.int64, device=dev)
         obs, out = self._measure(state, start, rate, step_count)
         false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
