@@ -1,30 +1,42 @@
 """A MAVLink test vehicle on loopback, on this project's physics. **It is not ArduSub.**
 
-It answers, for what :mod:`deploy.runner` uses, the way ArduSub 4.x does
-(``shared/ARDUSUB.md``), so that the runner can be tested, and tried by users
-without an ArduPilot build, over a real UDP socket:
+It answers, for what :mod:`deploy.runner` uses, the way ArduSub 4.7 does
+(docs/ardusub.md), so that the runner can be tested, and tried by users
+without an ArduPilot build, over a real UDP socket. The real firmware is the
+reference: ``tests/test_sitl_conformance.py`` plays one scripted MAVLink
+session against this vehicle and against ArduSub SITL and asserts they agree
+(parameters, modes, arming, ``SERVO_OUTPUT_RAW`` PWM for a grid of pilot
+inputs on both frames, the failsafes, the GCS-sysid check).
 
 * ``HEARTBEAT`` at 1 Hz: type 12 (submarine), autopilot 3 (ArduPilot),
   ``custom_mode`` = ArduSub's mode number, armed flag in ``base_mode``.
 * Telemetry at ArduSub's default stream rates, each changeable with
   ``MAV_CMD_SET_MESSAGE_INTERVAL``: ``ATTITUDE`` 10 Hz, ``LOCAL_POSITION_NED``
   3 Hz, ``VFR_HUD`` 10 Hz, ``SCALED_PRESSURE2`` (Bar30) 2 Hz, ``SYS_STATUS``
-  2 Hz. Depth is positive down in ``LOCAL_POSITION_NED``, negative in
-  ``VFR_HUD.alt``.
+  2 Hz, ``SERVO_OUTPUT_RAW`` 2 Hz (the mixer's motor PWM, 1500 disarmed),
+  each stamped with the vehicle's time since boot. Depth is positive down in
+  ``LOCAL_POSITION_NED``, negative in ``VFR_HUD.alt``; ``STATUSTEXT`` for the
+  failsafes, with the firmware's words.
 * ``MAV_CMD_DO_SET_MODE`` / ``SET_MODE`` (MANUAL 19, STABILIZE 0, ACRO 1,
   ALT_HOLD 2 accepted; modes that need a position estimate are denied),
   ``MAV_CMD_COMPONENT_ARM_DISARM``, each with a ``COMMAND_ACK``;
   ``PARAM_REQUEST_READ`` / ``PARAM_SET`` for the parameters in
-  :data:`PARAMS`.
+  :data:`PARAMS`, with the firmware's names and defaults (no ``JS_GAIN``:
+  the joystick gain is ``JS_GAIN_DEFAULT`` limited to ``JS_GAIN_MIN..MAX``,
+  read once at boot, so setting them later changes nothing until a new
+  vehicle; like ArduPilot, ``PARAM_SET`` does not enforce ranges).
 * ``MANUAL_CONTROL`` accepted only from the GCS system id (``MAV_GCS_SYSID``,
   255) with ``target`` = this vehicle, scaled as ArduSub does
-  (:func:`deploy.ardusub.decode_manual_control`, ``JS_GAIN`` default 0.5);
-  others are counted in :attr:`rejected`. A command is held for
-  ``RC_OVERRIDE_TIME`` (3 s), then neutral.
-* Failsafes: pilot input (no accepted ``MANUAL_CONTROL`` for
-  ``FS_PILOT_TIMEOUT`` = 3 s while armed -> neutral and disarm, as
-  ``FS_PILOT_INPUT = 2``), GCS (no heartbeat from sysid 255 for
-  ``FS_GCS_TIMEOUT`` = 5 s once one was seen -> disarm, ``FS_GCS_ENABLE = 2``).
+  (:func:`deploy.ardusub.decode_manual_control`, at the boot gain);
+  ``RC_CHANNELS_OVERRIDE`` from the GCS sysid to this vehicle sets the
+  channels' PWM directly (:func:`deploy.ardusub.decode_rc_override`); others
+  are counted in :attr:`rejected`. Either is held for ``RC_OVERRIDE_TIME``
+  (3 s), then neutral.
+* Failsafes: pilot input (no accepted pilot input for ``FS_PILOT_TIMEOUT`` =
+  3 s while armed -> neutral and disarm, as ``FS_PILOT_INPUT = 2``), which,
+  as in the firmware, a SITL build does not have (``board="sitl"``); GCS (no
+  heartbeat from sysid 255 for ``FS_GCS_TIMEOUT`` = 5 s once one was seen ->
+  disarm, ``FS_GCS_ENABLE = 2``).
 
 What it does **not** do: ArduSub's attitude, depth and position controllers
 (every accepted mode passes the pilot axes to the mixer as MANUAL does; with
@@ -53,7 +65,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from ._service import BackgroundServer
 from .ardusub import (
     GCS_SYSID, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_SUBMARINE, MODE_NAMES, MODES, NEUTRAL, PILOT_AXIS,
-    decode_manual_control,
+    decode_manual_control, decode_rc_override, joystick_gain,
 )
 
 __all__ = ["LoopbackVehicle", "PARAMS", "DEFAULT_RATES_HZ"]
@@ -62,16 +74,18 @@ M = mavlink2
 #: ArduSub default stream rates (Hz) of the messages this vehicle sends
 DEFAULT_RATES_HZ = {
     M.MAVLINK_MSG_ID_ATTITUDE: 10.0, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 3.0, M.MAVLINK_MSG_ID_VFR_HUD: 10.0,
-    M.MAVLINK_MSG_ID_SCALED_PRESSURE2: 2.0, M.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    M.MAVLINK_MSG_ID_SCALED_PRESSURE2: 2.0, M.MAVLINK_MSG_ID_SYS_STATUS: 2.0, M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 2.0,
 }
-#: parameters it answers for, with ArduSub's defaults
+#: parameters it answers for, with ArduSub 4.7's names and defaults (ArduSub/Parameters.cpp, GCS_MAVLink's
+#: MAV_* group; read back from the SITL binary by tests/test_sitl_conformance.py)
 PARAMS = {
-    "JS_GAIN": 0.5, "JS_THR_GAIN": 1.0, "FS_PILOT_INPUT": 2.0, "FS_PILOT_TIMEOUT": 3.0, "FS_GCS_ENABLE": 2.0,
-    "FS_GCS_TIMEOUT": 5.0, "MAV_GCS_SYSID": float(GCS_SYSID), "RC_OVERRIDE_TIME": 3.0,
+    "JS_GAIN_DEFAULT": 0.5, "JS_GAIN_MIN": 0.25, "JS_GAIN_MAX": 1.0, "JS_GAIN_STEPS": 4.0, "JS_THR_GAIN": 1.0,
+    "FS_PILOT_INPUT": 2.0, "FS_PILOT_TIMEOUT": 3.0, "FS_GCS_ENABLE": 2.0, "FS_GCS_TIMEOUT": 5.0,
+    "MAV_GCS_SYSID": float(GCS_SYSID), "MAV_SYSID": 1.0, "RC_OVERRIDE_TIME": 3.0, "FRAME_CONFIG": 1.0,
+    "MOT_PWM_MIN": 1100.0, "MOT_PWM_MAX": 1900.0, "MOT_SPOOL_TIME": 0.5,
 }
 _ACCEPTED_MODES = {MODES["MANUAL"], MODES["STABILIZE"], MODES["ACRO"], MODES["ALT_HOLD"]}
-_PARAM_LIMITS = {"JS_GAIN": (0.25, 1.0), "JS_THR_GAIN": (0.5, 4.0), "FS_PILOT_TIMEOUT": (0.1, 3.0),
-                 "FS_GCS_TIMEOUT": (0.5, 120.0), "RC_OVERRIDE_TIME": (0.0, 120.0)}
+_FRAME_CONFIG = {"vectored": 1.0, "vectored_6dof": 2.0}
 RHO_G = 1025.0 * 9.81  # Pa per metre of sea water
 SURFACE_PA = 101325.0
 
@@ -112,12 +126,15 @@ class LoopbackVehicle(BackgroundServer):
         params: overrides of :data:`PARAMS` (e.g. ``{"FS_PILOT_TIMEOUT": 1}``).
         start_position_ned, start_yaw: start pose (m, rad).
         seed: seed of the model's disturbance noise.
+        board: ``"hardware"`` (an autopilot board: the pilot-input failsafe acts) or ``"sitl"``
+            (as ArduSub's SITL build, where ``failsafe_pilot_input_check`` is compiled out).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, peers=(), model: str = "bluerov2_4dof",
                  model_options: dict | None = None, sysid: int = 1, params: dict | None = None,
-                 start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0, seed: int = 0):
+                 start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0, seed: int = 0, board: str = "hardware"):
         import envs
+        from envs.vehicles.thrusters import FRAMES
 
         self.model = envs.make_model(model, **(model_options or {}))
         if getattr(self.model, "action_mode", "pilot") != "pilot":
@@ -126,7 +143,14 @@ class LoopbackVehicle(BackgroundServer):
         unknown = set(params or {}) - set(PARAMS)
         if unknown:
             raise ValueError(f"unknown vehicle parameter(s) {sorted(unknown)}; known: {sorted(PARAMS)}")
-        self.params = {**PARAMS, **(params or {})}
+        if board not in ("hardware", "sitl"):
+            raise ValueError(f"board must be 'hardware' or 'sitl', got {board!r}")
+        self.board = board
+        frame = getattr(self.model, "frame", "vectored")  # the 4-DOF model flies the standard frame's pilot axes
+        self.params = {**PARAMS, "FRAME_CONFIG": _FRAME_CONFIG[frame], "MAV_SYSID": float(sysid), **(params or {})}
+        self.frame = FRAMES[frame]
+        self._axis_matrix = self.frame.axis_matrix()
+        self.gain = joystick_gain(self.params)  # read once at boot, as Sub::init_joystick
         self.sysid = sysid
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
@@ -153,7 +177,10 @@ class LoopbackVehicle(BackgroundServer):
         self.nan_messages: set[str] = set()  # tests: message types sent with NaN fields
         self._t0 = time.monotonic()
         self._last_cmd = -math.inf
+        self._last_input = 0.0  # failsafe.last_pilot_input_ms starts at boot (0)
+        self._pilot_failsafe = False
         self._last_gcs_hb = None
+        self._gcs_failsafe = False
         self._armed_at = 0.0
         self._due: dict[int, float] = {}
         self._lock = threading.Lock()
@@ -180,6 +207,25 @@ class LoopbackVehicle(BackgroundServer):
         with self._lock:
             nav = self.model.navigation(self.state)
         return {k: v[0].tolist() for k, v in nav.items()}
+
+    def servo_pwm(self) -> list[int]:
+        """Motor PWM now (µs): ``1500 + 400·mix(pilot axes)`` armed and commanded, 1500 otherwise (AP_Motors6DOF)."""
+        from envs.vehicles.thrusters import mix
+
+        with self._lock:
+            axes = self._effective_axes(self.now())
+        if not self.armed:
+            return [1500] * self.frame.n_thrusters
+        a = torch.tensor([[axes.get(n, 0.0) for n in self.frame.axes]], dtype=torch.float64)
+        out = mix(a, self.frame, self._axis_matrix)[0]
+        return [int(1500 + 400 * float(v) + (0.5 if v >= 0 else -0.5)) for v in out]
+
+    def _effective_axes(self, now: float) -> dict:
+        """Pilot axes reaching the mixer: neutral unless armed, spooled up (``MOT_SPOOL_TIME`` after arming,
+        as AP_Motors' spool-up, during which ArduSub outputs 1500 µs) and commanded within ``RC_OVERRIDE_TIME``."""
+        held = now - self._last_cmd <= self.params["RC_OVERRIDE_TIME"]
+        spooled = now - self._armed_at >= self.params["MOT_SPOOL_TIME"]
+        return self.pilot if (self.armed and held and spooled) else NEUTRAL
 
     def send_raw(self, data: bytes) -> None:
         """Send raw bytes to every peer (tests: malformed packets)."""
@@ -244,8 +290,8 @@ class LoopbackVehicle(BackgroundServer):
         if kind == "HEARTBEAT":
             if src == int(self.params["MAV_GCS_SYSID"]):
                 self._last_gcs_hb = self.now()
-        elif kind == "MANUAL_CONTROL":
-            self._manual_control(msg)
+        elif kind in ("MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE"):
+            self._pilot_input(msg)
         elif kind == "COMMAND_LONG":
             if msg.target_system in (0, self.sysid):
                 self._command(msg)
@@ -256,24 +302,33 @@ class LoopbackVehicle(BackgroundServer):
             if msg.target_system == self.sysid:
                 self._param(msg)
 
-    def _manual_control(self, msg) -> None:
+    def _pilot_input(self, msg) -> None:
+        """``MANUAL_CONTROL`` or ``RC_CHANNELS_OVERRIDE``, as ``GCS_MAVLINK_Sub::handle_message``."""
         src = msg.get_srcSystem()
         gcs = int(self.params["MAV_GCS_SYSID"])
+        mc = msg.get_type() == "MANUAL_CONTROL"
+        target = msg.target if mc else msg.target_system
         reason = ""
         if src != gcs:
             reason = f"sysid {src} is not MAV_GCS_SYSID {gcs}"
-        elif msg.target != self.sysid:
-            reason = f"target {msg.target} is not this vehicle ({self.sysid})"
+        elif mc and target != self.sysid:  # the override handler checks only the sysid
+            reason = f"target {target} is not this vehicle ({self.sysid})"
         if reason:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.commands.append(Command(round(self.now(), 4), src, False, reason=reason))
             return
-        axes, _ = decode_manual_control(msg.x, msg.y, msg.z, msg.r, msg.s, msg.t, msg.enabled_extensions,
-                                        js_gain=self.params["JS_GAIN"], thr_gain=self.params["JS_THR_GAIN"])
+        self._last_gcs_hb = self.now()  # pilot input from the GCS counts as its heartbeat (sysid_mygcs_seen)
+        if mc:
+            axes, _ = decode_manual_control(msg.x, msg.y, msg.z, msg.r, msg.s, msg.t, msg.enabled_extensions,
+                                            js_gain=self.gain, thr_gain=self.params["JS_THR_GAIN"])
+        else:
+            pwm = decode_rc_override([getattr(msg, f"chan{i}_raw") for i in range(1, 9)])
+            axes = {**(self.pilot if self.now() - self._last_cmd <= self.params["RC_OVERRIDE_TIME"] else NEUTRAL),
+                    **{a: (v - 1500) / 400.0 for a, v in pwm.items()}}
         with self._lock:
             self.pilot = axes
             self._last_cmd = self.now()
-        self.commands.append(Command(round(self.now(), 4), src, True, axes))
+        self.commands.append(Command(round(self.now(), 4), src, True, dict(axes)))
 
     def _ack(self, command: int, result: int) -> None:
         self._send(self._mav.command_ack_encode(command, result))
@@ -311,8 +366,7 @@ class LoopbackVehicle(BackgroundServer):
                 return
             self.armed = arm
             self.pilot = dict(NEUTRAL)
-            if arm:
-                self._armed_at = self.now()
+            self._armed_at = self.now()
         self._event("arm" if arm else "disarm", reason)
         self._send(self._heartbeat())
 
@@ -334,9 +388,8 @@ class LoopbackVehicle(BackgroundServer):
             return  # ArduPilot stays silent for an unknown parameter
         if msg.get_type() == "PARAM_SET":
             value = float(msg.param_value)
-            lo, hi = _PARAM_LIMITS.get(name, (-math.inf, math.inf))
-            if math.isfinite(value):
-                self.params[name] = min(max(value, lo), hi)
+            if math.isfinite(value):  # stored as sent: ArduPilot does not enforce the documented ranges
+                self.params[name] = value
                 self._event("param", f"{name}={self.params[name]}")
         self._send(self._mav.param_value_encode(name.encode(), self.params[name], M.MAV_PARAM_TYPE_REAL32,
                                                 len(PARAMS), list(PARAMS).index(name)))
@@ -345,8 +398,7 @@ class LoopbackVehicle(BackgroundServer):
     def _physics(self) -> None:
         now = self.now()
         with self._lock:
-            held = now - self._last_cmd <= self.params["RC_OVERRIDE_TIME"]
-            axes = self.pilot if (self.armed and held) else NEUTRAL
+            axes = self._effective_axes(now)
             action = torch.tensor([[axes[a] for a in self.axes]], dtype=torch.float64)
             noise = None
             if self.model.noise_dim:
@@ -355,15 +407,41 @@ class LoopbackVehicle(BackgroundServer):
             self.physics_steps += 1
 
     def _failsafes(self, now: float) -> None:
-        if not self.armed:
+        """``Sub::failsafe_pilot_input_check`` (not on a SITL board) and ``Sub::failsafe_gcs_check``, as the firmware.
+
+        Pilot input: once per loss (armed or not), ``FS_PILOT_TIMEOUT`` after the
+        last accepted input (or boot): "Lost manual control", neutral controls,
+        and a disarm with ``FS_PILOT_INPUT = 2``; cleared when input returns.
+        GCS: once a GCS was seen, ``FS_GCS_TIMEOUT`` without its heartbeat or
+        pilot input -> "MYGCS: 255, heartbeat lost" and, armed, the action
+        (2: disarm).
+        """
+        last_input = max(self._last_cmd, self._last_input)
+        if self.board == "hardware" and self.params["FS_PILOT_INPUT"]:
+            if now - last_input < self.params["FS_PILOT_TIMEOUT"]:
+                self._pilot_failsafe = False
+            elif not self._pilot_failsafe:
+                self._pilot_failsafe = True
+                self._text(2, "Lost manual control")
+                with self._lock:
+                    self.pilot, self._last_cmd = dict(NEUTRAL), -math.inf
+                if self.params["FS_PILOT_INPUT"] == 2:
+                    self._arm(False, "failsafe: pilot input")
+        if not self.params["FS_GCS_ENABLE"] or self._last_gcs_hb is None:
             return
-        last_input = max(self._last_cmd, self._armed_at)
-        if self.params["FS_PILOT_INPUT"] and now - last_input > self.params["FS_PILOT_TIMEOUT"]:
-            self._arm(False, "failsafe: pilot input")
+        if now - self._last_gcs_hb < self.params["FS_GCS_TIMEOUT"]:
+            self._gcs_failsafe = False
             return
-        if (self.params["FS_GCS_ENABLE"] and self._last_gcs_hb is not None
-                and now - self._last_gcs_hb > self.params["FS_GCS_TIMEOUT"]):
+        if self._gcs_failsafe or not self.armed:
+            return
+        self._gcs_failsafe = True
+        self._text(4, f"MYGCS: {int(self.params['MAV_GCS_SYSID'])}, heartbeat lost")
+        if self.params["FS_GCS_ENABLE"] == 2:
             self._arm(False, "failsafe: GCS heartbeat")
+
+    def _text(self, severity: int, text: str) -> None:
+        self._event("text", text)
+        self._send(self._mav.statustext_encode(severity, text.encode()))
 
     # ------------------------------------------------------------ telemetry
     def _send(self, msg) -> None:
@@ -414,5 +492,8 @@ class LoopbackVehicle(BackgroundServer):
             return self._mav.vfr_hud_encode(math.hypot(vx, vy), math.hypot(vx, vy), heading, 0, -z, -vz)
         if msg_id == M.MAVLINK_MSG_ID_SCALED_PRESSURE2:
             return self._mav.scaled_pressure2_encode(t_ms, (SURFACE_PA + RHO_G * max(z, 0.0)) / 100.0, 0.0, 1500)
+        if msg_id == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            pwm = self.servo_pwm() + [0] * (8 - self.frame.n_thrusters)
+            return self._mav.servo_output_raw_encode(int(now * 1e6) & 0xFFFFFFFF, 0, *pwm[:8])
         # SYS_STATUS: a healthy 16 V battery (mV), no sensors flagged
         return self._mav.sys_status_encode(0, 0, 0, 0, 16000, -1, -1, 0, 0, 0, 0, 0, 0)

@@ -6,19 +6,35 @@ computer; ArduSub ignores pilot input from any other system id):
 1. connects (any pymavlink URL: ``udpout:HOST:PORT``, ``udpin:0.0.0.0:14550``,
    ``tcp:HOST:5760``, ``/dev/ttyACM0``), sends its heartbeat at 1 Hz and
    waits for a submarine's heartbeat (type 12, ArduPilot); refuses others;
-2. asks for ``ATTITUDE`` and ``LOCAL_POSITION_NED`` at ``telemetry_hz``
-   (``MAV_CMD_SET_MESSAGE_INTERVAL``), reads ``JS_GAIN`` (warns below 1: a
-   full ±1000 stick then gives only that fraction of thrust) or sets it
-   (``set_js_gain``), sets the mode (default MANUAL: pilot axes straight to
-   the mixer, what the policy was trained on) and arms on request;
-3. runs the policy at its control rate on a monotonic fixed-rate loop: each
-   cycle drains telemetry, builds the model state from the navigation
-   solution (:meth:`envs.vehicles.base.VehicleModel.state_from_navigation`),
-   the observation with the task's own function
-   (:func:`envs.tasks.waypoint.observe`), runs the policy, and sends
-   ``MANUAL_CONTROL`` (:func:`deploy.ardusub.encode_manual_control`);
+2. asks for ``ATTITUDE``, ``LOCAL_POSITION_NED`` and ``SERVO_OUTPUT_RAW``
+   at ``telemetry_hz`` (``MAV_CMD_SET_MESSAGE_INTERVAL``), reads the GCS
+   sysid, ``FRAME_CONFIG`` and the joystick gain parameters (4.7 names, or
+   the 4.1-4.5 ones of :data:`deploy.ardusub.PARAM_ALIASES`; a missing one is
+   a warning that names it), sets the mode (default MANUAL: pilot axes
+   straight to the mixer, what the policy was trained on) and arms on request;
+3. runs the policy at its control rate, paced on the **autopilot's clock**
+   (``ATTITUDE.time_boot_ms``; ``clock="vehicle"``): SITL's lockstep physics
+   can run slower than real time, and the policy was trained on 0.1 s of
+   vehicle time. Each cycle drains telemetry, builds the model state from the
+   navigation solution
+   (:meth:`envs.vehicles.base.VehicleModel.state_from_navigation`), the
+   observation with the task's own function
+   (:func:`envs.tasks.waypoint.observe`), runs the policy, and sends the pilot
+   axes: ``RC_CHANNELS_OVERRIDE`` at ``1500 + 400·axis`` µs by default (full
+   authority whatever ArduSub's joystick gain; :mod:`deploy.ardusub`), or
+   ``MANUAL_CONTROL`` (``pilot_input="manual_control"``, scaled by that gain);
 4. advances to the next goal when the current one is reached (the task's
-   success thresholds), logs every cycle to a CSV (:mod:`deploy.flightlog`).
+   success thresholds), logs every cycle to a CSV (:mod:`deploy.flightlog`);
+5. measures the gain in effect: it fits ``SERVO_OUTPUT_RAW`` against ArduSub's
+   mixer (:func:`envs.vehicles.thrusters.mix`) of the axes it sent, in MANUAL
+   mode, and writes it in the summary (``gain_in_effect``).
+
+Goals: north, east, down (m) are **offsets from the vehicle's position when
+the runner starts flying**, in NED axes; yaw is the absolute heading (rad
+from north). ArduSub zeroes its depth sensor at boot, so its
+``LOCAL_POSITION_NED.z`` is depth below the boot depth, and a goal relative
+to the start is the one frame the vehicle and every start depth agree on.
+The summary gives the start (``origin_ned``) and the goals flown, absolute.
 
 Failsafes (all tested against :class:`deploy.loopback.LoopbackVehicle`):
 
@@ -50,11 +66,30 @@ from typing import Sequence
 import torch
 
 from . import DeployError
-from .ardusub import GCS_SYSID, MAV_TYPE_SUBMARINE, MODES, PILOT_AXIS, RUNNER_COMPID, encode_manual_control
+from .ardusub import (
+    GCS_SYSID, MAV_TYPE_SUBMARINE, MODES, PARAM_ALIASES, PILOT_AXES, PILOT_INPUTS, PILOT_AXIS, RUNNER_COMPID,
+    encode_manual_control, encode_rc_override, joystick_gain,
+)
 from .export import PolicyFileError, load_policy
 from .flightlog import FlightLog
 
 __all__ = ["Runner", "RunnerConfig", "DeployError", "safe_action", "read_goals"]
+
+
+def _period_stats(periods: list[float], nominal: float, scale: float = 1.0) -> dict | None:
+    """Median, jitter and worst relative error of loop periods (in ``periods``' unit × ``scale``)."""
+    if not periods:
+        return None
+    p = sorted(x * scale for x in periods)
+    nom = nominal * scale
+    jit = sorted(abs(x - nom) for x in p)
+
+    def q(v, f):
+        return v[min(len(v) - 1, max(0, math.ceil(f * len(v)) - 1))]
+
+    return {"nominal": round(nom, 3), "median": round(q(p, 0.5), 3), "min": round(p[0], 3), "max": round(p[-1], 3),
+            "jitter_median": round(q(jit, 0.5), 3), "jitter_p99": round(q(jit, 0.99), 3),
+            "within_5pct": round(sum(j <= 0.05 * nom for j in jit) / len(jit), 4), "n": len(p)}
 
 
 @dataclass
@@ -67,14 +102,16 @@ class RunnerConfig:
     """control rate; default the policy's (its training control period)"""
     mode: str = "MANUAL"
     """ArduSub mode to set (MANUAL: pilot axes straight to the mixer, as trained)"""
+    pilot_input: str = "rc_override"
+    """rc_override (RC PWM 1500+400*axis: full authority) or manual_control (scaled by ArduSub's joystick gain)"""
+    clock: str = "vehicle"
+    """pace the control loop on the autopilot's time_boot_ms (vehicle) or on this computer's clock (wall)"""
     arm: bool = False
     """arm the vehicle before flying (otherwise wait, up to connect_timeout_s, for its pilot to arm it)"""
     disarm_on_exit: bool = True
     """send disarm when the run ends (Ctrl-C, duration, last goal with exit_on_arrival)"""
-    set_js_gain: float | None = None
-    """set JS_GAIN to this (1.0 gives the policy full authority); default: read it and warn below 1"""
-    telemetry_hz: float = 20.0
-    """rate asked for ATTITUDE and LOCAL_POSITION_NED"""
+    telemetry_hz: float = 50.0
+    """rate asked for ATTITUDE, LOCAL_POSITION_NED and SERVO_OUTPUT_RAW (vehicle time)"""
     telemetry_timeout_s: float = 0.3
     """older telemetry is stale: neutral command"""
     heartbeat_timeout_s: float = 3.0
@@ -101,8 +138,10 @@ class RunnerConfig:
                 raise DeployError(f"{name} must be in [{lo}, {hi}], got {v!r}")
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and 0.5 <= self.rate_hz <= 200):
             raise DeployError(f"rate_hz must be in [0.5, 200], got {self.rate_hz!r}")
-        if self.set_js_gain is not None and not (0.25 <= self.set_js_gain <= 1.0):
-            raise DeployError(f"set_js_gain must be in [0.25, 1.0] (ArduSub's JS_GAIN range), got {self.set_js_gain!r}")
+        if self.pilot_input not in PILOT_INPUTS:
+            raise DeployError(f"pilot_input must be one of {PILOT_INPUTS}, got {self.pilot_input!r}")
+        if self.clock not in ("vehicle", "wall"):
+            raise DeployError(f"clock must be 'vehicle' or 'wall', got {self.clock!r}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise DeployError(f"duration_s must be positive, got {self.duration_s!r}")
         if self.telemetry_timeout_s < 2.0 / self.telemetry_hz:
@@ -153,7 +192,11 @@ def read_goals(path: Path) -> list[tuple[float, float, float, float]]:
 
 
 class Runner:
-    """Fly ``policy`` (an exported ``.pt`` or its ``.json``) through ``goals`` (NED m, yaw rad).
+    """Fly ``policy`` (an exported ``.pt`` or its ``.json``) through ``goals``.
+
+    Each goal is ``(north, east, down, yaw)``: metres from the vehicle's
+    position when flying starts (NED axes), absolute heading in rad (module
+    docstring).
 
     ``run()`` blocks until done and returns a summary dict; ``stop()`` (from
     another thread) or Ctrl-C ends it safely.
@@ -197,11 +240,11 @@ class Runner:
             raise DeployError(f"policy expects {man['observation']['size']} observations, the task gives {n_obs} for {self.model.name}")
         if not goals:
             raise DeployError("no goals: pass --goal N E D YAW or --waypoints FILE")
-        self.goals_ned = [tuple(float(v) for v in g) for g in goals]
-        for g in self.goals_ned:
+        self.goal_offsets = [tuple(float(v) for v in g) for g in goals]
+        for g in self.goal_offsets:
             if len(g) != 4 or not all(math.isfinite(v) for v in g):
-                raise DeployError(f"a goal is 4 finite numbers (north, east, down m; yaw rad), got {g}")
-        self.goals = [self.model.pose_from_ned(torch.tensor([g[:3]]), torch.tensor([g[3]])) for g in self.goals_ned]
+                raise DeployError(f"a goal is 4 finite numbers (north, east, down m from the start; yaw rad), got {g}")
+        self.goals_ned = list(self.goal_offsets)  # absolute once the start is known (_fly)
         self.rate_hz = self.cfg.rate_hz or float(man["control_rate_hz"])
         self.success_distance = float(man["success_distance_m"])
         self.success_heading = float(man["success_heading_rad"])
@@ -256,8 +299,10 @@ class Runner:
     def _on_message(self, msg) -> None:
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            self.counts["bad_data"] += 1
+            # SITL prints its boot banner as text on the MAVLink port before the first frame: not a bad link
+            self.counts["bad_data" if self._heard_mavlink else "text_before_mavlink"] += 1
             return
+        self._heard_mavlink = True
         src = msg.get_srcSystem()
         now = time.monotonic()
         if kind == "HEARTBEAT":
@@ -288,8 +333,13 @@ class Runner:
                 return
             if kind == "ATTITUDE":
                 self.tel["euler"], self.tel["rates"], self.tel["t_attitude"] = list(fields[:3]), list(fields[3:]), now
+                self.tel["t_vehicle_ms"] = int(msg.time_boot_ms)
             else:
                 self.tel["position"], self.tel["velocity"], self.tel["t_position"] = list(fields[:3]), list(fields[3:]), now
+        elif kind == "SERVO_OUTPUT_RAW":
+            self._servo_samples.append((msg.time_usec / 1e3, [getattr(msg, f"servo{i}_raw") for i in range(1, 9)]))
+        elif kind == "STATUSTEXT":
+            self.vehicle_text.append((self.tel.get("t_vehicle_ms"), str(msg.text)))
         elif kind == "COMMAND_ACK":
             self.acks[int(msg.command)] = int(msg.result)
         elif kind == "PARAM_VALUE":
@@ -319,20 +369,31 @@ class Runner:
         if self.acks[command] != 0:  # MAV_RESULT_ACCEPTED
             raise DeployError(f"vehicle refused {what} (MAV_RESULT {self.acks[command]})")
 
-    def _set_param(self, name: str, value: float) -> None:
-        from pymavlink import mavutil
+    def _param(self, name: str) -> float | None:
+        """A parameter by its ArduPilot 4.7 name, or its 4.1-4.5 name (:data:`PARAM_ALIASES`)."""
+        return self.params.get(name, self.params.get(PARAM_ALIASES.get(name, "")))
 
-        self.params.pop(name, None)
-        self.mav.mav.param_set_send(self.target[0], self.target[1], name.encode(), value, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
-        self._wait(f"PARAM_VALUE {name}", lambda: name in self.params, timeout=min(5.0, self.cfg.connect_timeout_s))
-        if not math.isfinite(self.params[name]) or abs(self.params[name] - value) > 1e-4:
-            raise DeployError(f"vehicle kept {name} = {self.params[name]} (asked {value})")
+    def _read_params(self, names: list[str], timeout: float = 2.0) -> None:
+        """Ask for each parameter (and its old name); wait up to ``timeout`` s for the answers (silence = missing)."""
+        ask = names + [PARAM_ALIASES[n] for n in names if n in PARAM_ALIASES]
+        for name in ask:
+            self.mav.mav.param_request_read_send(self.target[0], self.target[1], name.encode(), -1)
+        try:
+            self._wait("parameters", lambda: all(self._param(n) is not None for n in names),
+                       timeout=min(timeout, self.cfg.connect_timeout_s))
+        except DeployError:
+            pass  # ArduPilot stays silent for a parameter it does not have: the caller names what is missing
 
     def _send_pilot(self, axes: dict) -> dict:
+        """Send pilot axes the configured way; returns the ``MANUAL_CONTROL``-equivalent fields (for the log)."""
         fields = encode_manual_control(axes)
         self._commanded = True
-        self.mav.mav.manual_control_send(self.target[0], fields["x"], fields["y"], fields["z"], fields["r"], 0, 0,
-                                         fields["enabled_extensions"], fields["s"], fields["t"])
+        if self.cfg.pilot_input == "rc_override":
+            self.mav.mav.rc_channels_override_send(self.target[0], self.target[1], *encode_rc_override(axes))
+        else:
+            self.mav.mav.manual_control_send(self.target[0], fields["x"], fields["y"], fields["z"], fields["r"], 0, 0,
+                                             fields["enabled_extensions"], fields["s"], fields["t"])
+        self._sent.append((self.tel.get("t_vehicle_ms", -math.inf), {a: float(axes.get(a, 0.0)) for a in PILOT_AXES}))
         return fields
 
     def _disarm(self) -> None:
@@ -354,33 +415,29 @@ class Runner:
                                   f"{', '.join(sorted(self.non_sub))}: not a submarine") from None
             raise
         interval = int(1e6 / self.cfg.telemetry_hz)
-        for msg_id, name in ((L.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE"), (L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED")):
+        for msg_id, name in ((L.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE"), (L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED"),
+                             (L.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "SERVO_OUTPUT_RAW")):
             try:
                 self._command(L.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"{name} at {self.cfg.telemetry_hz} Hz")
             except DeployError as exc:
                 # ArduSub's default POSITION stream is 3 Hz: allow three of its periods before calling it stale
                 self.telemetry_timeout_s = max(self.telemetry_timeout_s, 1.0)
                 self._warn(f"{exc}; flying on the default stream rate, telemetry timeout raised to {self.telemetry_timeout_s} s")
-        if self.cfg.set_js_gain is not None:
-            self._set_param("JS_GAIN", self.cfg.set_js_gain)
-        else:
-            self.mav.mav.param_request_read_send(self.target[0], self.target[1], b"JS_GAIN", -1)
-            try:
-                self._wait("PARAM_VALUE JS_GAIN", lambda: "JS_GAIN" in self.params, timeout=min(3.0, self.cfg.connect_timeout_s))
-            except DeployError:
-                self._warn("JS_GAIN unknown (no PARAM_VALUE): full policy commands may give only part of the thrust")
-        gain = self.params.get("JS_GAIN")
-        if gain is not None and gain < 0.999:
-            self._warn(f"JS_GAIN = {gain:g}: a full policy command gives {gain:.0%} of the thrust it was trained with "
-                       "(pass --set-js-gain 1.0)")
-        for name in ("MAV_GCS_SYSID", "SYSID_MYGCS"):  # ArduSub 4.7 / before: pilot input only from this sysid
-            self.mav.mav.param_request_read_send(self.target[0], self.target[1], name.encode(), -1)
-        try:
-            self._wait("the GCS sysid parameter", lambda: "MAV_GCS_SYSID" in self.params or "SYSID_MYGCS" in self.params,
-                       timeout=min(2.0, self.cfg.connect_timeout_s))
-        except DeployError:
-            self._warn("vehicle did not report MAV_GCS_SYSID / SYSID_MYGCS; assuming 255")
-        gcs = self.params.get("MAV_GCS_SYSID", self.params.get("SYSID_MYGCS"))
+        wanted = ["MAV_GCS_SYSID", "FRAME_CONFIG", "JS_GAIN_DEFAULT", "JS_GAIN_MIN", "JS_GAIN_MAX", "JS_THR_GAIN",
+                  "MOT_SPOOL_TIME"]
+        self._read_params(wanted)
+        missing = [n for n in wanted if self._param(n) is None]
+        if missing:
+            self._warn("vehicle did not report " + ", ".join(f"{n} (or {PARAM_ALIASES[n]})" if n in PARAM_ALIASES else n
+                                                             for n in missing))
+        self.frame_config = self._param("FRAME_CONFIG")
+        js = joystick_gain(self.params)
+        self.expected_gain = 1.0 if self.cfg.pilot_input == "rc_override" else js
+        if self.cfg.pilot_input == "manual_control" and js is not None and js < 0.999:
+            self._warn(f"MANUAL_CONTROL with ArduSub's joystick gain {js:g} (JS_GAIN_DEFAULT at boot, unless the gain "
+                       f"buttons changed it): a full policy command gives {js:.0%} of the thrust it was trained with; "
+                       "use --pilot-input rc_override for full authority")
+        gcs = self._param("MAV_GCS_SYSID")
         if gcs is not None and int(gcs) != GCS_SYSID:
             raise DeployError(f"the vehicle takes pilot input only from GCS sysid {int(gcs)}, the runner is {GCS_SYSID}: "
                               f"set MAV_GCS_SYSID (SYSID_MYGCS before 4.7) to {GCS_SYSID}")
@@ -394,6 +451,13 @@ class Runner:
             self._command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
             self._wait("an armed heartbeat", lambda: self.tel.get("armed") is True, timeout=5.0)
             self._armed_by_us = True
+            # ArduSub holds the motors at 1500 µs while they spool up (MOT_SPOOL_TIME, 0.5 s; measured on SITL):
+            # the policy's first commands would be lost, so wait that long on the autopilot's clock
+            spool = self._param("MOT_SPOOL_TIME")
+            spool = 0.5 if spool is None or not (0.0 <= spool <= 5.0) else spool
+            t_arm = self.tel.get("t_vehicle_ms", 0)
+            self._wait("the motors to spool up", lambda: self.tel.get("t_vehicle_ms", 0) >= t_arm + 1e3 * spool + 100,
+                       timeout=max(5.0, 10 * spool))
         elif not self.tel.get("armed"):
             self._wait("the vehicle to be armed (by its pilot; or pass --arm)", lambda: self.tel.get("armed") is True)
 
@@ -411,11 +475,18 @@ class Runner:
         self.tel: dict = {}
         self.acks: dict[int, int] = {}
         self.params: dict[str, float] = {}
-        self.counts = {"bad_data": 0, "nonfinite_telemetry": 0, "nonfinite_action": 0, "clamped_action": 0,
-                       "stale_cycles": 0, "overruns": 0, "disarm_sent": 0}
+        self.counts = {"bad_data": 0, "text_before_mavlink": 0, "nonfinite_telemetry": 0, "nonfinite_action": 0,
+                       "clamped_action": 0, "stale_cycles": 0, "overruns": 0, "disarm_sent": 0}
+        self._heard_mavlink = False
+        self._servo_samples: list = []  # (vehicle ms, [8 PWM])
+        self._sent: list = []  # (vehicle ms when sent, pilot axes)
+        self.vehicle_text: list = []  # (vehicle ms, STATUSTEXT)
+        self.frame_config = None
+        self.expected_gain = None
         self._armed_by_us = False
         self._last_hb_sent = -math.inf
-        summary: dict = {"connect": self.cfg.connect, "policy_model": self.model.name, "rate_hz": self.rate_hz}
+        summary: dict = {"connect": self.cfg.connect, "policy_model": self.model.name, "rate_hz": self.rate_hz,
+                         "pilot_input": self.cfg.pilot_input, "clock": self.cfg.clock}
         self._commanded = False
         self.telemetry_timeout_s = self.cfg.telemetry_timeout_s
         self.log = None
@@ -442,7 +513,8 @@ class Runner:
                     self.log.close()
                 self.mav.close()
         summary.update(counts=self.counts, warnings=self.warnings, interrupted=interrupted, armed_at_end=self.tel.get("armed"),
-                       wall_time_s=round(time.monotonic() - self.t0, 3))
+                       gain_in_effect=self.gain_in_effect(), expected_gain=self.expected_gain,
+                       vehicle_text=[t for _, t in self.vehicle_text][-20:], wall_time_s=round(time.monotonic() - self.t0, 3))
         return summary
 
     def _fly(self) -> dict:
@@ -453,26 +525,50 @@ class Runner:
         reached = self.reached = []  # live: other threads may watch it
         stale_since = None
         last_disarm = -math.inf
-        starts, compute = [], []
+        starts, compute, vehicle_starts = [], [], []
         start = time.monotonic()
         next_t = start
-        pos0 = self.tel["position"]
-        for i, g in enumerate(self.goals_ned):
-            step = math.dist(g[:3], pos0 if i == 0 else self.goals_ned[i - 1][:3])
+        pos0 = list(self.tel["position"])
+        self.origin_ned = pos0
+        self.goals_ned = [(pos0[0] + g[0], pos0[1] + g[1], pos0[2] + g[2], g[3]) for g in self.goal_offsets]
+        self.goals = [self.model.pose_from_ned(torch.tensor([g[:3]]), torch.tensor([g[3]])) for g in self.goals_ned]
+        if self.log is not None:
+            self.log.event(0.0, "origin", " ".join(f"{v:.4f}" for v in pos0))
+        for i, g in enumerate(self.goal_offsets):
+            step = math.dist(g[:3], (0.0, 0.0, 0.0) if i == 0 else self.goal_offsets[i - 1][:3])
             if step > self.max_goal_step + 1e-9:
                 self._warn(f"goal {i} is {step:.2f} m from the previous point; policy trained on goals within "
                            f"{self.max_goal_step:g} m ({self.manifest.get('preset')}): chain closer waypoints")
         cycle, done = 0, False
+        next_tv = None  # vehicle-clock deadline (ms)
+        tilt_max = [0.0, 0.0]
         while not self._stop.is_set():
+            self._recv_all()
             now = time.monotonic()
             if self.cfg.duration_s is not None and now - start >= self.cfg.duration_s:
                 break
-            starts.append(now)
-            c0 = time.perf_counter()
-            self._recv_all()
             t = self.tel
             stale = (now - t["t_position"] > self.telemetry_timeout_s or now - t["t_attitude"] > self.telemetry_timeout_s
                      or now - t.get("t_heartbeat", -math.inf) > self.cfg.heartbeat_timeout_s)
+            if self.cfg.clock == "vehicle" and not stale:
+                tv = t["t_vehicle_ms"]
+                if next_tv is None or tv < next_tv - 10 * period * 1e3:  # first cycle, or the autopilot rebooted
+                    next_tv = tv
+                if tv < next_tv:  # not yet time on the autopilot's clock
+                    if now - self._last_hb_sent >= 1.0:
+                        self._send_heartbeat()
+                    time.sleep(0.001)
+                    continue
+                if tv - next_tv >= period * 1e3:  # a whole period late (telemetry gap): do not catch up in a burst
+                    self.counts["overruns"] += 1
+                    next_tv = tv
+                next_tv += period * 1e3
+                vehicle_starts.append(tv)
+            elif now < next_t:  # wall clock (or stale telemetry: keep sending neutral on this computer's clock)
+                time.sleep(min(0.001, next_t - now))
+                continue
+            starts.append(now)
+            c0 = time.perf_counter()
             obs = action = None
             flag = ""
             if stale:
@@ -486,6 +582,7 @@ class Runner:
                     flag = "stale_disarm"
             else:
                 stale_since = None
+                tilt_max = [max(tilt_max[0], abs(t["euler"][0])), max(tilt_max[1], abs(t["euler"][1]))]
                 state = self._state()
                 goal = self.goals[goal_i]
                 obs, heading_err = self._observe(self.model, state, goal, self.offset_frame)
@@ -502,7 +599,9 @@ class Runner:
                 if d < self.success_distance and abs(float(ssa(heading_err))) < self.success_heading:
                     arrived_at = now if arrived_at is None else arrived_at
                     if now - arrived_at >= self.cfg.hold_s:
-                        reached.append({"goal": goal_i, "t_s": round(now - start, 3)})
+                        reached.append({"goal": goal_i, "t_s": round(now - start, 3),
+                                        "t_vehicle_s": round((t["t_vehicle_ms"] - vehicle_starts[0]) / 1e3, 3)
+                                        if vehicle_starts else None})
                         if self.log is not None:
                             self.log.event(now - self.t0, "goal_reached", str(goal_i))
                         arrived_at = None
@@ -521,24 +620,58 @@ class Runner:
             cycle += 1
             if done:
                 break
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -period:  # more than a period late: count it, do not try to catch up in a burst
-                self.counts["overruns"] += 1
-                next_t = time.monotonic()
-            elif delay > 0:
-                time.sleep(delay)
-        periods = sorted(b - a for a, b in zip(starts, starts[1:]))
-        out = {"cycles": cycle, "goals": len(self.goals), "goals_reached": reached,
-               "final_position_ned": self.tel.get("position")}
-        if periods:
-            jitter = sorted(abs(p - period) * 1e3 for p in periods)
-            out["period_ms"] = {"nominal": round(period * 1e3, 3), "median": round(periods[len(periods) // 2] * 1e3, 3),
-                                "jitter_median": round(jitter[len(jitter) // 2], 3),
-                                "jitter_p99": round(jitter[min(len(jitter) - 1, math.ceil(0.99 * len(jitter)) - 1)], 3)}
+            next_t = max(next_t + period, time.monotonic() - period)  # wall schedule: no burst after a stall
+        out = {"cycles": cycle, "goals": len(self.goals), "goals_reached": reached, "origin_ned": pos0,
+               "goals_ned": [list(g) for g in self.goals_ned], "final_position_ned": self.tel.get("position"),
+               "max_roll_deg": round(math.degrees(tilt_max[0]), 2), "max_pitch_deg": round(math.degrees(tilt_max[1]), 2)}
+        out["period_ms"] = _period_stats([b - a for a, b in zip(starts, starts[1:])], period, scale=1e3)
+        out["vehicle_period_ms"] = _period_stats([b - a for a, b in zip(vehicle_starts, vehicle_starts[1:])], period * 1e3)
+        if compute:
             cs = sorted(compute)
             out["cycle_compute_ms"] = {"median": round(cs[len(cs) // 2] * 1e3, 3), "p99": round(cs[min(len(cs) - 1, math.ceil(0.99 * len(cs)) - 1)] * 1e3, 3)}
         return out
+
+    def gain_in_effect(self) -> dict | None:
+        """The pilot-axis gain the autopilot applied, fitted from ``SERVO_OUTPUT_RAW`` against ArduSub's mixer.
+
+        For each servo report at least 10 ms (vehicle time) after a command and
+        before the next, the motors should read ``1500 + 400·mix(g·axes)`` µs
+        (MANUAL mode; ``g`` on every axis, throttle included). ``g`` is found by
+        a grid search over [0.1, 1.2] (the mixer clamps, so no closed form)
+        minimising the median per-report RMS error, so that reports taken while
+        the motors were still spooling up (1500 µs) do not bias it; those are
+        counted as ``outliers`` (more than 10 µs off at the fitted gain).
+        ``None`` when the frame is unknown or no command was non-neutral.
+        """
+        from envs.vehicles.thrusters import FRAMES, mix
+
+        frame = {1: "vectored", 2: "vectored_6dof"}.get(int(self.frame_config or 0))
+        if frame is None or not self._sent or not self._servo_samples:
+            return None
+        spec = FRAMES[frame]
+        pairs = []
+        sent = self._sent
+        k = 0
+        for tv, pwm in self._servo_samples:
+            while k + 1 < len(sent) and sent[k + 1][0] + 10 <= tv:
+                k += 1
+            t_cmd, axes = sent[k]
+            nxt = sent[k + 1][0] if k + 1 < len(sent) else math.inf
+            if t_cmd + 10 <= tv < nxt and any(abs(v) > 0.05 for v in axes.values()):
+                pairs.append(([axes[a] for a in spec.axes], pwm[: spec.n_thrusters]))
+        if len(pairs) < 3:
+            return None
+        ax = torch.tensor([p[0] for p in pairs], dtype=torch.float64)
+        meas = torch.tensor([p[1] for p in pairs], dtype=torch.float64)
+        gains = torch.linspace(0.1, 1.2, 221, dtype=torch.float64)
+        am = spec.axis_matrix()
+        pred = 1500 + 400 * mix(gains[:, None, None] * ax, spec, am)  # [G, N, n]
+        per = (pred - meas).square().mean(2).sqrt()  # [G, N] µs
+        best = int(per.median(1).values.argmin())
+        inl = per[best] <= 10.0
+        rms = float(per[best][inl].square().mean().sqrt()) if bool(inl.any()) else float("nan")
+        return {"gain": round(float(gains[best]), 3), "rms_us": round(rms, 2), "samples": len(pairs),
+                "outliers": int((~inl).sum()), "frame": frame}
 
     def _shutdown(self) -> None:
         """Neutral, disarm (if configured), a last heartbeat: best effort, each step on its own."""

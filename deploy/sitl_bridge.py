@@ -25,7 +25,11 @@ SITL restart: the vehicle is reset to its start pose; a jump forward steps
 the missed frames. Wrong-sized or wrong-magic datagrams are counted and get no
 reply. The free surface: the vehicle cannot rise above ``z = 0`` (a BlueROV2
 is slightly buoyant and would otherwise fly out of the water); there its
-upward velocity is removed.
+upward velocity is removed. Held start (``hold_start=True``, the default):
+until the first motor output leaves neutral, the vehicle is held at its start
+pose, as on a stand or by a diver; a buoyant BlueROV2 would otherwise float
+to the surface during SITL's boot (its EKF needs about 20 s for an origin)
+and every flight would start there.
 
 Speed, measured here (one thread): about 1 ms per physics step and 1.6 ms
 per packet round trip over loopback, so a 1200 Hz SITL runs at roughly half
@@ -116,11 +120,15 @@ class SitlBridge(BackgroundServer):
         frame: ``"vectored"`` (6 motors) or ``"vectored_6dof"`` (Heavy, 8).
         parameters, thrust_curve, current: 6-DOF model options.
         start_position_ned, start_yaw: start (and reset) pose.
+        record_hz: if > 0, keep the true state at about this rate of SITL time in :attr:`truth`
+            (rows ``(t_s, north, east, down, roll, pitch, yaw, vn, ve, vd)``, m, rad, m/s), for
+            comparing a flight with the batched sim (``torchsub sitl-validate``).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 9002, *, frame: str = "vectored",
                  parameters: str = "von_benzon_2022", thrust_curve: str = "von_benzon_2022",
-                 current=(0.0, 0.0, 0.0), start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0):
+                 current=(0.0, 0.0, 0.0), start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0,
+                 record_hz: float = 0.0, hold_start: bool = True):
         import envs
 
         self.model = envs.make_model("bluerov2_6dof", frame=frame, parameters=parameters, thrust_curve=thrust_curve,
@@ -134,6 +142,10 @@ class SitlBridge(BackgroundServer):
         self.address = self.sock.getsockname()
         self.stats = {"packets": 0, "bad_packets": 0, "duplicates": 0, "resets": 0, "missed_frames": 0, "steps": 0}
         self.last_error = ""
+        self.record_hz = float(record_hz)
+        self.hold_start = bool(hold_start)
+        self.truth: list[tuple[float, ...]] = []
+        self._next_record = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.reset()
@@ -144,6 +156,8 @@ class SitlBridge(BackgroundServer):
         self.state = self.model.initial_state(torch.tensor([pos], dtype=dt), torch.tensor([yaw], dtype=dt))
         self.accel_body = torch.tensor([0.0, 0.0, -GRAVITY], dtype=dt)
         self.time_s = 0.0
+        self._next_record = 0.0
+        self.held = self.hold_start
         self.last_frame: int | None = None
         self.reply: bytes | None = None
 
@@ -155,6 +169,12 @@ class SitlBridge(BackgroundServer):
 
     def _step(self, out: torch.Tensor, frames: int) -> None:
         m = self.model
+        if self.held and bool((out.abs() > 1e-9).any()):
+            self.held = False  # the first thrust command releases the vehicle (module docstring)
+        if self.held:
+            self.time_s += m.dt * frames
+            self.stats["steps"] += frames
+            return
         for _ in range(frames):
             v0 = self.state[0, 7:10].clone()
             self.state = m.step(self.state, out, self.params)
@@ -202,6 +222,10 @@ class SitlBridge(BackgroundServer):
         self._step(self.outputs(pkt.pwm), min(frames, 100))
         self.last_frame = pkt.frame_count
         nav = self.model.navigation(self.state)
+        if self.record_hz > 0 and self.time_s >= self._next_record:
+            self._next_record = self.time_s + 1.0 / self.record_hz - 0.5 * self.model.dt
+            self.truth.append((self.time_s, *nav["position_ned"][0].tolist(), *nav["euler"][0].tolist(),
+                               *nav["velocity_ned"][0].tolist()))
         self.reply = encode_state(self.time_s, nav["body_rates"][0], self.accel_body, nav["position_ned"][0],
                                   nav["velocity_ned"][0], self.state[0, 3:7])
         return self.reply

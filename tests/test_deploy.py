@@ -152,8 +152,10 @@ def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
             Runner(path, [GOAL], RunnerConfig())
     with pytest.raises(DeployError, match="no goals"):
         Runner(out, [], RunnerConfig())
-    with pytest.raises(DeployError, match="set_js_gain"):
-        Runner(out, [GOAL], RunnerConfig(set_js_gain=2.0))
+    with pytest.raises(DeployError, match="pilot_input"):
+        Runner(out, [GOAL], RunnerConfig(pilot_input="joystick"))
+    with pytest.raises(DeployError, match="clock"):
+        Runner(out, [GOAL], RunnerConfig(clock="gps"))
     with pytest.raises(DeployError, match="unknown mode"):
         Runner(out, [GOAL], RunnerConfig(mode="HOVER"))
 
@@ -171,6 +173,30 @@ def test_manual_control_scaling_is_ardusubs():
     with pytest.raises(ValueError, match="not finite"):
         encode_manual_control({"forward": math.nan})
     assert encode_manual_control({"forward": 7.0})["x"] == 1000  # saturated, never out of the field's range
+    # pitch/roll extensions: ArduSub adds s, t to 1500 unscaled by the gain (1500 + s), so ±400 is full
+    f = encode_manual_control({"pitch": 1.0, "roll": -0.5})
+    assert (f["s"], f["t"], f["enabled_extensions"]) == (400, -200, 3)
+    _, pwm = decode_manual_control(0, 0, 500, 0, s=400, t=-200, js_gain=0.5)
+    assert (pwm["pitch"], pwm["roll"]) == (1900, 1300)
+    # the firmware's float32 0.4f*gain: -600 at gain 0.5 gives 1380 µs (measured on ArduSub SITL), not 1379
+    assert decode_manual_control(-600, 300, 700, -200, js_gain=0.5)[1] == {
+        "pitch": 1500, "roll": 1500, "throttle": 1580, "yaw": 1460, "forward": 1380, "lateral": 1560}
+
+
+def test_rc_override_encoding_is_full_authority_on_ardusubs_channel_map():
+    from deploy.ardusub import RC_IGNORE, decode_rc_override, encode_rc_override
+
+    ch = encode_rc_override({"forward": 1.0, "lateral": -0.5, "throttle": 0.25, "yaw": -1.0})
+    # 1 pitch, 2 roll, 3 throttle, 4 yaw, 5 forward, 6 lateral; camera channels 7, 8 left alone
+    assert ch == [1500, 1500, 1600, 1100, 1900, 1300, RC_IGNORE, RC_IGNORE]
+    assert decode_rc_override(ch) == {"pitch": 1500, "roll": 1500, "throttle": 1600, "yaw": 1100, "forward": 1900,
+                                      "lateral": 1300}
+    assert decode_rc_override([0, RC_IGNORE, 2500, 1500, 1500, 1500, 0, 0]) == {"throttle": 1900, "yaw": 1500,
+                                                                                "forward": 1500, "lateral": 1500}
+    with pytest.raises(ValueError, match="not finite"):
+        encode_rc_override({"yaw": math.inf})
+    with pytest.raises(ValueError, match="unknown pilot axis"):
+        encode_rc_override({"heave": 0.1})
 
 
 def test_safe_action_neutralises_nonfinite_and_clamps():
@@ -198,7 +224,7 @@ def test_waypoint_files(tmp_path):
 # ------------------------------------------------------------------ loopback flights
 def _runner(out, vehicle, tmp_path, **kw):
     host, port = vehicle.address
-    cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, set_js_gain=1.0, connect_timeout_s=10,
+    cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10,
                        log=tmp_path / "flight.csv", **kw)
     return Runner(out, [GOAL], cfg)
 
@@ -308,7 +334,7 @@ def test_vehicle_pilot_input_failsafe_disarms_when_the_link_is_lost_entirely():
         gcs.close()  # nothing more arrives
         _wait(lambda: not vehicle.armed, 3, "the pilot-input failsafe")
     assert [e.detail for e in vehicle.events if e.kind == "disarm"] == ["failsafe: pilot input"]
-    assert vehicle.commands[-1].axes["forward"] == pytest.approx(0.25)  # 500 at JS_GAIN 0.5
+    assert vehicle.commands[-1].axes["forward"] == pytest.approx(0.25)  # 500 at the boot gain 0.5 (JS_GAIN_DEFAULT)
 
 
 @pytest.mark.parametrize("model, options", [("bluerov2_4dof", {"disturbance": False}), ("bluerov2_6dof", {})])
@@ -318,7 +344,7 @@ def test_test_vehicle_axes_against_ardusubs_conventions(model, options):
     from pymavlink.dialects.v20 import ardupilotmega as m
 
     def fly(x, z, r, seconds=1.5):
-        with LoopbackVehicle(model=model, model_options=options, params={"JS_GAIN": 1.0},
+        with LoopbackVehicle(model=model, model_options=options, params={"JS_GAIN_DEFAULT": 1.0},
                              start_position_ned=(0.0, 0.0, 2.0)) as vehicle:
             gcs = mavutil.mavlink_connection(f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", source_system=255)
             gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
