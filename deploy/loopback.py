@@ -53,6 +53,7 @@ fatal. Physics: any model of :mod:`envs` in pilot-axis mode, stepped at its
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import socket
 import threading
@@ -148,7 +149,9 @@ class LoopbackVehicle(BackgroundServer):
         self.board = board
         frame = getattr(self.model, "frame", "vectored")  # the 4-DOF model flies the standard frame's pilot axes
         self.params = {**PARAMS, "FRAME_CONFIG": _FRAME_CONFIG[frame], "MAV_SYSID": float(sysid), **(params or {})}
-        self.frame = FRAMES[frame]
+        # ArduSub mixes all six pilot axes on every frame (roll drives the standard frame's verticals too),
+        # even where our model's action has fewer: SERVO_OUTPUT_RAW reports that full mix
+        self.frame = dataclasses.replace(FRAMES[frame], axes=("forward", "lateral", "throttle", "yaw", "roll", "pitch"))
         self._axis_matrix = self.frame.axis_matrix()
         self.gain = joystick_gain(self.params)  # read once at boot, as Sub::init_joystick
         self.sysid = sysid
@@ -182,6 +185,7 @@ class LoopbackVehicle(BackgroundServer):
         self._last_gcs_hb = None
         self._gcs_failsafe = False
         self._armed_at = 0.0
+        self._last_gcs_warn = 0.0
         self._due: dict[int, float] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -218,7 +222,8 @@ class LoopbackVehicle(BackgroundServer):
             return [1500] * self.frame.n_thrusters
         a = torch.tensor([[axes.get(n, 0.0) for n in self.frame.axes]], dtype=torch.float64)
         out = mix(a, self.frame, self._axis_matrix)[0]
-        return [int(1500 + 400 * float(v) + (0.5 if v >= 0 else -0.5)) for v in out]
+        # calc_thrust_to_pwm truncates to int16; +1e-3 absorbs float32 noise (1340, not 1339, for -0.4)
+        return [math.floor(1500 + 400 * float(v) + 1e-3) for v in out]
 
     def _effective_axes(self, now: float) -> dict:
         """Pilot axes reaching the mixer: neutral unless armed, spooled up (``MOT_SPOOL_TIME`` after arming,
@@ -432,10 +437,12 @@ class LoopbackVehicle(BackgroundServer):
         if now - self._last_gcs_hb < self.params["FS_GCS_TIMEOUT"]:
             self._gcs_failsafe = False
             return
+        if now - self._last_gcs_warn > 30.0:  # the firmware warns every 30 s, counted from boot, armed or not
+            self._last_gcs_warn = now
+            self._text(4, f"MYGCS: {int(self.params['MAV_GCS_SYSID'])}, heartbeat lost")
         if self._gcs_failsafe or not self.armed:
             return
         self._gcs_failsafe = True
-        self._text(4, f"MYGCS: {int(self.params['MAV_GCS_SYSID'])}, heartbeat lost")
         if self.params["FS_GCS_ENABLE"] == 2:
             self._arm(False, "failsafe: GCS heartbeat")
 

@@ -1,0 +1,242 @@
+"""Against the real firmware: ArduSub SITL (``--model JSON``) on our physics bridge.
+
+Marked ``sitl``: they run only where ``ARDUSUB_SITL`` names an ArduSub SITL
+executable (skipped, with that reason, elsewhere). ``.ci/run`` runs them
+inside ``netns-run`` (a network namespace with loopback only: SITL's TCP
+ports listen on every interface). By hand::
+
+    ARDUSUB_SITL=/path/to/ardusub netns-run pytest -m sitl   # or any isolated container
+
+Each test starts SITL and the bridge in a temp dir through
+:class:`deploy.sitl.ArduSubSitl`, which stops them by their own pid (SIGKILL
+after 1 s).
+"""
+
+from __future__ import annotations
+
+
+import os
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from deploy import DeployError
+from deploy.loopback import LoopbackVehicle
+from deploy.sitl import ArduSubSitl
+
+pytestmark = pytest.mark.sitl
+SITL = os.environ.get("ARDUSUB_SITL")
+needs_sitl = pytest.mark.skipif(not SITL, reason="set ARDUSUB_SITL=/path/to/ardusub (ArduSub SITL build) to fly the real firmware")
+N_MOTORS = {"vectored": 6, "vectored_6dof": 8}
+
+# MANUAL_CONTROL inputs (x, y, z, r, s, t) and RC_CHANNELS_OVERRIDE channels 1-6 (pitch, roll, throttle, yaw,
+# forward, lateral): neutral, single axes at full and part stick, combinations that hit the mixer's limits
+MC_GRID = [(0, 0, 500, 0, 0, 0), (1000, 0, 500, 0, 0, 0), (-500, 300, 500, 0, 0, 0), (0, 0, 1000, 0, 0, 0),
+           (0, 0, 0, 0, 0, 0), (0, 0, 500, -700, 0, 0), (600, -400, 800, 300, 0, 0), (-1000, -1000, 100, 1000, 0, 0),
+           (0, 0, 500, 0, 300, 0), (0, 0, 500, 0, 0, -400), (500, 0, 700, 0, 200, -100)]
+RC_GRID = [(1500, 1500, 1500, 1500, 1900, 1500), (1500, 1500, 1500, 1230, 1500, 1710), (1500, 1500, 1900, 1500, 1800, 1500),
+           (1500, 1500, 1200, 1900, 1100, 1100), (1800, 1500, 1500, 1500, 1500, 1500), (1500, 1350, 1650, 1500, 1600, 1500)]
+PARAMS = ["JS_GAIN", "JS_GAIN_DEFAULT", "JS_GAIN_MIN", "JS_GAIN_MAX", "JS_GAIN_STEPS", "JS_THR_GAIN", "FS_PILOT_INPUT",
+          "FS_PILOT_TIMEOUT", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "MAV_GCS_SYSID", "MAV_SYSID", "SYSID_MYGCS",
+          "RC_OVERRIDE_TIME", "FRAME_CONFIG", "MOT_PWM_MIN", "MOT_PWM_MAX", "MOT_SPOOL_TIME"]
+
+
+class Gcs:
+    """A scripted ground station: heartbeat, parameters, commands, pilot input, servo read-back."""
+
+    def __init__(self, url: str, sysid: int = 255):
+        self.m = mavutil.mavlink_connection(url, source_system=sysid, source_component=191, dialect="ardupilotmega")
+        self.m.robust_parsing = True
+        self.servo = None
+        self.hb = None
+        self.texts: list[str] = []
+        self.acks: dict[int, int] = {}
+        self.params: dict[str, float] = {}
+
+    def heartbeat(self):
+        self.m.mav.heartbeat_send(6, 8, 0, 0, 0)
+
+    def pump(self, seconds: float, every=None, period: float = 0.05):
+        """Receive for ``seconds``; call ``every()`` each ``period`` (pilot input, heartbeats)."""
+        end = time.monotonic() + seconds
+        nxt = time.monotonic()
+        while time.monotonic() < end:
+            if every is not None and time.monotonic() >= nxt:
+                every()
+                nxt += period
+            msg = self.m.recv_match(blocking=True, timeout=0.005)
+            while msg is not None:
+                k = msg.get_type()
+                if k == "SERVO_OUTPUT_RAW":
+                    self.servo = [getattr(msg, f"servo{i}_raw") for i in range(1, 9)]
+                elif k == "HEARTBEAT" and msg.type == 12:
+                    self.hb = msg
+                elif k == "STATUSTEXT":
+                    self.texts.append(str(msg.text))
+                elif k == "COMMAND_ACK":
+                    self.acks[int(msg.command)] = int(msg.result)
+                elif k == "PARAM_VALUE":
+                    self.params[str(msg.param_id).rstrip("\x00")] = float(msg.param_value)
+                msg = self.m.recv_match(blocking=False)
+
+    def until(self, cond, timeout: float, every=None):
+        end = time.monotonic() + timeout
+        while not cond():
+            assert time.monotonic() < end, "timed out"
+            self.pump(0.05, every or self.heartbeat, 0.5)
+
+    def command(self, cmd: int, *p) -> int:
+        self.acks.pop(cmd, None)
+        self.m.mav.command_long_send(1, 1, cmd, 0, *(list(p) + [0] * (7 - len(p))))
+        self.until(lambda: cmd in self.acks, 5)
+        return self.acks[cmd]
+
+    def armed(self) -> bool:
+        return bool(self.hb.base_mode & 128)
+
+
+def scripted_session(url: str, frame: str) -> dict:
+    """One MAVLink session, the same for every vehicle; what each step got back."""
+    L = mavutil.mavlink
+    n = N_MOTORS[frame]
+    g = Gcs(url)
+    out: dict = {}
+    g.until(lambda: g.hb is not None, 30)
+    out["identity"] = (g.hb.type, g.hb.autopilot, g.hb.custom_mode)  # boots in MANUAL (19)
+    # parameters: read (absent ones stay silent), set and read back
+    for name in PARAMS:
+        g.m.mav.param_request_read_send(1, 1, name.encode(), -1)
+    g.pump(2.0, g.heartbeat, 0.5)
+    out["params"] = {name: g.params.get(name) for name in PARAMS}
+    g.m.mav.param_set_send(1, 1, b"JS_GAIN_STEPS", 5.0, L.MAV_PARAM_TYPE_REAL32)
+    g.params.pop("JS_GAIN_STEPS")
+    g.until(lambda: "JS_GAIN_STEPS" in g.params, 5)
+    out["param_set"] = g.params["JS_GAIN_STEPS"]
+    for name, value in (("JS_GAIN_STEPS", 4.0), ("RC_OVERRIDE_TIME", 1.0), ("FS_GCS_TIMEOUT", 1.0)):  # shorter waits
+        g.m.mav.param_set_send(1, 1, name.encode(), value, L.MAV_PARAM_TYPE_REAL32)
+    out["interval_ack"] = g.command(L.MAV_CMD_SET_MESSAGE_INTERVAL, L.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 50_000)
+    # modes
+    out["modes"] = []
+    for mode in (0, 19):  # STABILIZE, MANUAL
+        ack = g.command(L.MAV_CMD_DO_SET_MODE, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+        g.until(lambda: g.hb.custom_mode == mode, 5)
+        out["modes"].append((ack, g.hb.custom_mode))
+    g.servo = None
+    g.until(lambda: g.servo is not None, 5)
+    out["disarmed_pwm"] = g.servo[:n]
+    # arming, then the pilot-input grids
+    out["arm_ack"] = g.command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    g.until(lambda: g.armed(), 5)
+    g.pump(1.0, g.heartbeat, 0.5)  # spool-up (MOT_SPOOL_TIME)
+
+    def hold(send, seconds=0.6):
+        def every():
+            send()
+            g.heartbeat()
+
+        g.pump(seconds, every)
+        return list(g.servo[:n])
+
+    out["manual_control"] = [hold(lambda c=c: g.m.mav.manual_control_send(1, c[0], c[1], c[2], c[3], 0, 0, 3, c[4], c[5]))
+                             for c in MC_GRID]
+    out["rc_override"] = [hold(lambda c=c: g.m.mav.rc_channels_override_send(1, 1, *c, 65535, 65535)) for c in RC_GRID]
+    # pilot input from another system id is ignored (the vehicle holds the last GCS input: neutral)
+    hold(lambda: g.m.mav.manual_control_send(1, 0, 0, 500, 0, 0))
+    rogue = Gcs(url, sysid=254)
+    rogue.heartbeat()
+    out["foreign_sysid"] = hold(lambda: rogue.m.mav.manual_control_send(1, 1000, 0, 500, 0, 0), 0.8)
+    rogue.m.close()
+    # pilot input stops (heartbeats go on): the override holds for RC_OVERRIDE_TIME (1 s here), then neutral;
+    # FS_PILOT_TIMEOUT (3 s) later the pilot-input failsafe disarms, on a board that has it
+    hold(lambda: g.m.mav.rc_channels_override_send(1, 1, 1500, 1500, 1500, 1500, 1700, 1500, 65535, 65535))
+    g.pump(0.5, g.heartbeat, 0.5)
+    held = list(g.servo[:n])
+    g.pump(1.3, g.heartbeat, 0.5)
+    released = list(g.servo[:n])
+    g.pump(2.0, g.heartbeat, 0.5)
+    out["input_stops"] = {"held": held, "released": released, "armed_after_3.8s": g.armed()}
+    if g.armed():
+        out["disarm_ack"] = g.command(L.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+        g.until(lambda: not g.armed(), 5)
+    # the GCS failsafe: armed, then silence (no heartbeat, no input) for FS_GCS_TIMEOUT (1 s here) and more
+    g.command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    g.until(lambda: g.armed(), 5)
+    hold(lambda: g.m.mav.manual_control_send(1, 0, 0, 500, 0, 0), 0.5)
+    t0 = time.monotonic()
+    g.until(lambda: not g.armed() or time.monotonic() - t0 > 4.0, 6, every=lambda: None)
+    # (its "MYGCS: 255, heartbeat lost" text is rate-limited to one per 30 s from boot: not compared)
+    out["gcs_silence"] = {"disarmed": not g.armed(), "within_s": 2.5 if time.monotonic() - t0 <= 2.5 else 4.0}
+    g.m.close()
+    return out
+
+
+def _agree(a: dict, b: dict, tol_us: int = 2) -> list[str]:
+    """Differences between two sessions' results (PWM within ``tol_us``)."""
+    diffs = []
+    for key in a:
+        va, vb = a[key], b.get(key)
+        if key in ("manual_control", "rc_override"):
+            for i, (pa, pb) in enumerate(zip(va, vb)):
+                if max(abs(x - y) for x, y in zip(pa, pb)) > tol_us:
+                    diffs.append(f"{key}[{i}] {(MC_GRID if key == 'manual_control' else RC_GRID)[i]}: {pa} vs {pb}")
+        elif key == "input_stops":
+            for k in va:
+                x, y = va[k], vb[k]
+                same = x == y if isinstance(x, bool) else max(abs(p - q) for p, q in zip(x, y)) <= tol_us
+                if not same:
+                    diffs.append(f"{key}.{k}: {x} vs {y}")
+        elif va != vb:
+            diffs.append(f"{key}: {va} vs {vb}")
+    return diffs
+
+
+@needs_sitl
+@pytest.mark.parametrize("frame", ["vectored", "vectored_6dof"])
+def test_conformance_the_test_vehicle_answers_as_ardusub_sitl(frame):
+    """One scripted session against ArduSub SITL and against the test vehicle (SITL board): the same answers."""
+    with ArduSubSitl(frame) as sitl:
+        real = scripted_session(sitl.url, frame)
+    with LoopbackVehicle(model="bluerov2_6dof", model_options={"frame": frame}, board="sitl") as vehicle:
+        ours = scripted_session(f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", frame)
+    # the firmware's own facts, asserted outright (not only that both agree)
+    assert real["identity"] == (12, 3, 19)
+    assert real["params"]["JS_GAIN"] is None and real["params"]["JS_GAIN_DEFAULT"] == 0.5  # no JS_GAIN in ArduSub
+    assert real["params"]["MAV_GCS_SYSID"] == 255 and real["params"]["SYSID_MYGCS"] is None  # 4.7 names
+    assert real["manual_control"][1][:4] == [1300, 1300, 1700, 1700]  # full forward at the boot gain 0.5
+    assert real["rc_override"][0][:4] == [1100, 1100, 1900, 1900]  # full forward by RC override: full authority
+    assert real["foreign_sysid"] == [1500] * N_MOTORS[frame]
+    assert real["gcs_silence"] == {"disarmed": True, "within_s": 2.5}  # FS_GCS_TIMEOUT 1 s, checked at 3.3 Hz
+    assert real["input_stops"]["armed_after_3.8s"]  # no pilot-input failsafe in a SITL build (failsafe.cpp)
+    diffs = _agree(real, ours)
+    assert not diffs, "test vehicle differs from ArduSub SITL:\n" + "\n".join(diffs)
+
+
+@needs_sitl
+def test_sitl_bad_input_is_one_clear_error_and_leaves_no_process(tmp_path):
+    with pytest.raises(DeployError, match="does not exist"):
+        ArduSubSitl(binary=tmp_path / "no-ardusub")
+    t0 = time.monotonic()
+    with pytest.raises(DeployError, match="no physics"):
+        ArduSubSitl(physics=False, boot_timeout_s=5).start()  # nothing answers on UDP 9002
+    assert time.monotonic() - t0 < 5 + 3
+    with ArduSubSitl() as first:
+        with pytest.raises(DeployError, match="5760 is in use"):
+            ArduSubSitl().start()
+        pid = first.proc.pid
+    assert not _pid_alive(pid)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie child of another process still answers kill 0; read its state
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+
