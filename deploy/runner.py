@@ -125,7 +125,9 @@ class RunnerConfig:
     exit_on_arrival: bool = True
     """stop when the last goal is reached"""
     hold_s: float = 0.0
-    """stay at each goal this long (s) before advancing"""
+    """stay at each goal this long (s, on the loop's clock) before advancing"""
+    goal_timeout_s: float | None = None
+    """give up a goal not reached after this long (s, on the loop's clock) and go on to the next; default never"""
     log: Path | None = None
     """CSV flight log (every cycle); default none"""
 
@@ -142,6 +144,8 @@ class RunnerConfig:
             raise DeployError(f"pilot_input must be one of {PILOT_INPUTS}, got {self.pilot_input!r}")
         if self.clock not in ("vehicle", "wall"):
             raise DeployError(f"clock must be 'vehicle' or 'wall', got {self.clock!r}")
+        if self.goal_timeout_s is not None and not (math.isfinite(self.goal_timeout_s) and self.goal_timeout_s > 0):
+            raise DeployError(f"goal_timeout_s must be positive, got {self.goal_timeout_s!r}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise DeployError(f"duration_s must be positive, got {self.duration_s!r}")
         if self.telemetry_timeout_s < 2.0 / self.telemetry_hz:
@@ -541,6 +545,9 @@ class Runner:
                            f"{self.max_goal_step:g} m ({self.manifest.get('preset')}): chain closer waypoints")
         cycle, done = 0, False
         next_tv = None  # vehicle-clock deadline (ms)
+        legs = self.legs = []  # per goal: start and end on the loop's clock (s), reached or not
+        self.trace = []  # per flying cycle: (vehicle ms, goal, NED position, Euler) as received
+        leg_start = None
         tilt_max = [0.0, 0.0]
         while not self._stop.is_set():
             self._recv_all()
@@ -569,6 +576,9 @@ class Runner:
                 continue
             starts.append(now)
             c0 = time.perf_counter()
+            clock_s = t["t_vehicle_ms"] / 1e3 if (self.cfg.clock == "vehicle" and not stale) else now
+            if leg_start is None:
+                leg_start = clock_s
             obs = action = None
             flag = ""
             if stale:
@@ -584,6 +594,7 @@ class Runner:
                 stale_since = None
                 tilt_max = [max(tilt_max[0], abs(t["euler"][0])), max(tilt_max[1], abs(t["euler"][1]))]
                 state = self._state()
+                self.trace.append((t["t_vehicle_ms"], goal_i, list(t["position"]), list(t["euler"])))
                 goal = self.goals[goal_i]
                 obs, heading_err = self._observe(self.model, state, goal, self.offset_frame)
                 with torch.no_grad():
@@ -596,21 +607,30 @@ class Runner:
                 axes = dict(self.neutral)
                 axes.update(zip(self.pilot_axes, action))
                 d = float((goal[0, :3] - self.model.position(state)[0]).norm())
+                timed_out = self.cfg.goal_timeout_s is not None and clock_s - leg_start >= self.cfg.goal_timeout_s
                 if d < self.success_distance and abs(float(ssa(heading_err))) < self.success_heading:
-                    arrived_at = now if arrived_at is None else arrived_at
-                    if now - arrived_at >= self.cfg.hold_s:
+                    arrived_at = clock_s if arrived_at is None else arrived_at
+                    if clock_s - arrived_at >= self.cfg.hold_s:
                         reached.append({"goal": goal_i, "t_s": round(now - start, 3),
                                         "t_vehicle_s": round((t["t_vehicle_ms"] - vehicle_starts[0]) / 1e3, 3)
                                         if vehicle_starts else None})
+                        legs.append({"goal": goal_i, "start_s": leg_start, "arrived_s": arrived_at, "reached": True})
                         if self.log is not None:
                             self.log.event(now - self.t0, "goal_reached", str(goal_i))
-                        arrived_at = None
+                        arrived_at, timed_out = None, False
                         if goal_i + 1 < len(self.goals):
-                            goal_i += 1
+                            goal_i, leg_start = goal_i + 1, clock_s
                         elif self.cfg.exit_on_arrival:
                             axes, flag, done = dict(self.neutral), "arrived", True
                 else:
                     arrived_at = None
+                if timed_out:
+                    legs.append({"goal": goal_i, "start_s": leg_start, "arrived_s": None, "reached": False})
+                    self._warn(f"goal {goal_i} not reached within {self.cfg.goal_timeout_s:g} s: going on")
+                    if goal_i + 1 < len(self.goals):
+                        goal_i, leg_start = goal_i + 1, clock_s
+                    else:
+                        axes, flag, done = dict(self.neutral), "timeout", True
             fields = self._send_pilot(axes)
             if now - self._last_hb_sent >= 1.0:
                 self._send_heartbeat()
@@ -634,8 +654,9 @@ class Runner:
     def gain_in_effect(self) -> dict | None:
         """The pilot-axis gain the autopilot applied, fitted from ``SERVO_OUTPUT_RAW`` against ArduSub's mixer.
 
-        For each servo report at least 10 ms (vehicle time) after a command and
-        before the next, the motors should read ``1500 + 400·mix(g·axes)`` µs
+        For each servo report in the second half (vehicle time) of a command's
+        interval, when the command has surely arrived whatever the link's
+        latency, the motors should read ``1500 + 400·mix(g·axes)`` µs
         (MANUAL mode; ``g`` on every axis, throttle included). ``g`` is found by
         a grid search over [0.1, 1.2] (the mixer clamps, so no closed form)
         minimising the median per-report RMS error, so that reports taken while
@@ -653,11 +674,12 @@ class Runner:
         sent = self._sent
         k = 0
         for tv, pwm in self._servo_samples:
-            while k + 1 < len(sent) and sent[k + 1][0] + 10 <= tv:
+            while k + 1 < len(sent) and sent[k + 1][0] <= tv:
                 k += 1
-            t_cmd, axes = sent[k]
-            nxt = sent[k + 1][0] if k + 1 < len(sent) else math.inf
-            if t_cmd + 10 <= tv < nxt and any(abs(v) > 0.05 for v in axes.values()):
+            if k + 1 >= len(sent):
+                break
+            (t_cmd, axes), nxt = sent[k], sent[k + 1][0]
+            if t_cmd + 0.5 * (nxt - t_cmd) <= tv < nxt and any(abs(v) > 0.05 for v in axes.values()):
                 pairs.append(([axes[a] for a in spec.axes], pwm[: spec.n_thrusters]))
         if len(pairs) < 3:
             return None

@@ -5,8 +5,8 @@
 * the :class:`deploy.sitl_bridge.SitlBridge` (our 6-DOF model as SITL's JSON
   physics backend) on a thread of this process, on UDP ``9002 + 10·instance``;
 * the ArduSub SITL executable (``ardusub --model JSON``) as a child process,
-  with ArduPilot's defaults for the frame (``sub.parm`` for ``vectored``,
-  ``sub-6dof.parm`` for ``vectored_6dof``) plus ours (:data:`EXTRA_PARAMS`).
+  with ArduPilot's defaults for the frame (``sub.parm``, plus ``sub-6dof.parm``
+  for ``vectored_6dof``) plus ours (:data:`EXTRA_PARAMS`).
 
 Where the firmware comes from: ``binary=`` or ``$ARDUSUB_SITL`` (a build of
 ``./waf configure --board sitl && ./waf sub``); the defaults from
@@ -24,6 +24,14 @@ Facts this relies on (ArduSub 4.7 SITL, measured here; docs/ardusub.md):
   firmware's own loop rate, ``SCHED_LOOP_RATE``) instead of 1200 makes one
   physics step per autopilot loop and lets our bridge keep up with real time
   on one core (1200 Hz ran at a third of real time here).
+* Height from the simulated GPS (``EK3_SRC1_POSZ`` 3) instead of the
+  barometer (1): on this SITL with JSON physics the EKF's baro-height path
+  does not follow depth. Measured in a steady 0.22 m/s climb of 1.25 m:
+  with baro height ``LOCAL_POSITION_NED.z`` ended 1.24 m off the bridge's
+  truth (its vertical speed even changed sign); with GPS height it tracked
+  within 1 cm, while ``SCALED_PRESSURE`` itself followed depth. The GPS of
+  SITL is the physics position plus its own noise, so the EKF still does
+  the fusing; a real BlueROV2 uses its Bar30 and this does not apply.
 * Once its physics is gone it loops on "resending servos" and ignores
   SIGTERM: it is stopped first (SIGTERM, then SIGKILL by its own pid after
   1 s), the bridge after it.
@@ -52,10 +60,11 @@ __all__ = ["ArduSubSitl", "EXTRA_PARAMS", "find_binary", "FRAME_CONFIG"]
 
 #: ArduSub FRAME_CONFIG of each of our frames
 FRAME_CONFIG = {"vectored": 1, "vectored_6dof": 2}
-#: ArduPilot's own SITL defaults file for each frame (Tools/autotest/default_params)
-DEFAULTS_FILE = {"vectored": "sub.parm", "vectored_6dof": "sub-6dof.parm"}
+#: ArduPilot's own SITL defaults files for each frame, in load order (Tools/autotest/default_params; the Heavy
+#: frame's file only adds FRAME_CONFIG 2 to sub.parm, as in Tools/autotest/pysim/vehicleinfo.py)
+DEFAULTS_FILES = {"vectored": ("sub.parm",), "vectored_6dof": ("sub.parm", "sub-6dof.parm")}
 #: parameters we add to ArduPilot's defaults (module docstring: why)
-EXTRA_PARAMS = {"SIM_RATE_HZ": 400}
+EXTRA_PARAMS = {"SIM_RATE_HZ": 400, "EK3_SRC1_POSZ": 3}
 HOME = "-35.363261,149.165230,-0.1,0"  # ArduPilot's SITL home (CMAC); its altitude near 0 = the sea surface
 
 
@@ -75,6 +84,8 @@ def find_binary(binary: str | Path | None = None) -> Path:
 
 def _port_free(kind: int, port: int) -> bool:
     s = socket.socket(socket.AF_INET, kind)
+    if kind == socket.SOCK_STREAM:  # as SITL binds: a closed connection's TIME_WAIT is no conflict, a listener is
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         s.bind(("0.0.0.0" if kind == socket.SOCK_STREAM else "127.0.0.1", port))  # SITL's TCP listens on all interfaces
         return True
@@ -131,8 +142,8 @@ class ArduSubSitl:
         if defaults is None and os.environ.get("ARDUSUB_DEFAULTS"):
             defaults = os.environ["ARDUSUB_DEFAULTS"].split(",")
         if defaults is None:
-            beside = self.binary.parent / DEFAULTS_FILE[self.frame]
-            defaults = [beside] if beside.is_file() else []
+            beside = [self.binary.parent / name for name in DEFAULTS_FILES[self.frame]]
+            defaults = [p for p in beside if p.is_file()]
         paths = [Path(d) for d in ([defaults] if isinstance(defaults, (str, Path)) else defaults)]
         for p in paths:
             if not p.is_file():

@@ -121,7 +121,8 @@ class SitlBridge(BackgroundServer):
         parameters, thrust_curve, current: 6-DOF model options.
         start_position_ned, start_yaw: start (and reset) pose.
         record_hz: if > 0, keep the true state at about this rate of SITL time in :attr:`truth`
-            (rows ``(t_s, north, east, down, roll, pitch, yaw, vn, ve, vd)``, m, rad, m/s), for
+            (rows ``(t_s, north, east, down, roll, pitch, yaw, vn, ve, vd, p, q, r)``: s, m, rad, m/s NED,
+            rad/s body; ``t_s`` is SITL's own clock, as its ``time_boot_ms``), for
             comparing a flight with the batched sim (``torchsub sitl-validate``).
     """
 
@@ -145,6 +146,7 @@ class SitlBridge(BackgroundServer):
         self.record_hz = float(record_hz)
         self.hold_start = bool(hold_start)
         self.truth: list[tuple[float, ...]] = []
+        self.output_changes: list[tuple[float, tuple[float, ...]]] = []  # (SITL time s, motor outputs) when they change
         self._next_record = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -219,13 +221,18 @@ class SitlBridge(BackgroundServer):
         frames = 1 if self.last_frame is None else pkt.frame_count - self.last_frame
         if frames > 1:
             self.stats["missed_frames"] += frames - 1
-        self._step(self.outputs(pkt.pwm), min(frames, 100))
+        out = self.outputs(pkt.pwm)
+        if self.record_hz > 0:
+            vals = tuple(out[0].tolist())
+            if not self.output_changes or self.output_changes[-1][1] != vals:
+                self.output_changes.append((self.time_s, vals))
+        self._step(out, min(frames, 100))
         self.last_frame = pkt.frame_count
         nav = self.model.navigation(self.state)
         if self.record_hz > 0 and self.time_s >= self._next_record:
             self._next_record = self.time_s + 1.0 / self.record_hz - 0.5 * self.model.dt
             self.truth.append((self.time_s, *nav["position_ned"][0].tolist(), *nav["euler"][0].tolist(),
-                               *nav["velocity_ned"][0].tolist()))
+                               *nav["velocity_ned"][0].tolist(), *nav["body_rates"][0].tolist()))
         self.reply = encode_state(self.time_s, nav["body_rates"][0], self.accel_body, nav["position_ned"][0],
                                   nav["velocity_ned"][0], self.state[0, 3:7])
         return self.reply

@@ -1,0 +1,360 @@
+"""Sim versus real firmware: fly one exported policy in the batched sim and on ArduSub SITL (``torchsub sitl-validate``).
+
+What it does, for a 6-DOF waypoint policy (its manifest names the frame):
+
+1. **Goals.** A seeded chain of ``n_goals`` waypoints: each leg an offset
+   drawn from the policy's own goal distribution (its preset: ``report_code``
+   draws uniformly in the 1 m ball, heading change in ±π/2), kept inside a
+   box around the start so the chain never reaches the surface.
+2. **SITL.** :class:`deploy.sitl.ArduSubSitl` starts ArduSub SITL with our
+   bridge (true state recorded at 50 Hz of SITL time); the
+   :class:`deploy.runner.Runner` flies the chain on the autopilot's
+   ``LOCAL_POSITION_NED`` (its EKF), holding each goal ``hold_s`` before the
+   next, giving up a leg after ``goal_timeout_s``.
+3. **Sim.** Every leg again in one batch: the 6-DOF model (pilot axes, the
+   training ``dt``) starts from the bridge's true state at the leg's first
+   decision and flies the same policy with the runner's own observation
+   function and success test (hold included).
+4. **Compare**, per leg and overall: success, time to goal, the RMS distance
+   between the two true paths sampled at the decisions (0.1 s), the largest
+   |roll| and |pitch|.
+5. **Step tests.** With the runner's pilot input, 2 s steps on forward,
+   lateral, throttle (down) and yaw at 0.5 and 1.0 (2 s neutral between), on
+   SITL, timed on SITL's clock;
+   the model is stepped from the bridge's true state at the instant the motor
+   outputs change, with the same pilot axes (times the gain the runner
+   measured). The response (surge, sway, heave speed in the body frame; yaw
+   rate) is compared as the RMS difference over the 2 s relative to the
+   model's largest response.
+
+Returns a JSON-able dict; :func:`plot_validation` draws the two paths side by
+side and the step responses.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import torch
+
+from . import DeployError
+
+__all__ = ["validation_goals", "sitl_validate", "plot_validation", "STEP_AXES"]
+
+STEP_AXES = ("forward", "lateral", "throttle", "yaw")
+_RESPONSE = {"forward": ("u", 0), "lateral": ("v", 1), "throttle": ("w", 2), "yaw": ("r", 5)}  # body ν index
+
+
+def validation_goals(n: int, seed: int, goal_radius: float = 1.0, yaw_change: float = math.pi / 2,
+                     box=(2.0, 2.0, 1.2)) -> list[tuple[float, float, float, float]]:
+    """A seeded chain of ``n`` goals ``(north, east, down, yaw)`` from the start (m, m, m, rad).
+
+    Each leg is uniform in the ball of ``goal_radius`` (rejection-sampled so
+    the chain stays within ``±box`` of the start) with a heading change uniform
+    in ``±yaw_change``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    pos, yaw, goals = torch.zeros(3, dtype=torch.float64), 0.0, []
+    lim = torch.tensor(box, dtype=torch.float64)
+    while len(goals) < n:
+        step = (torch.rand(3, generator=g, dtype=torch.float64) * 2 - 1) * goal_radius
+        if step.norm() > goal_radius or step.norm() < 0.2 or ((pos + step).abs() > lim).any():
+            continue
+        pos = pos + step
+        yaw = yaw + float((torch.rand(1, generator=g) * 2 - 1) * yaw_change)
+        goals.append((*[round(float(v), 4) for v in pos], round(math.remainder(yaw, 2 * math.pi), 4)))
+    return goals
+
+
+def _interp(rows: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Linear interpolation of truth rows ``[N, 1+k]`` (first column time) at times ``t [M]`` -> ``[M, k]``."""
+    ts = rows[:, 0].contiguous()
+    i = torch.searchsorted(ts, t.clamp(ts[0], ts[-1])).clamp(1, len(ts) - 1)
+    t0, t1 = ts[i - 1], ts[i]
+    w = ((t - t0) / (t1 - t0).clamp_min(1e-9)).clamp(0, 1).unsqueeze(-1)
+    out = rows[i - 1, 1:] * (1 - w) + rows[i, 1:] * w
+    # Euler angles (columns 3..5 of the data, after position): interpolate yaw on the circle
+    a, b = rows[i - 1, 4:7], rows[i, 4:7]
+    out[:, 3:6] = a + torch.remainder(b - a + math.pi, 2 * math.pi) * w - math.pi * w
+    return out
+
+
+def _state_from_truth(model, row: torch.Tensor) -> torch.Tensor:
+    """A model state ``[1, 13]`` from one interpolated truth row (pos, euler, vel NED, body rates)."""
+    row = row.to(torch.float32)
+    return model.state_from_navigation(row[None, 0:3], row[None, 6:9], row[None, 3:6], row[None, 9:12])
+
+
+def _sim_legs(policy, manifest, starts: torch.Tensor, goals: torch.Tensor, steps: int, hold_steps: int):
+    """Every leg in one batch: positions ``[L, steps+1, 3]``, arrival step (or -1), max |roll|, |pitch| per leg."""
+    import envs
+    from envs.gnc import ssa
+    from envs.tasks.waypoint import observe
+
+    model = envs.make_model(manifest["model"], **manifest.get("model_options", {}))
+    params = model.default_params([starts.shape[0]])
+    offset_frame = manifest.get("offset_frame", "body")
+    sd, sh = float(manifest["success_distance_m"]), float(manifest["success_heading_rad"])
+    state = starts
+    pos, inside, tilt = [model.position(state)], [], torch.zeros(starts.shape[0], 2)
+    for _ in range(steps):
+        obs, heading = observe(model, state, goals, offset_frame)
+        d = (goals[:, :3] - model.position(state)).norm(dim=-1)
+        inside.append((d < sd) & (ssa(heading).reshape(-1).abs() < sh))
+        with torch.no_grad():
+            action = policy(obs).clamp(-1, 1)
+            action = torch.where(torch.isfinite(action), action, torch.zeros_like(action))
+        state = model.step(state, action, params)
+        nav = model.navigation(state)
+        tilt = torch.maximum(tilt, nav["euler"][:, :2].abs())
+        pos.append(model.position(state))
+    inside = torch.stack(inside, 1)  # [L, steps]
+    arrival = torch.full((starts.shape[0],), -1, dtype=torch.long)
+    for k in range(steps - hold_steps):
+        held = inside[:, k:k + hold_steps + 1].all(1) & (arrival < 0)
+        arrival[held] = k
+    return torch.stack(pos, 1), arrival, tilt
+
+
+def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: float = 2.0, pause: float = 2.0) -> list[dict]:
+    """2 s pilot-axis steps on SITL, each against the model stepped from the same true state (module docstring)."""
+    from pymavlink import mavutil
+
+    import envs
+    from envs.gnc import quat_rotate_inverse
+
+    from .ardusub import encode_manual_control, encode_rc_override
+
+    L = mavutil.mavlink
+    m = mavutil.mavlink_connection(sitl.url, source_system=255, source_component=191, dialect="ardupilotmega")
+    m.robust_parsing = True
+
+    def pump(secs, axes=None):
+        end = sitl.bridge.time_s + secs  # SITL's own clock (lockstep: it may run slower than the wall)
+        nxt = 0.0
+        while sitl.bridge.time_s < end:
+            if time.monotonic() >= nxt:
+                m.mav.heartbeat_send(6, 8, 0, 0, 0)
+                if axes is not None:
+                    if runner_cfg.pilot_input == "rc_override":
+                        m.mav.rc_channels_override_send(1, 1, *encode_rc_override(axes))
+                    else:
+                        f = encode_manual_control(axes)
+                        m.mav.manual_control_send(1, f["x"], f["y"], f["z"], f["r"], 0, 0, f["enabled_extensions"], f["s"], f["t"])
+                nxt = time.monotonic() + 0.05
+            m.recv_match(blocking=True, timeout=0.01)
+
+    neutral = {"forward": 0.0, "lateral": 0.0, "throttle": 0.0, "yaw": 0.0}
+    m.mav.command_long_send(1, 1, L.MAV_CMD_DO_SET_MODE, 0, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 19, 0, 0, 0, 0, 0)
+    m.mav.command_long_send(1, 1, L.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    pump(1.5, neutral)  # arming and spool-up
+    gain = 1.0
+    if runner_cfg.pilot_input == "manual_control":
+        gain = 0.5  # the boot gain (JS_GAIN_DEFAULT) unless the gain buttons were pressed
+    marks = []
+    for axis in STEP_AXES:
+        for amp in amplitudes:
+            amp = -amp if axis == "throttle" else amp  # down: a buoyant vehicle near the surface cannot climb 2 s
+            n0 = len(sitl.bridge.output_changes)
+            pump(seconds + 0.1, {**neutral, axis: amp})
+            marks.append((axis, amp, n0))
+            pump(pause, neutral)
+    m.mav.command_long_send(1, 1, L.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
+    pump(0.3)
+    m.close()
+    truth = torch.tensor(sitl.bridge.truth, dtype=torch.float64)
+    model = envs.make_model("bluerov2_6dof", frame=frame)
+    params = model.default_params([1])
+    out = []
+    n = int(seconds / model.dt)
+    for axis, amp, n0 in marks:
+        changes = sitl.bridge.output_changes[n0:]
+        t0 = next((t for t, v in changes if any(abs(x) > 1e-9 for x in v)), None)
+        if t0 is None:
+            out.append({"axis": axis, "amplitude": amp, "error": "no motor output change seen"})
+            continue
+        ts = t0 + model.dt * torch.arange(n + 1, dtype=torch.float64)
+        rows = _interp(truth, ts)
+        state = _state_from_truth(model, rows[0])
+        act = torch.tensor([[gain * amp if a == axis else 0.0 for a in model.action_names]])
+        sim = [state]
+        for _ in range(n):
+            state = model.step(state, act, params)
+            sim.append(state)
+        sim = torch.cat(sim, 0)
+        nu_sim = torch.cat((sim[:, 7:10], sim[:, 10:13]), -1).double()
+        q = torch.stack([_state_from_truth(model, r)[0, 3:7] for r in rows]).double()
+        v_body = quat_rotate_inverse(q, rows[:, 6:9])
+        nu_sitl = torch.cat((v_body, rows[:, 9:12]), -1)
+        name, k = _RESPONSE[axis]
+        a, b = nu_sitl[:, k], nu_sim[:, k]
+        size = float((b - b[0]).abs().max())
+        rms = float((a - b).square().mean().sqrt())
+        out.append({"axis": axis, "amplitude": amp, "response": name, "model_peak": round(size, 4),
+                    "sitl_peak": round(float((a - a[0]).abs().max()), 4), "rms_diff": round(rms, 5),
+                    "rms_rel": round(rms / max(size, 1e-9), 4),
+                    "sitl": [round(float(x), 4) for x in a], "model": [round(float(x), 4) for x in b]})
+    return out
+
+
+def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: float = 3.0, hold_s: float = 1.0,
+                  goal_timeout_s: float = 6.0, steps: bool = True, sitl_options: dict | None = None,
+                  runner_options: dict | None = None, progress: bool = True) -> dict:
+    """Fly ``policy`` over the same seeded goals in the sim and on ArduSub SITL; the comparison (module docstring)."""
+    from .export import PolicyFileError, load_policy
+    from .runner import Runner, RunnerConfig
+    from .sitl import ArduSubSitl
+
+    try:
+        pol, man = load_policy(Path(policy))
+    except PolicyFileError as exc:
+        raise DeployError(str(exc)) from None
+    if man.get("model") != "bluerov2_6dof" or man.get("task") != "waypoint":
+        raise DeployError(f"sitl-validate flies 6-DOF waypoint policies (the bridge's model); this one is "
+                          f"{man.get('task')!r} on {man.get('model')!r}")
+    if not (1 <= n_goals <= 200):
+        raise DeployError(f"n_goals must be in [1, 200], got {n_goals}")
+    frame = man.get("model_options", {}).get("frame", "vectored")
+    goals = validation_goals(n_goals, seed)
+    t_start = time.monotonic()
+    cfg = RunnerConfig(arm=True, connect_timeout_s=120, hold_s=hold_s, goal_timeout_s=goal_timeout_s,
+                       exit_on_arrival=True, **(runner_options or {}))
+    with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth), bridge_options={"record_hz": 50},
+                     **(sitl_options or {})) as sitl:
+        cfg.connect = sitl.url
+        runner = Runner(policy, goals, cfg)
+        if progress:
+            print(f"sitl-validate: {frame}, {n_goals} goals; waiting for the EKF (about 30 s) ...", flush=True)
+        flight = runner.run()
+        step_results = _step_tests(sitl, cfg, frame) if steps else []
+        truth = torch.tensor(sitl.bridge.truth, dtype=torch.float64)
+        sitl_log = sitl.log_tail(200)
+    if len(runner.legs) != n_goals:
+        raise DeployError(f"the SITL flight ended after {len(runner.legs)} of {n_goals} legs: "
+                          f"{flight.get('warnings')} {flight.get('counts')} | {sitl_log}")
+    # the legs' first decisions (vehicle time) and the true states there
+    first = {}
+    for tv, gi, _, _ in runner.trace:
+        first.setdefault(gi, tv / 1e3)
+    t0 = torch.tensor([first[i] for i in range(n_goals)], dtype=torch.float64)
+    origin_truth = _interp(truth, torch.tensor([runner.trace[0][0] / 1e3], dtype=torch.float64))[0, :3]
+    import envs
+
+    model = envs.make_model(man["model"], **man.get("model_options", {}))
+    rows = _interp(truth, t0)
+    starts = torch.cat([_state_from_truth(model, r) for r in rows], 0)
+    goal_t = torch.tensor([[*(origin_truth + torch.tensor(g[:3], dtype=torch.float64)).tolist(), g[3]] for g in goals])
+    goal_pose = model.pose_from_ned(goal_t[:, :3].float(), goal_t[:, 3].float())
+    period = 1.0 / float(man["control_rate_hz"])
+    n_steps = int(round(goal_timeout_s / period))
+    hold_steps = int(round(hold_s / period))
+    sim_pos, sim_arr, sim_tilt = _sim_legs(pol, man, starts, goal_pose, n_steps + hold_steps, hold_steps)
+    legs = []
+    for i, leg in enumerate(runner.legs):
+        sitl_ok = bool(leg["reached"])
+        sitl_t = round(leg["arrived_s"] - t0[i].item() + period, 2) if sitl_ok else None  # decisions until arrival
+        sim_ok = bool(sim_arr[i] >= 0) and int(sim_arr[i]) <= n_steps
+        sim_t = round((int(sim_arr[i]) + 1) * period, 2) if sim_ok else None
+        j = max(int(round((sitl_t or goal_timeout_s) / period)), int(round((sim_t or goal_timeout_s) / period)))
+        ts = t0[i] + period * torch.arange(j + 1, dtype=torch.float64)
+        sitl_path = _interp(truth, ts)
+        diff = (sitl_path[:, :3].float() - sim_pos[i, : j + 1]).norm(dim=-1)
+        end = float(leg["arrived_s"] or (leg["start_s"] + goal_timeout_s))
+        seg = truth[(truth[:, 0] >= t0[i]) & (truth[:, 0] <= end)]
+        legs.append({
+            "goal": i, "offset_ned_yaw": list(goals[i]), "sitl_success": sitl_ok, "sim_success": sim_ok,
+            "sitl_time_s": sitl_t, "sim_time_s": sim_t, "path_rms_m": round(float(diff.square().mean().sqrt()), 4),
+            "sitl_max_roll_deg": round(math.degrees(float(seg[:, 4].abs().max())), 2) if len(seg) else None,
+            "sitl_max_pitch_deg": round(math.degrees(float(seg[:, 5].abs().max())), 2) if len(seg) else None,
+            "sim_max_roll_deg": round(math.degrees(float(sim_tilt[i, 0])), 2),
+            "sim_max_pitch_deg": round(math.degrees(float(sim_tilt[i, 1])), 2),
+            "sitl_path": [[round(float(v), 3) for v in p[:3]] for p in sitl_path],
+            "sim_path": [[round(float(v), 3) for v in p] for p in sim_pos[i, : j + 1]],
+        })
+
+    def mean(key, cond=lambda leg: True):
+        vals = [leg[key] for leg in legs if leg[key] is not None and cond(leg)]
+        return round(sum(vals) / len(vals), 4) if vals else None
+
+    both = [leg for leg in legs if leg["sitl_success"] and leg["sim_success"]]
+    overall = {
+        "frame": frame, "goals": n_goals, "seed": seed,
+        "sitl_success_rate": round(sum(leg["sitl_success"] for leg in legs) / n_goals, 4),
+        "sim_success_rate": round(sum(leg["sim_success"] for leg in legs) / n_goals, 4),
+        "same_outcome_rate": round(sum(leg["sitl_success"] == leg["sim_success"] for leg in legs) / n_goals, 4),
+        "sitl_mean_time_s": round(sum(leg["sitl_time_s"] for leg in both) / len(both), 3) if both else None,
+        "sim_mean_time_s": round(sum(leg["sim_time_s"] for leg in both) / len(both), 3) if both else None,
+        "path_rms_m_mean": mean("path_rms_m"), "path_rms_m_max": max(leg["path_rms_m"] for leg in legs),
+        "sitl_max_roll_deg": max(leg["sitl_max_roll_deg"] or 0 for leg in legs),
+        "sitl_max_pitch_deg": max(leg["sitl_max_pitch_deg"] or 0 for leg in legs),
+        "sim_max_roll_deg": max(leg["sim_max_roll_deg"] for leg in legs),
+        "sim_max_pitch_deg": max(leg["sim_max_pitch_deg"] for leg in legs),
+    }
+    if both:
+        overall["mean_time_rel_diff"] = round(overall["sitl_mean_time_s"] / overall["sim_mean_time_s"] - 1, 4)
+    if step_results:
+        ok = [s for s in step_results if "rms_rel" in s]
+        overall["step_rms_rel_max"] = max(s["rms_rel"] for s in ok) if ok else None
+    flight_summary = {k: flight.get(k) for k in ("vehicle_period_ms", "period_ms", "gain_in_effect", "counts", "warnings",
+                                                 "max_roll_deg", "max_pitch_deg")}
+    return {"overall": overall, "legs": legs, "steps": step_results, "flight": flight_summary,
+            "wall_time_s": round(time.monotonic() - t_start, 1)}
+
+
+def plot_validation(result: dict, path: Path) -> Path:
+    """Sim and SITL paths side by side (top view, depth), and the step responses; returns the PNG path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = result.get("steps") or []
+    fig, axes = plt.subplots(2 if steps else 1, 4, figsize=(19, 9 if steps else 4.8), squeeze=False)
+    for col, (title, key) in enumerate((("sim (batched model)", "sim_path"), ("ArduSub SITL + bridge", "sitl_path"))):
+        ax = axes[0, col]
+        for leg in result["legs"]:
+            p = torch.tensor(leg[key])
+            ax.plot(p[:, 1], p[:, 0], lw=1.2, color="C0" if leg["sitl_success" if col else "sim_success"] else "C3")
+            ax.plot(p[-1, 1], p[-1, 0], ".", color="k", ms=3)
+        ax.set_title(title)
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+        ax.set_aspect("equal", "datalim")
+        ax.grid(alpha=0.3)
+    ax = axes[0, 2]
+    for leg in result["legs"]:
+        a, b = torch.tensor(leg["sim_path"]), torch.tensor(leg["sitl_path"])
+        ax.plot(b[:, 2], lw=1, color="C1")
+        ax.plot(a[:, 2], lw=1, ls="--", color="C0")
+    ax.invert_yaxis()
+    ax.set_title(f"depth per leg: SITL (solid) vs sim (dashed); path RMS {result['overall']['path_rms_m_mean']} m")
+    ax.set_xlabel("decision (0.1 s)")
+    ax.set_ylabel("down (m)")
+    ax = axes[0, 3]
+    ax.bar(range(len(result["legs"])), [leg["path_rms_m"] * 100 for leg in result["legs"]], color="C2")
+    ax.set_title("path RMS, SITL vs sim, per leg")
+    ax.set_xlabel("leg")
+    ax.set_ylabel("cm")
+    if steps:
+        for i, axis in enumerate(STEP_AXES):
+            ax = axes[1, i]
+            for s in steps:
+                if s["axis"] != axis or "sitl" not in s:
+                    continue
+                t = [k * 0.1 for k in range(len(s["sitl"]))]
+                ax.plot(t, s["sitl"], lw=1.5, label=f"{axis} {s['amplitude']:g} SITL")
+                ax.plot(t, s["model"], lw=1, ls="--", label=f"{axis} {s['amplitude']:g} model (rel RMS {s['rms_rel']:.3f})")
+            ax.set_xlabel("s")
+            ax.set_title(f"{axis} step: {_RESPONSE[axis][0]} ({'rad/s' if axis == 'yaw' else 'm/s, body'})")
+            ax.legend(fontsize=7)
+            ax.grid(alpha=0.3)
+    o = result["overall"]
+    fig.suptitle(f"sitl-validate, {o['frame']}: success SITL {o['sitl_success_rate']:.0%} / sim {o['sim_success_rate']:.0%}, "
+                 f"mean time {o['sitl_mean_time_s']} / {o['sim_mean_time_s']} s")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
