@@ -102,7 +102,7 @@ def main() -> None:
                                     *(["--disturbance", "False"] if man["model"] == "bluerov2_4dof" else []),
                                     "--duration", str(args.seconds + 60)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            cfg = RunnerConfig(connect=f"udpout:127.0.0.1:{port}", rate_hz=args.rate, arm=True, set_js_gain=1.0,
+            cfg = RunnerConfig(connect=f"udpout:127.0.0.1:{port}", rate_hz=args.rate, arm=True,
                                duration_s=args.seconds, exit_on_arrival=False, connect_timeout_s=60)
             summary = Runner(out, square * 10, cfg).run()
         finally:
@@ -110,7 +110,8 @@ def main() -> None:
             vehicle.wait(10)
         result["host_noise"] = host_noise()
         result["loop"] = {"rate_hz": args.rate, "seconds": args.seconds, "cycles": summary["cycles"],
-                          "period_ms": summary.get("period_ms"), "cycle_compute_ms": summary.get("cycle_compute_ms"),
+                          "period_ms": summary.get("period_ms"), "vehicle_period_ms": summary.get("vehicle_period_ms"),
+                          "cycle_compute_ms": summary.get("cycle_compute_ms"),
                           "overruns": summary["counts"]["overruns"], "waypoints_reached": len(summary["goals_reached"])}
     print(json.dumps(result, indent=2))
 

@@ -418,11 +418,13 @@ class Runner:
                 raise DeployError(f"no ArduSub heartbeat (type 12, autopilot 3) at {self.cfg.connect}; heard only "
                                   f"{', '.join(sorted(self.non_sub))}: not a submarine") from None
             raise
-        interval = int(1e6 / self.cfg.telemetry_hz)
+        # on the vehicle clock a cycle starts at an ATTITUDE report: ask for a whole multiple of the control rate
+        self.telemetry_hz = self.rate_hz * max(1, math.ceil(self.cfg.telemetry_hz / self.rate_hz - 1e-9))
+        interval = int(round(1e6 / self.telemetry_hz))
         for msg_id, name in ((L.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE"), (L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED"),
                              (L.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "SERVO_OUTPUT_RAW")):
             try:
-                self._command(L.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"{name} at {self.cfg.telemetry_hz} Hz")
+                self._command(L.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"{name} at {self.telemetry_hz:g} Hz")
             except DeployError as exc:
                 # ArduSub's default POSITION stream is 3 Hz: allow three of its periods before calling it stale
                 self.telemetry_timeout_s = max(self.telemetry_timeout_s, 1.0)
@@ -435,6 +437,11 @@ class Runner:
             self._warn("vehicle did not report " + ", ".join(f"{n} (or {PARAM_ALIASES[n]})" if n in PARAM_ALIASES else n
                                                              for n in missing))
         self.frame_config = self._param("FRAME_CONFIG")
+        want = {"vectored": 1, "vectored_6dof": 2}.get(self.manifest.get("model_options", {}).get("frame", ""))
+        if want is not None and self.frame_config is not None and int(self.frame_config) != want:
+            raise DeployError(f"the vehicle's FRAME_CONFIG is {int(self.frame_config)}, the policy was trained on frame "
+                              f"{self.manifest['model_options']['frame']!r} (FRAME_CONFIG {want}): its axes would drive "
+                              "other motors")
         js = joystick_gain(self.params)
         self.expected_gain = 1.0 if self.cfg.pilot_input == "rc_override" else js
         if self.cfg.pilot_input == "manual_control" and js is not None and js < 0.999:

@@ -5,8 +5,8 @@
 * the :class:`deploy.sitl_bridge.SitlBridge` (our 6-DOF model as SITL's JSON
   physics backend) on a thread of this process, on UDP ``9002 + 10·instance``;
 * the ArduSub SITL executable (``ardusub --model JSON``) as a child process,
-  with ArduPilot's defaults for the frame (``sub.parm``, plus ``sub-6dof.parm``
-  for ``vectored_6dof``) plus ours (:data:`EXTRA_PARAMS`).
+  with ArduPilot's defaults for the frame (``sub.parm`` for ``vectored``,
+  ``sub-6dof.parm`` for ``vectored_6dof``) plus ours (:data:`EXTRA_PARAMS`).
 
 Where the firmware comes from: ``binary=`` or ``$ARDUSUB_SITL`` (a build of
 ``./waf configure --board sitl && ./waf sub``); the defaults from
@@ -60,9 +60,10 @@ __all__ = ["ArduSubSitl", "EXTRA_PARAMS", "find_binary", "FRAME_CONFIG"]
 
 #: ArduSub FRAME_CONFIG of each of our frames
 FRAME_CONFIG = {"vectored": 1, "vectored_6dof": 2}
-#: ArduPilot's own SITL defaults files for each frame, in load order (Tools/autotest/default_params; the Heavy
-#: frame's file only adds FRAME_CONFIG 2 to sub.parm, as in Tools/autotest/pysim/vehicleinfo.py)
-DEFAULTS_FILES = {"vectored": ("sub.parm",), "vectored_6dof": ("sub.parm", "sub-6dof.parm")}
+#: ArduPilot's own SITL defaults file for each frame (Tools/autotest/default_params). Each stands alone: sub.parm
+#: sets SERVO8_FUNCTION 7 (camera tilt), which on the Heavy frame would take motor 8's output away (measured: the
+#: 8th thruster dead, 20-28 % less heave, the policy tumbling), so the Heavy frame loads sub-6dof.parm only
+DEFAULTS_FILES = {"vectored": ("sub.parm",), "vectored_6dof": ("sub-6dof.parm",)}
 #: parameters we add to ArduPilot's defaults (module docstring: why)
 EXTRA_PARAMS = {"SIM_RATE_HZ": 400, "EK3_SRC1_POSZ": 3}
 HOME = "-35.363261,149.165230,-0.1,0"  # ArduPilot's SITL home (CMAC); its altitude near 0 = the sea surface

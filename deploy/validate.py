@@ -34,6 +34,7 @@ side and the step responses.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -226,7 +227,7 @@ def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: f
         cfg.connect = sitl.url
         runner = Runner(policy, goals, cfg)
         if progress:
-            print(f"sitl-validate: {frame}, {n_goals} goals; waiting for the EKF (about 30 s) ...", flush=True)
+            print(f"sitl-validate: {frame}, {n_goals} goals; waiting for the EKF (about 45 s) ...", file=sys.stderr, flush=True)
         flight = runner.run()
         step_results = _step_tests(sitl, cfg, frame) if steps else []
         truth = torch.tensor(sitl.bridge.truth, dtype=torch.float64)

@@ -240,3 +240,202 @@ def _pid_alive(pid: int) -> bool:
 
 
 
+
+
+# ------------------------------------------------------------------ flights on the real firmware
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory):
+    """6-DOF waypoint policies for both frames, trained once (1 M frames each, about 25 s) and exported."""
+    if not SITL:
+        pytest.skip("set ARDUSUB_SITL=/path/to/ardusub (ArduSub SITL build) to fly the real firmware")
+    from deploy.export import export_run
+    from policies.configs import EnvConfig, TrainConfig
+    from policies.train import train
+
+    out = {}
+    for frame in ("vectored", "vectored_6dof"):
+        run = tmp_path_factory.mktemp(frame) / "run"
+        train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=100, seed=0,
+                          env=EnvConfig(model="bluerov2_6dof", frame=frame, preset="report_code")), run, progress=False)
+        out[frame] = run.parent / "policy.pt"
+        export_run(run, out[frame], onnx=False)
+    return out
+
+
+@needs_sitl
+def test_sitl_validate_sim_and_firmware_agree_at_half_speed(policies, tmp_path):
+    """A short sitl-validate on the vectored frame with SITL at half real time: same outcomes, paths within 5 cm,
+    the control period on the autopilot's clock within 5 % of the policy's, full authority measured."""
+    from deploy.validate import plot_validation, sitl_validate
+
+    result = sitl_validate(policies["vectored"], n_goals=4, seed=1, steps=False, sitl_options={"speedup": 0.5},
+                           progress=False)
+    o, f = result["overall"], result["flight"]
+    assert o["sitl_success_rate"] == o["sim_success_rate"] == 1.0, result["legs"]
+    assert o["path_rms_m_max"] <= 0.05, [leg["path_rms_m"] for leg in result["legs"]]
+    assert abs(o["mean_time_rel_diff"]) <= 0.15
+    assert f["vehicle_period_ms"]["within_5pct"] >= 0.99, f["vehicle_period_ms"]
+    assert f["period_ms"]["median"] > 150  # the wall clock saw SITL at half speed; the vehicle clock did not
+    assert f["gain_in_effect"]["gain"] == 1.0 and f["gain_in_effect"]["rms_us"] <= 2.0
+    assert f["counts"]["bad_data"] == 0 and f["counts"]["text_before_mavlink"] > 0  # the boot banner, not a bad link
+    assert plot_validation(result, tmp_path / "v.png").stat().st_size > 20_000
+
+
+class _Proxy:
+    """A TCP relay between the runner and SITL that can cut the downlink or inject bytes into it."""
+
+    def __init__(self, upstream_port: int):
+        import socket
+        import threading
+
+        self.srv = socket.socket()
+        self.srv.bind(("127.0.0.1", 0))
+        self.srv.listen(1)
+        self.port = self.srv.getsockname()[1]
+        self.up_port = upstream_port
+        self.cut = False
+        self.inject: list[bytes] = []
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self):
+        import socket
+        import threading
+
+        cli, _ = self.srv.accept()
+        up = socket.create_connection(("127.0.0.1", self.up_port))
+        self.socks = (cli, up)
+
+        def pipe(a, b, down):
+            while True:
+                try:
+                    data = a.recv(65536)
+                except OSError:
+                    return
+                if not data:
+                    return
+                if down:
+                    while self.inject:
+                        b.sendall(self.inject.pop(0))
+                    if self.cut:
+                        continue
+                b.sendall(data)
+
+        threading.Thread(target=pipe, args=(cli, up, False), daemon=True).start()
+        pipe(up, cli, True)
+
+    def close(self):
+        for s in (*getattr(self, "socks", ()), self.srv):
+            s.close()
+
+
+class _Monitor:
+    """Watches SITL on its second MAVLink port (not a GCS: sysid 250, no heartbeat): armed state and motor PWM."""
+
+    def __init__(self, port: int):
+        import threading
+
+        self.m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=250, source_component=1)
+        self.m.wait_heartbeat(timeout=10)
+        self.m.mav.command_long_send(1, 1, 511, 0, 36, 50_000, 0, 0, 0, 0, 0)  # SERVO_OUTPUT_RAW at 20 Hz
+        self.events: list[tuple[float, str, object]] = []  # (monotonic s, kind, value) on change
+        self.armed = None
+        self.neutral = None
+        self.texts: list[str] = []
+        self._stop = False
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self):
+        while not self._stop:
+            msg = self.m.recv_match(blocking=True, timeout=0.1)
+            if msg is None:
+                continue
+            k, now = msg.get_type(), time.monotonic()
+            if k == "HEARTBEAT" and msg.type == 12:
+                armed = bool(msg.base_mode & 128)
+                if armed != self.armed:
+                    self.armed = armed
+                    self.events.append((now, "armed", armed))
+            elif k == "SERVO_OUTPUT_RAW":
+                neutral = all(getattr(msg, f"servo{i}_raw") in (0, 1500) for i in range(1, 7))
+                if neutral != self.neutral:
+                    self.neutral = neutral
+                    self.events.append((now, "neutral", neutral))
+            elif k == "STATUSTEXT":
+                self.texts.append(str(msg.text))
+
+    def first(self, kind, value, after):
+        return next((t - after for t, k, v in self.events if k == kind and v == value and t >= after), None)
+
+    def close(self):
+        self._stop = True
+        self.m.close()
+
+
+@needs_sitl
+def test_failsafes_on_the_real_firmware(policies, tmp_path):
+    """Each failsafe once against ArduSub SITL, and what the firmware did and when:
+    a cut downlink (runner: neutral, then disarm), garbage on the link (counted, flight goes on),
+    SIGTERM (runner: neutral, disarm, exit 0), the runner killed (ArduSub alone: its RC override times out
+    after RC_OVERRIDE_TIME, its GCS failsafe disarms after FS_GCS_TIMEOUT; no pilot-input failsafe in SITL)."""
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    from deploy.runner import Runner, RunnerConfig
+
+    policy = policies["vectored_6dof"]
+    with ArduSubSitl("vectored_6dof", start_position_ned=(0.0, 0.0, 3.0), bridge_options={"record_hz": 20}) as sitl:
+        proxy = _Proxy(sitl.mavlink_port)
+        cfg = RunnerConfig(connect=f"tcp:127.0.0.1:{proxy.port}", arm=True, connect_timeout_s=120, exit_on_arrival=False,
+                           duration_s=300, telemetry_timeout_s=0.3, disarm_after_s=1.0)
+        runner = Runner(policy, [(0.4, -0.3, 0.2, 0.5)], cfg)
+        result = {}
+        th = threading.Thread(target=lambda: result.update(runner.run()), daemon=True)
+        th.start()
+        end = time.monotonic() + 150
+        while not runner.reached:
+            assert time.monotonic() < end and th.is_alive(), f"no goal reached: {result}"
+            time.sleep(0.1)
+        monitor = _Monitor(sitl.mavlink_port + 2)
+        # goals are relative to the start: the autopilot's depth starts near 0, the bridge's truth at 3 m
+        truth = sitl.bridge.truth[-1]
+        assert abs(runner.origin_ned[2]) < 0.2 and truth[3] == pytest.approx(3.0 + 0.2, abs=0.12)
+        assert truth[1] == pytest.approx(0.4, abs=0.12) and truth[2] == pytest.approx(-0.3, abs=0.12)
+        proxy.inject += [b"\xfe\x21garbage" + bytes(range(40))] * 5
+        time.sleep(1.0)
+        assert monitor.armed and th.is_alive()
+        t_cut = time.monotonic()
+        proxy.cut = True
+        time.sleep(2.5)
+        t_neutral, t_disarm = monitor.first("neutral", True, t_cut), monitor.first("armed", False, t_cut)
+        runner.stop()
+        th.join(15)
+        proxy.close()  # SITL's first port takes one client: free it for the next runner
+        assert result["counts"]["bad_data"] >= 1 and result["counts"]["stale_cycles"] >= 1, result["counts"]
+        assert t_neutral is not None and t_neutral <= 0.3 + 0.1 + 0.3, monitor.events  # timeout + a period + slack
+        assert t_disarm is not None and t_disarm <= 0.3 + 1.0 + 1.0 + 0.3, monitor.events
+        # SIGTERM: the runner stops safely by itself
+        exe = [sys.executable, "-m", "torchsub.cli", "deploy", str(policy), "--connect", sitl.url, "--arm",
+               "--no-exit-on-arrival", "--duration-s", "120", "--goal", "0.3", "0", "0", "0"]
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            proc = subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            end = time.monotonic() + 60
+            while not (monitor.armed and monitor.neutral is False):
+                assert time.monotonic() < end and proc.poll() is None, proc.communicate()
+                time.sleep(0.05)
+            time.sleep(1.0)
+            t_sig = time.monotonic()
+            proc.send_signal(sig)
+            if sig == signal.SIGTERM:
+                out, err = proc.communicate(timeout=20)
+                assert proc.returncode == 0, err
+                assert monitor.first("armed", False, t_sig) is not None and monitor.first("armed", False, t_sig) <= 1.5
+            else:
+                proc.wait(5)
+                time.sleep(7.0)
+                t_neutral, t_disarm = monitor.first("neutral", True, t_sig), monitor.first("armed", False, t_sig)
+                # ArduSub alone: the last RC override holds RC_OVERRIDE_TIME (3 s), FS_GCS_TIMEOUT (5 s) disarms
+                assert t_neutral is not None and 2.5 <= t_neutral <= 4.0, monitor.events
+                assert t_disarm is not None and 4.5 <= t_disarm <= 6.5, monitor.events
+        monitor.close()

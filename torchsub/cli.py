@@ -436,12 +436,12 @@ def deploy_cmd(
     Args:
         policy: an exported policy (.pt, or its .json manifest).
         cfg: connection, rates, mode, arming, failsafe timeouts, log.
-        goal: one goal: north east down (m) yaw (rad), NED from the vehicle's home.
-        waypoints: a file of goals, one 'north east down yaw' per line.
+        goal: one goal: north east down (m) from where the vehicle is when flying starts, yaw (rad) absolute heading.
+        waypoints: a file of goals, one 'north east down yaw' per line (same frame as --goal).
         trajectory: goals along a generated path (envs/trajectories.py), heading along the path.
         size: the trajectory's size (m): helix radius, lemniscate/square size, line length.
         spacing: metres between trajectory goals (keep within the policy's training goal distance).
-        origin: NED point (m) where the trajectory starts.
+        origin: NED offset (m) from the vehicle's start where the trajectory starts.
     """
     import signal
 
@@ -476,6 +476,7 @@ def sitl_bridge_cmd(
     thrust_curve: Literal["von_benzon_2022", "ardusub_sitl"] = "von_benzon_2022",
     current: tuple[float, float, float] = (0.0, 0.0, 0.0),
     start_depth: float = 0.0,
+    hold_start: bool = True,
     duration: Optional[float] = None,
 ) -> None:
     """Serve ArduPilot SITL's JSON physics protocol with the 6-DOF BlueROV2 (run `ardusub --model JSON` beside it).
@@ -488,6 +489,7 @@ def sitl_bridge_cmd(
         thrust_curve: T200 curve of the thrusters.
         current: ocean current, NED (m/s).
         start_depth: start (and reset) depth (m, down +).
+        hold_start: hold the vehicle at its start pose until the first thrust (it would float up during SITL's boot).
         duration: stop after this many seconds (default: until Ctrl-C).
     """
     import torch
@@ -496,7 +498,7 @@ def sitl_bridge_cmd(
 
     torch.set_num_threads(1)
     bridge = SitlBridge(host, port, frame=frame, parameters=parameters, thrust_curve=thrust_curve, current=current,
-                        start_position_ned=(0.0, 0.0, start_depth))
+                        start_position_ned=(0.0, 0.0, start_depth), hold_start=hold_start)
     print(f"sitl-bridge: listening on udp {bridge.address[0]}:{bridge.address[1]} ({frame}); Ctrl-C to stop", file=sys.stderr)
     try:
         stats = bridge.serve(duration)
@@ -505,6 +507,61 @@ def sitl_bridge_cmd(
     finally:
         bridge.sock.close()
     print(json.dumps(stats, indent=2))
+
+
+def sitl_validate_cmd(
+    policy: tyro.conf.Positional[Path],
+    goals: int = 20,
+    seed: int = 0,
+    start_depth: float = 3.0,
+    hold: float = 1.0,
+    goal_timeout: float = 6.0,
+    steps: bool = True,
+    sitl: Optional[Path] = None,
+    instance: int = 0,
+    speedup: float = 1.0,
+    pilot_input: Literal["rc_override", "manual_control"] = "rc_override",
+    plot: Optional[Path] = None,
+    json_out: Optional[Path] = None,
+) -> None:
+    """Fly an exported 6-DOF waypoint policy over the same seeded goals in the batched sim and on ArduSub SITL; print JSON.
+
+    Starts ArduSub SITL (--model JSON) and the physics bridge itself, in a temp dir; run it where SITL's TCP ports
+    may listen (they bind every interface): a container, or inside a network namespace (e.g. ArduPilot's
+    netns-run / `unshare -n`).
+
+    Args:
+        policy: an exported policy (.pt) trained on bluerov2_6dof (its manifest names the frame).
+        goals: number of chained goals (each leg drawn from the policy's goal ball).
+        seed: seed of the goal chain.
+        start_depth: the bridge's start depth (m, down +).
+        hold: hold each goal this long (s) before the next, in SITL and in the sim.
+        goal_timeout: give up a leg after this long (s).
+        steps: also run the pilot-axis step tests (forward, lateral, throttle, yaw at 0.5 and 1.0).
+        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL); its sub.parm/sub-6dof.parm beside it, or $ARDUSUB_DEFAULTS.
+        instance: SITL instance (-I): MAVLink TCP 5760+10*i, physics UDP 9002+10*i.
+        speedup: SITL --speedup (lockstep: the bridge's speed caps it).
+        pilot_input: how the runner sends the pilot axes.
+        plot: write the sim-vs-SITL plot here (default: beside the policy, <name>.sitl-validate.png).
+        json_out: also write the full result (paths included) to this file.
+    """
+    import torch
+
+    from deploy.validate import plot_validation, sitl_validate
+
+    torch.set_num_threads(1)
+    result = sitl_validate(policy, n_goals=goals, seed=seed, start_depth=start_depth, hold_s=hold,
+                           goal_timeout_s=goal_timeout, steps=steps,
+                           sitl_options={"binary": sitl, "instance": instance, "speedup": speedup},
+                           runner_options={"pilot_input": pilot_input})
+    png = plot_validation(result, plot or Path(policy).with_suffix(".sitl-validate.png"))
+    if json_out is not None:
+        json_out.write_text(json.dumps(result))
+    brief = {"overall": result["overall"], "flight": result["flight"], "plot": str(png),
+             "legs": [{k: v for k, v in leg.items() if not k.endswith("_path")} for leg in result["legs"]],
+             "steps": [{k: v for k, v in s.items() if k not in ("sitl", "model")} for s in result["steps"]],
+             "wall_time_s": result["wall_time_s"]}
+    print(json.dumps(brief, indent=2))
 
 
 def test_vehicle_cmd(
@@ -646,6 +703,7 @@ def main(argv: list[str] | None = None) -> None:
         "export": export_cmd,
         "deploy": deploy_cmd,
         "sitl-bridge": sitl_bridge_cmd,
+        "sitl-validate": sitl_validate_cmd,
         "test-vehicle": test_vehicle_cmd,
         "paper": paper_cmd,
         "perception-bench": perception_bench_cmd,
