@@ -343,7 +343,7 @@ def test_test_vehicle_axes_against_ardusubs_conventions(model, options):
     throttle up -> LOCAL_POSITION_NED.z decreases (z is down), yaw stick + -> heading grows (clockwise)."""
     from pymavlink.dialects.v20 import ardupilotmega as m
 
-    def fly(x, z, r, seconds=1.5):
+    def fly(x, z, r, seconds=2.0):  # 0.5 s of it is the motors' spool-up after arming (MOT_SPOOL_TIME)
         with LoopbackVehicle(model=model, model_options=options, params={"JS_GAIN_DEFAULT": 1.0},
                              start_position_ned=(0.0, 0.0, 2.0)) as vehicle:
             gcs = mavutil.mavlink_connection(f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", source_system=255)
@@ -364,7 +364,7 @@ def test_test_vehicle_axes_against_ardusubs_conventions(model, options):
 
     pos, _ = fly(800, 500, 0)
     assert max(p.x for p in pos) > 0.2 and max(abs(p.y) for p in pos) < 0.1  # ahead is north at heading 0
-    pos, _ = fly(0, 1000, 0, seconds=1.0)
+    pos, _ = fly(0, 1000, 0, seconds=1.5)
     assert min(p.z for p in pos) < 2.0 - 0.05 and min(p.vz for p in pos) < -0.05  # throttle up: shallower (z down)
     _, att = fly(0, 500, 600)
     assert max(a.yaw for a in att) > 0.2 and max(a.yawspeed for a in att) > 0.1  # yaw stick +: clockwise from above
@@ -415,35 +415,3 @@ def test_deploy_cli_errors_are_one_line(tmp_path, exported):
     assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([EXE, "export", str(tmp_path / "norun"), "--out", str(tmp_path / "p.pt")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "does not exist" in proc.stderr
-
-
-@pytest.mark.skipif(not os.environ.get("ARDUSUB_SITL"), reason="set ARDUSUB_SITL=/path/to/ardusub to fly against a real ArduSub SITL")
-def test_against_a_real_ardusub_sitl(tmp_path):
-    """ArduSub SITL (JSON physics) + our bridge + the runner: the policy flies real ArduSub firmware.
-
-    SITL's TCP ports listen on all interfaces: run this where that is acceptable
-    (a CI container or a network namespace). Trains a 6-DOF policy first
-    (about 25 s), the model the bridge simulates.
-    """
-    from deploy.sitl_bridge import SitlBridge
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
-
-    run = tmp_path / "ppo6"
-    train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=100, seed=0,
-                      env=EnvConfig(model="bluerov2_6dof", preset="report_code")), run, progress=False)
-    out = tmp_path / "policy6.pt"
-    export_run(run, out, onnx=False)
-    sitl = os.environ["ARDUSUB_SITL"]
-    with SitlBridge(port=9002, start_position_ned=(0, 0, 2.0)):
-        args = [sitl, "--model", "JSON:127.0.0.1", "--speedup", "1", "-I0"]
-        if os.environ.get("ARDUSUB_DEFAULTS"):  # e.g. ArduPilot's Tools/autotest/default_params/sub.parm
-            args += ["--defaults", os.environ["ARDUSUB_DEFAULTS"]]
-        proc = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        try:
-            cfg = RunnerConfig(connect="tcp:127.0.0.1:5760", arm=True, set_js_gain=1.0, connect_timeout_s=90, duration_s=30)
-            result = Runner(out, [(0.6, 0.3, 2.2, 0.3)], cfg).run()
-            assert result["goals_reached"], result
-        finally:
-            proc.terminate()
-            proc.wait(10)

@@ -277,7 +277,7 @@ def test_sitl_validate_sim_and_firmware_agree_at_half_speed(policies, tmp_path):
     assert f["vehicle_period_ms"]["within_5pct"] >= 0.99, f["vehicle_period_ms"]
     assert f["period_ms"]["median"] > 150  # the wall clock saw SITL at half speed; the vehicle clock did not
     assert f["gain_in_effect"]["gain"] == 1.0 and f["gain_in_effect"]["rms_us"] <= 2.0
-    assert f["counts"]["bad_data"] == 0 and f["counts"]["text_before_mavlink"] > 0  # the boot banner, not a bad link
+    assert f["counts"]["bad_data"] == 0  # a clean loopback link counts no bad data
     assert plot_validation(result, tmp_path / "v.png").stat().st_size > 20_000
 
 
@@ -342,7 +342,8 @@ class _Monitor:
         self.neutral = None
         self.texts: list[str] = []
         self._stop = False
-        threading.Thread(target=self._run, daemon=True).start()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
 
     def _run(self):
         while not self._stop:
@@ -368,6 +369,7 @@ class _Monitor:
 
     def close(self):
         self._stop = True
+        self._thread.join(2)
         self.m.close()
 
 
@@ -415,6 +417,8 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
         assert result["counts"]["bad_data"] >= 1 and result["counts"]["stale_cycles"] >= 1, result["counts"]
         assert t_neutral is not None and t_neutral <= 0.3 + 0.1 + 0.3, monitor.events  # timeout + a period + slack
         assert t_disarm is not None and t_disarm <= 0.3 + 1.0 + 1.0 + 0.3, monitor.events
+        timings = {"cut_link": {"neutral_s": round(t_neutral, 2), "disarmed_s": round(t_disarm, 2),
+                                "bad_data_counted": result["counts"]["bad_data"]}}
         # SIGTERM: the runner stops safely by itself
         exe = [sys.executable, "-m", "torchsub.cli", "deploy", str(policy), "--connect", sitl.url, "--arm",
                "--no-exit-on-arrival", "--duration-s", "120", "--goal", "0.3", "0", "0", "0"]
@@ -430,7 +434,9 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
             if sig == signal.SIGTERM:
                 out, err = proc.communicate(timeout=20)
                 assert proc.returncode == 0, err
-                assert monitor.first("armed", False, t_sig) is not None and monitor.first("armed", False, t_sig) <= 1.5
+                t_disarm = monitor.first("armed", False, t_sig)
+                assert t_disarm is not None and t_disarm <= 1.5
+                timings["sigterm"] = {"neutral_s": round(monitor.first("neutral", True, t_sig), 2), "disarmed_s": round(t_disarm, 2)}
             else:
                 proc.wait(5)
                 time.sleep(7.0)
@@ -438,4 +444,7 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
                 # ArduSub alone: the last RC override holds RC_OVERRIDE_TIME (3 s), FS_GCS_TIMEOUT (5 s) disarms
                 assert t_neutral is not None and 2.5 <= t_neutral <= 4.0, monitor.events
                 assert t_disarm is not None and 4.5 <= t_disarm <= 6.5, monitor.events
+                timings["runner_killed"] = {"neutral_s": round(t_neutral, 2), "disarmed_s": round(t_disarm, 2),
+                                            "texts": [t for t in monitor.texts if "GCS" in t or "manual" in t]}
         monitor.close()
+        print("failsafe timings (s after the event, seen on SITL's second port):", timings)

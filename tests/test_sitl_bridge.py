@@ -95,6 +95,25 @@ def test_loopback_sitl_side_flies_the_vehicle_forward(frame):
         sitl.close()
 
 
+def test_the_bridge_holds_the_start_pose_until_the_first_thrust():
+    """Neutral PWM while SITL boots: the buoyant vehicle stays at its start (it would float up); thrust releases it."""
+    bridge = SitlBridge(port=0, start_position_ned=(0.0, 0.0, 2.0))
+    try:
+        for k in range(400):  # 1 s of neutral at 400 Hz
+            rest = json.loads(bridge.handle(encode_servo_packet(400, k, [1500] * 6)))
+        assert rest["position"] == [0.0, 0.0, 2.0] and rest["timestamp"] == pytest.approx(1.0, abs=1e-6)
+        free = SitlBridge(port=0, start_position_ned=(0.0, 0.0, 2.0), hold_start=False)
+        for k in range(400):
+            drift = json.loads(free.handle(encode_servo_packet(400, k, [1500] * 6)))
+        free.sock.close()
+        assert drift["position"][2] < 2.0 - 1e-3  # positively buoyant: it rises when not held
+        for k in range(400, 800):
+            moved = json.loads(bridge.handle(encode_servo_packet(400, k, _mix_pwm("vectored", 0, 0.5))))
+        assert moved["position"][0] > 0.1 and not bridge.held
+    finally:
+        bridge.sock.close()
+
+
 def test_bridge_state_agrees_with_the_model_it_wraps():
     """Stepping through the bridge equals stepping BlueROV2_6DOF in thruster mode at the same rate."""
     bridge = SitlBridge(port=0, start_position_ned=(0.0, 0.0, 2.0))
@@ -115,7 +134,7 @@ def test_bridge_state_agrees_with_the_model_it_wraps():
 
 
 def test_the_vehicle_floats_at_the_surface_not_above_it():
-    bridge = SitlBridge(port=0, start_position_ned=(0.0, 0.0, 0.05))
+    bridge = SitlBridge(port=0, start_position_ned=(0.0, 0.0, 0.05), hold_start=False)
     try:
         for k in range(400):
             reply = json.loads(bridge.handle(encode_servo_packet(100, k, [1500] * 6)))
