@@ -129,11 +129,15 @@ class LoopbackVehicle(BackgroundServer):
         seed: seed of the model's disturbance noise.
         board: ``"hardware"`` (an autopilot board: the pilot-input failsafe acts) or ``"sitl"``
             (as ArduSub's SITL build, where ``failsafe_pilot_input_check`` is compiled out).
+        firmware: ``"4.7"`` (``MAV_GCS_SYSID``, ``MAV_SYSID``) or ``"4.5"`` (the 4.1-4.6 names
+            ``SYSID_MYGCS``, ``SYSID_THISMAV``).
+        absent: parameter names this vehicle does not have (it stays silent for them, as ArduPilot).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, peers=(), model: str = "bluerov2_4dof",
                  model_options: dict | None = None, sysid: int = 1, params: dict | None = None,
-                 start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0, seed: int = 0, board: str = "hardware"):
+                 start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0, seed: int = 0, board: str = "hardware",
+                 firmware: str = "4.7", absent=()):
         import envs
         from envs.vehicles.thrusters import FRAMES
 
@@ -141,14 +145,21 @@ class LoopbackVehicle(BackgroundServer):
         if getattr(self.model, "action_mode", "pilot") != "pilot":
             raise ValueError("LoopbackVehicle needs a model in pilot-axis mode (MANUAL_CONTROL drives pilot axes)")
         self.axes = [PILOT_AXIS[a] for a in self.model.action_names]
-        unknown = set(params or {}) - set(PARAMS)
+        if firmware not in ("4.7", "4.5"):
+            raise ValueError(f"firmware must be '4.7' or '4.5', got {firmware!r}")
+        names = {"MAV_GCS_SYSID": "SYSID_MYGCS", "MAV_SYSID": "SYSID_THISMAV"} if firmware == "4.5" else {}
+        self._names = names  # 4.7 name -> this firmware's name
+        table = {names.get(k, k): v for k, v in PARAMS.items()}
+        unknown = set(params or {}) - set(table)
         if unknown:
-            raise ValueError(f"unknown vehicle parameter(s) {sorted(unknown)}; known: {sorted(PARAMS)}")
+            raise ValueError(f"unknown vehicle parameter(s) {sorted(unknown)}; known: {sorted(table)}")
         if board not in ("hardware", "sitl"):
             raise ValueError(f"board must be 'hardware' or 'sitl', got {board!r}")
         self.board = board
         frame = getattr(self.model, "frame", "vectored")  # the 4-DOF model flies the standard frame's pilot axes
-        self.params = {**PARAMS, "FRAME_CONFIG": _FRAME_CONFIG[frame], "MAV_SYSID": float(sysid), **(params or {})}
+        self.params = {**table, "FRAME_CONFIG": _FRAME_CONFIG[frame], names.get("MAV_SYSID", "MAV_SYSID"): float(sysid),
+                       **(params or {})}
+        self._absent = set(absent)
         # ArduSub mixes all six pilot axes on every frame (roll drives the standard frame's verticals too),
         # even where our model's action has fewer: SERVO_OUTPUT_RAW reports that full mix
         self.frame = dataclasses.replace(FRAMES[frame], axes=("forward", "lateral", "throttle", "yaw", "roll", "pitch"))
@@ -293,7 +304,7 @@ class LoopbackVehicle(BackgroundServer):
         kind = msg.get_type()
         src = msg.get_srcSystem()
         if kind == "HEARTBEAT":
-            if src == int(self.params["MAV_GCS_SYSID"]):
+            if src == int(self.params[self._names.get("MAV_GCS_SYSID", "MAV_GCS_SYSID")]):
                 self._last_gcs_hb = self.now()
         elif kind in ("MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE"):
             self._pilot_input(msg)
@@ -310,7 +321,7 @@ class LoopbackVehicle(BackgroundServer):
     def _pilot_input(self, msg) -> None:
         """``MANUAL_CONTROL`` or ``RC_CHANNELS_OVERRIDE``, as ``GCS_MAVLINK_Sub::handle_message``."""
         src = msg.get_srcSystem()
-        gcs = int(self.params["MAV_GCS_SYSID"])
+        gcs = int(self.params[self._names.get("MAV_GCS_SYSID", "MAV_GCS_SYSID")])
         mc = msg.get_type() == "MANUAL_CONTROL"
         target = msg.target if mc else msg.target_system
         reason = ""
@@ -387,9 +398,9 @@ class LoopbackVehicle(BackgroundServer):
     def _param(self, msg) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
         name = name.rstrip("\x00")
-        if msg.get_type() == "PARAM_REQUEST_READ" and not name and 0 <= msg.param_index < len(PARAMS):
-            name = list(PARAMS)[msg.param_index]
-        if name not in self.params:
+        if msg.get_type() == "PARAM_REQUEST_READ" and not name and 0 <= msg.param_index < len(self.params):
+            name = list(self.params)[msg.param_index]
+        if name not in self.params or name in self._absent:
             return  # ArduPilot stays silent for an unknown parameter
         if msg.get_type() == "PARAM_SET":
             value = float(msg.param_value)
@@ -397,7 +408,7 @@ class LoopbackVehicle(BackgroundServer):
                 self.params[name] = value
                 self._event("param", f"{name}={self.params[name]}")
         self._send(self._mav.param_value_encode(name.encode(), self.params[name], M.MAV_PARAM_TYPE_REAL32,
-                                                len(PARAMS), list(PARAMS).index(name)))
+                                                len(self.params), list(self.params).index(name)))
 
     # ------------------------------------------------------------ physics, failsafes
     def _physics(self) -> None:
@@ -439,7 +450,7 @@ class LoopbackVehicle(BackgroundServer):
             return
         if now - self._last_gcs_warn > 30.0:  # the firmware warns every 30 s, counted from boot, armed or not
             self._last_gcs_warn = now
-            self._text(4, f"MYGCS: {int(self.params['MAV_GCS_SYSID'])}, heartbeat lost")
+            self._text(4, f"MYGCS: {int(self.params[self._names.get('MAV_GCS_SYSID', 'MAV_GCS_SYSID')])}, heartbeat lost")
         if self._gcs_failsafe or not self.armed:
             return
         self._gcs_failsafe = True

@@ -568,7 +568,9 @@ class Runner:
                 tv = t["t_vehicle_ms"]
                 if next_tv is None or tv < next_tv - 10 * period * 1e3:  # first cycle, or the autopilot rebooted
                     next_tv = tv
-                if tv < next_tv:  # not yet time on the autopilot's clock
+                # not yet time on the autopilot's clock (half a telemetry period early counts as on time: a
+                # report a millisecond before the deadline would otherwise make that cycle a whole report late)
+                if tv < next_tv - 0.5e3 / self.telemetry_hz:
                     if now - self._last_hb_sent >= 1.0:
                         self._send_heartbeat()
                     time.sleep(0.001)

@@ -415,3 +415,30 @@ def test_deploy_cli_errors_are_one_line(tmp_path, exported):
     assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([EXE, "export", str(tmp_path / "norun"), "--out", str(tmp_path / "p.pt")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "does not exist" in proc.stderr
+
+
+def test_runner_reads_the_4_5_parameter_names_and_names_what_is_missing(exported, tmp_path):
+    """ArduSub 4.1-4.6 call the GCS sysid SYSID_MYGCS: the runner reads it (and refuses a wrong one, naming it);
+    a parameter the vehicle does not have is a warning that names it, never an abort."""
+    _, out, _ = exported
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}, firmware="4.5",
+                         params={"SYSID_MYGCS": 200.0}) as vehicle:
+        with pytest.raises(DeployError, match="GCS sysid 200.*SYSID_MYGCS before 4.7"):
+            _runner(out, vehicle, tmp_path).run()
+        assert not vehicle.armed and not any(c.accepted for c in vehicle.commands)  # refused before commanding
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}, firmware="4.5",
+                         absent=("JS_GAIN_DEFAULT", "MOT_SPOOL_TIME")) as vehicle:
+        result = _runner(out, vehicle, tmp_path, duration_s=20).run()
+    assert result["goals_reached"], result
+    missing = [w for w in result["warnings"] if "did not report" in w]
+    assert len(missing) == 1 and "JS_GAIN_DEFAULT" in missing[0] and "MOT_SPOOL_TIME" in missing[0]
+    assert "MAV_GCS_SYSID" not in missing[0]  # found under its old name
+    assert result["gain_in_effect"]["gain"] == 1.0 and result["pilot_input"] == "rc_override"
+
+
+def test_manual_control_flies_at_arduSubs_boot_gain_and_the_runner_measures_it(exported, tmp_path):
+    _, out, _ = exported
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
+        result = _runner(out, vehicle, tmp_path, duration_s=6, exit_on_arrival=False, pilot_input="manual_control").run()
+    assert any("joystick gain 0.5" in w for w in result["warnings"])
+    assert result["gain_in_effect"]["gain"] == pytest.approx(0.5, abs=0.01) and result["expected_gain"] == 0.5
