@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 import torch
 
@@ -31,7 +32,7 @@ def main() -> None:
     text = open(args.summary).read()
     summary = json.loads(text[text.index("{"):])
     _, cycles, _ = read_flight_log(args.log)
-    pos = torch.tensor([[float(c["n"]), float(c["e"]), float(c["d"])] for c in cycles if c["n"] != ""])
+    pos = torch.tensor([[float(c["n"]), float(c["e"]), float(c["d"])] for c in cycles if math.isfinite(c["n"])])
     key = {"helix": "radius", "line": "length"}.get(args.shape, "size")
     path = trajectory(args.shape, spacing=0.005, **{key: args.size})[:, :3].float()
     path = path + torch.tensor(summary["origin_ned"]) + torch.tensor(args.origin)

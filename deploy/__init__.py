@@ -9,6 +9,10 @@
   and users without ArduPilot (``torchsub test-vehicle``; not ArduSub).
 * :mod:`deploy.sitl_bridge`: ArduPilot SITL's JSON physics backend on the
   6-DOF model (``torchsub sitl-bridge``).
+* :mod:`deploy.sitl`: starts and stops ArduSub SITL with the bridge (tests,
+  ``sitl-validate``).
+* :mod:`deploy.validate`: the same policy and goals in the sim and on
+  ArduSub SITL (``torchsub sitl-validate``).
 * :mod:`deploy.flightlog`: the runner's per-cycle CSV log and its plot.
 """
 

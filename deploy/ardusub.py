@@ -60,7 +60,7 @@ NEUTRAL = {a: 0.0 for a in PILOT_AXES}
 RC_CHANNEL = {"pitch": 1, "roll": 2, "throttle": 3, "yaw": 4, "forward": 5, "lateral": 6}
 #: how the runner sends pilot axes: RC PWM directly, or joystick-scaled MANUAL_CONTROL
 PILOT_INPUTS = ("rc_override", "manual_control")
-#: parameters renamed in ArduPilot 4.7 (first name) and their 4.1-4.5 names (second)
+#: parameters renamed in ArduPilot 4.7 (first name) and their 4.1-4.6 names (second)
 PARAM_ALIASES = {"MAV_GCS_SYSID": "SYSID_MYGCS", "MAV_SYSID": "SYSID_THISMAV"}
 #: RC_CHANNELS_OVERRIDE "leave this channel alone" on channels 1-8
 RC_IGNORE = 65535

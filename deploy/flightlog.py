@@ -1,15 +1,18 @@
 """The runner's per-cycle flight log (CSV) and its plot.
 
 File layout: line 1 is ``# `` + a JSON object (format, policy model, task,
-observation names, action axes, goals in NED); then a CSV with one row per
-control cycle (``kind = cycle``) and one per event (``kind = event``: goal
-reached, warnings). Columns: time since start (s), cycle, flag (``stale``,
-``stale_disarm``, ``nonfinite``, ``clamped``, ``arrived`` (the last goal
-reached; neutral sent) or empty), armed, mode, goal
-index, telemetry (NED position m, Euler rad, NED velocity m/s, body rates
-rad/s, age of the position fix s), the observation, the action, the
-``MANUAL_CONTROL`` fields sent, and the cycle's compute time (ms). Every row
-is flushed as written, so an interrupted run keeps its log.
+observation names, action axes, goals as NED offsets (m) from the start
+with yaw in rad: the ``origin`` event gives the start, NED); then a CSV with
+one row per control cycle (``kind = cycle``) and one per event (``kind =
+event``: origin, goal reached, warnings). Columns: time since start (s),
+cycle, flag (``stale``, ``stale_disarm``, ``nonfinite``, ``clamped``,
+``arrived`` (the last goal reached; neutral sent), ``timeout`` (the last goal
+given up) or empty), armed, mode, goal index, telemetry (NED position m,
+Euler rad, NED velocity m/s, body rates rad/s, age of the position fix s),
+the observation, the action, the pilot command as ``MANUAL_CONTROL`` fields
+(what was sent, or its equivalent when the runner sends
+``RC_CHANNELS_OVERRIDE``), and the cycle's compute time (ms). Every row is
+flushed as written, so an interrupted run keeps its log.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ class FlightLog:
         self.act_names = list(manifest["action"]["axes"])
         meta = {"format": FORMAT, "model": manifest["model"], "task": manifest["task"], "preset": manifest.get("preset"),
                 "observation": self.obs_names, "action": self.act_names, "goals_ned": [list(g) for g in goals_ned],
+                "goals_relative_to_start": True,
                 "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         self.columns = (["kind", "t_s", "cycle", "flag", "armed", "mode", "goal", *_TEL, "position_age_s"]
                         + [f"obs_{n}" for n in self.obs_names] + [f"act_{a}" for a in self.act_names]
@@ -107,7 +111,9 @@ def plot_flight_log(path: Path, out: Path | None = None) -> Path:
     fig, ax = plt.subplots(2, 2, figsize=(11, 8))
     a = ax[0, 0]
     a.plot([r["e"] for r in cyc], [r["n"] for r in cyc], "-", lw=1.2, label="vehicle")
-    goals = meta["goals_ned"]
+    origin = next(([float(v) for v in e["detail"].split()] for e in events if e["flag"] == "origin"), [0.0, 0.0, 0.0])
+    shift = origin if meta.get("goals_relative_to_start") else [0.0, 0.0, 0.0]
+    goals = [[g[0] + shift[0], g[1] + shift[1], g[2] + shift[2]] for g in meta["goals_ned"]]
     a.plot([g[1] for g in goals], [g[0] for g in goals], "r*", ms=12, label="goals")
     for i, g in enumerate(goals):
         a.annotate(str(i), (g[1], g[0]), textcoords="offset points", xytext=(4, 4))

@@ -3,7 +3,7 @@
 It answers, for what :mod:`deploy.runner` uses, the way ArduSub 4.7 does
 (docs/ardusub.md), so that the runner can be tested, and tried by users
 without an ArduPilot build, over a real UDP socket. The real firmware is the
-reference: ``tests/test_sitl_conformance.py`` plays one scripted MAVLink
+reference: ``tests/test_sitl.py`` plays one scripted MAVLink
 session against this vehicle and against ArduSub SITL and asserts they agree
 (parameters, modes, arming, ``SERVO_OUTPUT_RAW`` PWM for a grid of pilot
 inputs on both frames, the failsafes, the GCS-sysid check).
@@ -65,7 +65,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from ._service import BackgroundServer
 from .ardusub import (
-    GCS_SYSID, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_SUBMARINE, MODE_NAMES, MODES, NEUTRAL, PILOT_AXIS,
+    GCS_SYSID, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_SUBMARINE, MODE_NAMES, MODES, NEUTRAL, PARAM_ALIASES, PILOT_AXIS,
     decode_manual_control, decode_rc_override, joystick_gain,
 )
 
@@ -78,7 +78,7 @@ DEFAULT_RATES_HZ = {
     M.MAVLINK_MSG_ID_SCALED_PRESSURE2: 2.0, M.MAVLINK_MSG_ID_SYS_STATUS: 2.0, M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 2.0,
 }
 #: parameters it answers for, with ArduSub 4.7's names and defaults (ArduSub/Parameters.cpp, GCS_MAVLink's
-#: MAV_* group; read back from the SITL binary by tests/test_sitl_conformance.py)
+#: MAV_* group; read back from the SITL binary by tests/test_sitl.py)
 PARAMS = {
     "JS_GAIN_DEFAULT": 0.5, "JS_GAIN_MIN": 0.25, "JS_GAIN_MAX": 1.0, "JS_GAIN_STEPS": 4.0, "JS_THR_GAIN": 1.0,
     "FS_PILOT_INPUT": 2.0, "FS_PILOT_TIMEOUT": 3.0, "FS_GCS_ENABLE": 2.0, "FS_GCS_TIMEOUT": 5.0,
@@ -147,7 +147,7 @@ class LoopbackVehicle(BackgroundServer):
         self.axes = [PILOT_AXIS[a] for a in self.model.action_names]
         if firmware not in ("4.7", "4.5"):
             raise ValueError(f"firmware must be '4.7' or '4.5', got {firmware!r}")
-        names = {"MAV_GCS_SYSID": "SYSID_MYGCS", "MAV_SYSID": "SYSID_THISMAV"} if firmware == "4.5" else {}
+        names = dict(PARAM_ALIASES) if firmware == "4.5" else {}
         self._names = names  # 4.7 name -> this firmware's name
         table = {names.get(k, k): v for k, v in PARAMS.items()}
         unknown = set(params or {}) - set(table)
@@ -191,7 +191,6 @@ class LoopbackVehicle(BackgroundServer):
         self.nan_messages: set[str] = set()  # tests: message types sent with NaN fields
         self._t0 = time.monotonic()
         self._last_cmd = -math.inf
-        self._last_input = 0.0  # failsafe.last_pilot_input_ms starts at boot (0)
         self._pilot_failsafe = False
         self._last_gcs_hb = None
         self._gcs_failsafe = False
@@ -212,7 +211,6 @@ class LoopbackVehicle(BackgroundServer):
     def now(self) -> float:
         return time.monotonic() - self._t0
 
-
     def _event(self, kind: str, detail: str = "") -> None:
         self.events.append(Event(round(self.now(), 4), kind, detail))
 
@@ -222,6 +220,9 @@ class LoopbackVehicle(BackgroundServer):
         with self._lock:
             nav = self.model.navigation(self.state)
         return {k: v[0].tolist() for k, v in nav.items()}
+
+    def _gcs_sysid(self) -> int:
+        return int(self.params[self._names.get("MAV_GCS_SYSID", "MAV_GCS_SYSID")])
 
     def servo_pwm(self) -> list[int]:
         """Motor PWM now (µs): ``1500 + 400·mix(pilot axes)`` armed and commanded, 1500 otherwise (AP_Motors6DOF)."""
@@ -304,7 +305,7 @@ class LoopbackVehicle(BackgroundServer):
         kind = msg.get_type()
         src = msg.get_srcSystem()
         if kind == "HEARTBEAT":
-            if src == int(self.params[self._names.get("MAV_GCS_SYSID", "MAV_GCS_SYSID")]):
+            if src == self._gcs_sysid():
                 self._last_gcs_hb = self.now()
         elif kind in ("MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE"):
             self._pilot_input(msg)
@@ -321,7 +322,7 @@ class LoopbackVehicle(BackgroundServer):
     def _pilot_input(self, msg) -> None:
         """``MANUAL_CONTROL`` or ``RC_CHANNELS_OVERRIDE``, as ``GCS_MAVLINK_Sub::handle_message``."""
         src = msg.get_srcSystem()
-        gcs = int(self.params[self._names.get("MAV_GCS_SYSID", "MAV_GCS_SYSID")])
+        gcs = self._gcs_sysid()
         mc = msg.get_type() == "MANUAL_CONTROL"
         target = msg.target if mc else msg.target_system
         reason = ""
@@ -432,7 +433,7 @@ class LoopbackVehicle(BackgroundServer):
         pilot input -> "MYGCS: 255, heartbeat lost" and, armed, the action
         (2: disarm).
         """
-        last_input = max(self._last_cmd, self._last_input)
+        last_input = max(self._last_cmd, 0.0)  # failsafe.last_pilot_input_ms starts at boot (0)
         if self.board == "hardware" and self.params["FS_PILOT_INPUT"]:
             if now - last_input < self.params["FS_PILOT_TIMEOUT"]:
                 self._pilot_failsafe = False
@@ -450,7 +451,7 @@ class LoopbackVehicle(BackgroundServer):
             return
         if now - self._last_gcs_warn > 30.0:  # the firmware warns every 30 s, counted from boot, armed or not
             self._last_gcs_warn = now
-            self._text(4, f"MYGCS: {int(self.params[self._names.get('MAV_GCS_SYSID', 'MAV_GCS_SYSID')])}, heartbeat lost")
+            self._text(4, f"MYGCS: {self._gcs_sysid()}, heartbeat lost")
         if self._gcs_failsafe or not self.armed:
             return
         self._gcs_failsafe = True

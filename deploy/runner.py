@@ -9,7 +9,7 @@ computer; ArduSub ignores pilot input from any other system id):
 2. asks for ``ATTITUDE``, ``LOCAL_POSITION_NED`` and ``SERVO_OUTPUT_RAW``
    at ``telemetry_hz`` (``MAV_CMD_SET_MESSAGE_INTERVAL``), reads the GCS
    sysid, ``FRAME_CONFIG`` and the joystick gain parameters (4.7 names, or
-   the 4.1-4.5 ones of :data:`deploy.ardusub.PARAM_ALIASES`; a missing one is
+   the 4.1-4.6 ones of :data:`deploy.ardusub.PARAM_ALIASES`; a missing one is
    a warning that names it), sets the mode (default MANUAL: pilot axes
    straight to the mixer, what the policy was trained on) and arms on request;
 3. runs the policy at its control rate, paced on the **autopilot's clock**
@@ -77,7 +77,7 @@ __all__ = ["Runner", "RunnerConfig", "DeployError", "safe_action", "read_goals"]
 
 
 def _period_stats(periods: list[float], nominal: float, scale: float = 1.0) -> dict | None:
-    """Median, jitter and worst relative error of loop periods (in ``periods``' unit × ``scale``)."""
+    """Median, min, max, jitter (median, p99) and the fraction within 5 % of ``nominal`` (all × ``scale``)."""
     if not periods:
         return None
     p = sorted(x * scale for x in periods)
@@ -327,8 +327,8 @@ class Runner:
             self.tel["armed"] = bool(msg.base_mode & 128)
             self.tel["mode"] = int(msg.custom_mode)
             return
-        if self.target is None or src != self.target[0]:
-            return
+        if self.target is None or (src, msg.get_srcComponent()) != self.target:
+            return  # another component of the vehicle (a camera, a gimbal) has its own clock and data
         if kind in ("ATTITUDE", "LOCAL_POSITION_NED"):
             fields = ((msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed) if kind == "ATTITUDE"
                       else (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
@@ -341,9 +341,16 @@ class Runner:
             else:
                 self.tel["position"], self.tel["velocity"], self.tel["t_position"] = list(fields[:3]), list(fields[3:]), now
         elif kind == "SERVO_OUTPUT_RAW":
-            self._servo_samples.append((msg.time_usec / 1e3, [getattr(msg, f"servo{i}_raw") for i in range(1, 9)]))
+            # time_usec is uint32 (wraps every 71.6 min): unwrap it next to the latest ATTITUDE.time_boot_ms
+            t_ms = msg.time_usec / 1e3
+            ref = self.tel.get("t_vehicle_ms")
+            if ref is not None:
+                t_ms += round((ref - t_ms) / 4294967.296) * 4294967.296
+            self._servo_samples.append((t_ms, [getattr(msg, f"servo{i}_raw") for i in range(1, 9)]))
+            del self._servo_samples[:-5000]  # the fit uses the latest 100 s at 50 Hz: bounded memory
         elif kind == "STATUSTEXT":
             self.vehicle_text.append((self.tel.get("t_vehicle_ms"), str(msg.text)))
+            del self.vehicle_text[:-200]
         elif kind == "COMMAND_ACK":
             self.acks[int(msg.command)] = int(msg.result)
         elif kind == "PARAM_VALUE":
@@ -374,7 +381,7 @@ class Runner:
             raise DeployError(f"vehicle refused {what} (MAV_RESULT {self.acks[command]})")
 
     def _param(self, name: str) -> float | None:
-        """A parameter by its ArduPilot 4.7 name, or its 4.1-4.5 name (:data:`PARAM_ALIASES`)."""
+        """A parameter by its ArduPilot 4.7 name, or its 4.1-4.6 name (:data:`PARAM_ALIASES`)."""
         return self.params.get(name, self.params.get(PARAM_ALIASES.get(name, "")))
 
     def _read_params(self, names: list[str], timeout: float = 2.0) -> None:
@@ -397,7 +404,9 @@ class Runner:
         else:
             self.mav.mav.manual_control_send(self.target[0], fields["x"], fields["y"], fields["z"], fields["r"], 0, 0,
                                              fields["enabled_extensions"], fields["s"], fields["t"])
-        self._sent.append((self.tel.get("t_vehicle_ms", -math.inf), {a: float(axes.get(a, 0.0)) for a in PILOT_AXES}))
+        self._sent.append((self.tel.get("t_vehicle_ms", -math.inf), {a: float(axes.get(a, 0.0)) for a in PILOT_AXES},
+                           self.tel.get("mode")))
+        del self._sent[:-2000]
         return fields
 
     def _disarm(self) -> None:
@@ -482,7 +491,7 @@ class Runner:
         """Connect, set up, fly, shut down safely; return the summary."""
         self.t0 = time.monotonic()
         self.target = None
-        self.non_sub: set[int] = set()
+        self.non_sub: set[str] = set()
         self.tel: dict = {}
         self.acks: dict[int, int] = {}
         self.params: dict[str, float] = {}
@@ -525,6 +534,7 @@ class Runner:
                 self.mav.close()
         summary.update(counts=self.counts, warnings=self.warnings, interrupted=interrupted, armed_at_end=self.tel.get("armed"),
                        gain_in_effect=self.gain_in_effect(), expected_gain=self.expected_gain,
+                       telemetry_hz=getattr(self, "telemetry_hz", None),
                        vehicle_text=[t for _, t in self.vehicle_text][-20:], wall_time_s=round(time.monotonic() - self.t0, 3))
         return summary
 
@@ -544,7 +554,7 @@ class Runner:
         self.goals_ned = [(pos0[0] + g[0], pos0[1] + g[1], pos0[2] + g[2], g[3]) for g in self.goal_offsets]
         self.goals = [self.model.pose_from_ned(torch.tensor([g[:3]]), torch.tensor([g[3]])) for g in self.goals_ned]
         if self.log is not None:
-            self.log.event(0.0, "origin", " ".join(f"{v:.4f}" for v in pos0))
+            self.log.event(time.monotonic() - self.t0, "origin", " ".join(f"{v:.4f}" for v in pos0))
         for i, g in enumerate(self.goal_offsets):
             step = math.dist(g[:3], (0.0, 0.0, 0.0) if i == 0 else self.goal_offsets[i - 1][:3])
             if step > self.max_goal_step + 1e-9:
@@ -553,6 +563,7 @@ class Runner:
         cycle, done = 0, False
         next_tv = None  # vehicle-clock deadline (ms)
         legs = self.legs = []  # per goal: start and end on the loop's clock (s), reached or not
+        finished = False  # the last goal reached, the runner holding it
         self.trace = []  # per flying cycle: (vehicle ms, goal, NED position, Euler) as received
         leg_start = None
         tilt_max = [0.0, 0.0]
@@ -567,6 +578,9 @@ class Runner:
             if self.cfg.clock == "vehicle" and not stale:
                 tv = t["t_vehicle_ms"]
                 if next_tv is None or tv < next_tv - 10 * period * 1e3:  # first cycle, or the autopilot rebooted
+                    if next_tv is not None:
+                        leg_start, arrived_at = None, None  # timers of the old clock mean nothing now
+                        self._warn("the autopilot's clock went back (a reboot?): goal timers restarted")
                     next_tv = tv
                 # not yet time on the autopilot's clock (half a telemetry period early counts as on time: a
                 # report a millisecond before the deadline would otherwise make that cycle a whole report late)
@@ -585,8 +599,9 @@ class Runner:
                 continue
             starts.append(now)
             c0 = time.perf_counter()
-            clock_s = t["t_vehicle_ms"] / 1e3 if (self.cfg.clock == "vehicle" and not stale) else now
-            if leg_start is None:
+            # hold and goal timeout run on the loop's clock, and only on cycles with fresh telemetry
+            clock_s = t["t_vehicle_ms"] / 1e3 if self.cfg.clock == "vehicle" else now
+            if leg_start is None and not stale:
                 leg_start = clock_s
             obs = action = None
             flag = ""
@@ -616,8 +631,11 @@ class Runner:
                 axes = dict(self.neutral)
                 axes.update(zip(self.pilot_axes, action))
                 d = float((goal[0, :3] - self.model.position(state)[0]).norm())
-                timed_out = self.cfg.goal_timeout_s is not None and clock_s - leg_start >= self.cfg.goal_timeout_s
-                if d < self.success_distance and abs(float(ssa(heading_err))) < self.success_heading:
+                timed_out = (not finished and self.cfg.goal_timeout_s is not None
+                             and clock_s - leg_start >= self.cfg.goal_timeout_s)
+                if finished:  # the last goal was reached (exit_on_arrival off): hold it, count nothing more
+                    pass
+                elif d < self.success_distance and abs(float(ssa(heading_err))) < self.success_heading:
                     arrived_at = clock_s if arrived_at is None else arrived_at
                     if clock_s - arrived_at >= self.cfg.hold_s:
                         reached.append({"goal": goal_i, "t_s": round(now - start, 3),
@@ -631,11 +649,14 @@ class Runner:
                             goal_i, leg_start = goal_i + 1, clock_s
                         elif self.cfg.exit_on_arrival:
                             axes, flag, done = dict(self.neutral), "arrived", True
+                        else:
+                            finished = True
                 else:
                     arrived_at = None
                 if timed_out:
                     legs.append({"goal": goal_i, "start_s": leg_start, "arrived_s": None, "reached": False})
                     self._warn(f"goal {goal_i} not reached within {self.cfg.goal_timeout_s:g} s: going on")
+                    arrived_at = None
                     if goal_i + 1 < len(self.goals):
                         goal_i, leg_start = goal_i + 1, clock_s
                     else:
@@ -666,7 +687,8 @@ class Runner:
         For each servo report in the second half (vehicle time) of a command's
         interval, when the command has surely arrived whatever the link's
         latency, the motors should read ``1500 + 400·mix(g·axes)`` µs
-        (MANUAL mode; ``g`` on every axis, throttle included). ``g`` is found by
+        (MANUAL mode only; ``g`` on every axis, throttle included, with
+        ``JS_THR_GAIN`` 1 assumed for ``MANUAL_CONTROL``). ``g`` is found by
         a grid search over [0.1, 1.2] (the mixer clamps, so no closed form)
         minimising the median per-report RMS error, so that reports taken while
         the motors were still spooling up (1500 µs) do not bias it; those are
@@ -687,7 +709,9 @@ class Runner:
                 k += 1
             if k + 1 >= len(sent):
                 break
-            (t_cmd, axes), nxt = sent[k], sent[k + 1][0]
+            (t_cmd, axes, mode), nxt = sent[k], sent[k + 1][0]
+            if mode != MODES["MANUAL"]:  # other modes add the autopilot's own controllers to the motors
+                continue
             if t_cmd + 0.5 * (nxt - t_cmd) <= tv < nxt and any(abs(v) > 0.05 for v in axes.values()):
                 pairs.append(([axes[a] for a in spec.axes], pwm[: spec.n_thrusters]))
         if len(pairs) < 3:

@@ -10,8 +10,10 @@
 
 Where the firmware comes from: ``binary=`` or ``$ARDUSUB_SITL`` (a build of
 ``./waf configure --board sitl && ./waf sub``); the defaults from
-``defaults=``, ``$ARDUSUB_DEFAULTS`` (comma-separated) or the ``*.parm``
-files beside the binary. See the README, "Real ArduSub SITL".
+``defaults=`` (files), or the frame's file (:data:`DEFAULTS_FILES`) in
+``$ARDUSUB_DEFAULTS`` (a directory: ArduPilot's
+``Tools/autotest/default_params``) or beside the binary; none found is an
+error. See the README, "Real-SITL tests".
 
 Facts this relies on (ArduSub 4.7 SITL, measured here; docs/ardusub.md):
 
@@ -131,6 +133,8 @@ class ArduSubSitl:
         self.boot_timeout_s = boot_timeout_s
         self.mavlink_port, self.physics_port = 5760 + 10 * instance, 9002 + 10 * instance
         self._workdir, self._tmp = workdir, None
+        self.log_path: Path | None = None
+        self._log_file = None
         self.proc: subprocess.Popen | None = None
         self.bridge = None
 
@@ -140,11 +144,15 @@ class ArduSubSitl:
         return f"tcp:127.0.0.1:{self.mavlink_port}"
 
     def _defaults(self, defaults) -> list[Path]:
-        if defaults is None and os.environ.get("ARDUSUB_DEFAULTS"):
-            defaults = os.environ["ARDUSUB_DEFAULTS"].split(",")
         if defaults is None:
-            beside = [self.binary.parent / name for name in DEFAULTS_FILES[self.frame]]
-            defaults = [p for p in beside if p.is_file()]
+            folder = Path(os.environ.get("ARDUSUB_DEFAULTS") or self.binary.parent)
+            if not folder.is_dir():
+                raise DeployError(f"ARDUSUB_DEFAULTS={folder} is not a directory (give ArduPilot's "
+                                  "Tools/autotest/default_params)")
+            defaults = [folder / name for name in DEFAULTS_FILES[self.frame]]
+            if not all(p.is_file() for p in defaults):
+                raise DeployError(f"no ArduSub SITL defaults for frame {self.frame!r}: {', '.join(map(str, defaults))} "
+                                  "missing; set ARDUSUB_DEFAULTS to ArduPilot's Tools/autotest/default_params")
         paths = [Path(d) for d in ([defaults] if isinstance(defaults, (str, Path)) else defaults)]
         for p in paths:
             if not p.is_file():
@@ -175,7 +183,8 @@ class ArduSubSitl:
             args = [str(self.binary), "-w", "--model", "JSON:127.0.0.1", "--speedup", f"{self.speedup:g}",
                     f"-I{self.instance}", "--home", HOME,
                     "--defaults", ",".join(str(p) for p in [*self.defaults, extra])]
-            self.proc = subprocess.Popen(args, cwd=self.workdir, stdout=self.log_path.open("w"), stderr=subprocess.STDOUT,
+            self._log_file = self.log_path.open("w")
+            self.proc = subprocess.Popen(args, cwd=self.workdir, stdout=self._log_file, stderr=subprocess.STDOUT,
                                          stdin=subprocess.DEVNULL)
             self._wait_boot()
         except BaseException:
@@ -214,6 +223,8 @@ class ArduSubSitl:
 
     def log_tail(self, chars: int = 400) -> str:
         """The end of the firmware's console output (one line)."""
+        if self.log_path is None:
+            return ""
         try:
             text = self.log_path.read_text(errors="replace")[-chars:]
         except OSError:
@@ -231,9 +242,15 @@ class ArduSubSitl:
                 self.proc.wait(1.0)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
-                self.proc.wait(5.0)
+                try:
+                    self.proc.wait(5.0)
+                except subprocess.TimeoutExpired:  # not reaped yet; SIGKILL cannot be ignored, carry on cleaning
+                    pass
             except ProcessLookupError:
                 pass
+        if self._log_file is not None:
+            self._log_file.close()
+            self._log_file = None
         if self.bridge is not None:
             self.bridge.stop()
             self.bridge = None

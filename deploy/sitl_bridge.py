@@ -2,7 +2,7 @@
 
 A real ArduSub SITL started as ``ardusub --model JSON`` (or ``sim_vehicle.py
 -v ArduSub -f JSON``) sends its servo outputs over UDP to port 9002 (+10 per
-instance) and waits for the vehicle state back (``shared/ARDUSUB.md``):
+instance) and waits for the vehicle state back (docs/ardusub.md):
 
 * SITL -> us: little-endian ``<HHI16H`` (40 bytes): magic 18458, frame rate
   (Hz), frame count, 16 PWM values (µs); or ``<HHI32H`` (72 bytes) with magic
@@ -28,12 +28,13 @@ is slightly buoyant and would otherwise fly out of the water); there its
 upward velocity is removed. Held start (``hold_start=True``, the default):
 until the first motor output leaves neutral, the vehicle is held at its start
 pose, as on a stand or by a diver; a buoyant BlueROV2 would otherwise float
-to the surface during SITL's boot (its EKF needs about 20 s for an origin)
+to the surface during SITL's boot (its EKF needs about 45 s for a position)
 and every flight would start there.
 
-Speed, measured here (one thread): about 1 ms per physics step and 1.6 ms
-per packet round trip over loopback, so a 1200 Hz SITL runs at roughly half
-real time (SITL waits for each reply, so it stays correct, only slower).
+Speed, measured here (one thread): about 1.2 ms per physics step and 1.4 ms
+per packet, so a 1200 Hz SITL ran at a third of real time (SITL waits for
+each reply, so it stays correct, only slower); at ``SIM_RATE_HZ`` 400
+(:mod:`deploy.sitl`) it keeps real time.
 
 How the three pieces run together (SITL, bridge, runner) is in the README.
 """

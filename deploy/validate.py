@@ -3,9 +3,10 @@
 What it does, for a 6-DOF waypoint policy (its manifest names the frame):
 
 1. **Goals.** A seeded chain of ``n_goals`` waypoints: each leg an offset
-   drawn from the policy's own goal distribution (its preset: ``report_code``
-   draws uniformly in the 1 m ball, heading change in ±π/2), kept inside a
-   box around the start so the chain never reaches the surface.
+   uniform in the 1 m ball (at least 0.2 m) with a heading change in ±π/2,
+   the ``report_code`` preset's goal distribution (the preset these policies
+   train on), kept inside a box around the start so the chain never reaches
+   the surface.
 2. **SITL.** :class:`deploy.sitl.ArduSubSitl` starts ArduSub SITL with our
    bridge (true state recorded at 50 Hz of SITL time); the
    :class:`deploy.runner.Runner` flies the chain on the autopilot's
@@ -22,8 +23,8 @@ What it does, for a 6-DOF waypoint policy (its manifest names the frame):
    lateral, throttle (down) and yaw at 0.5 and 1.0 (2 s neutral between), on
    SITL, timed on SITL's clock;
    the model is stepped from the bridge's true state at the instant the motor
-   outputs change, with the same pilot axes (times the gain the runner
-   measured). The response (surge, sway, heave speed in the body frame; yaw
+   outputs change, with the same pilot axes (times ArduSub's gain: 1 for
+   ``RC_CHANNELS_OVERRIDE``, the boot gain 0.5 for ``MANUAL_CONTROL``). The response (surge, sway, heave speed in the body frame; yaw
    rate) is compared as the RMS difference over the 2 s relative to the
    model's largest response.
 
@@ -113,7 +114,7 @@ def _sim_legs(policy, manifest, starts: torch.Tensor, goals: torch.Tensor, steps
         pos.append(model.position(state))
     inside = torch.stack(inside, 1)  # [L, steps]
     arrival = torch.full((starts.shape[0],), -1, dtype=torch.long)
-    for k in range(steps - hold_steps):
+    for k in range(steps - hold_steps):  # arrival k counts when the hold also ends within ``steps``
         held = inside[:, k:k + hold_steps + 1].all(1) & (arrival < 0)
         arrival[held] = k
     return torch.stack(pos, 1), arrival, tilt
@@ -135,7 +136,12 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
     def pump(secs, axes=None):
         end = sitl.bridge.time_s + secs  # SITL's own clock (lockstep: it may run slower than the wall)
         nxt = 0.0
+        last, t_last = sitl.bridge.time_s, time.monotonic()
         while sitl.bridge.time_s < end:
+            if sitl.bridge.time_s != last:
+                last, t_last = sitl.bridge.time_s, time.monotonic()
+            elif time.monotonic() - t_last > 5.0 or not sitl.alive():
+                raise DeployError(f"SITL's clock stopped during the step tests: {sitl.log_tail()}")
             if time.monotonic() >= nxt:
                 m.mav.heartbeat_send(6, 8, 0, 0, 0)
                 if axes is not None:
@@ -155,16 +161,18 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
     if runner_cfg.pilot_input == "manual_control":
         gain = 0.5  # the boot gain (JS_GAIN_DEFAULT) unless the gain buttons were pressed
     marks = []
-    for axis in STEP_AXES:
-        for amp in amplitudes:
-            amp = -amp if axis == "throttle" else amp  # down: a buoyant vehicle near the surface cannot climb 2 s
-            n0 = len(sitl.bridge.output_changes)
-            pump(seconds + 0.1, {**neutral, axis: amp})
-            marks.append((axis, amp, n0))
-            pump(pause, neutral)
-    m.mav.command_long_send(1, 1, L.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
-    pump(0.3)
-    m.close()
+    try:
+        for axis in STEP_AXES:
+            for amp in amplitudes:
+                amp = -amp if axis == "throttle" else amp  # down: a buoyant vehicle near the surface cannot climb 2 s
+                n0 = len(sitl.bridge.output_changes)
+                pump(seconds + 0.1, {**neutral, axis: amp})
+                marks.append((axis, amp, n0))
+                pump(pause, neutral)
+        m.mav.command_long_send(1, 1, L.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
+        pump(0.3)
+    finally:
+        m.close()
     truth = torch.tensor(sitl.bridge.truth, dtype=torch.float64)
     model = envs.make_model("bluerov2_6dof", frame=frame)
     params = model.default_params([1])
@@ -220,8 +228,8 @@ def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: f
     frame = man.get("model_options", {}).get("frame", "vectored")
     goals = validation_goals(n_goals, seed)
     t_start = time.monotonic()
-    cfg = RunnerConfig(arm=True, connect_timeout_s=120, hold_s=hold_s, goal_timeout_s=goal_timeout_s,
-                       exit_on_arrival=True, **(runner_options or {}))
+    cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, "hold_s": hold_s, "goal_timeout_s": goal_timeout_s,
+                          "exit_on_arrival": True, **(runner_options or {})})
     with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth), bridge_options={"record_hz": 50},
                      **(sitl_options or {})) as sitl:
         cfg.connect = sitl.url
@@ -251,12 +259,12 @@ def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: f
     period = 1.0 / float(man["control_rate_hz"])
     n_steps = int(round(goal_timeout_s / period))
     hold_steps = int(round(hold_s / period))
-    sim_pos, sim_arr, sim_tilt = _sim_legs(pol, man, starts, goal_pose, n_steps + hold_steps, hold_steps)
+    sim_pos, sim_arr, sim_tilt = _sim_legs(pol, man, starts, goal_pose, n_steps, hold_steps)
     legs = []
     for i, leg in enumerate(runner.legs):
         sitl_ok = bool(leg["reached"])
         sitl_t = round(leg["arrived_s"] - t0[i].item() + period, 2) if sitl_ok else None  # decisions until arrival
-        sim_ok = bool(sim_arr[i] >= 0) and int(sim_arr[i]) <= n_steps
+        sim_ok = bool(sim_arr[i] >= 0)  # arrived and held within the runner's goal timeout, as on SITL
         sim_t = round((int(sim_arr[i]) + 1) * period, 2) if sim_ok else None
         j = max(int(round((sitl_t or goal_timeout_s) / period)), int(round((sim_t or goal_timeout_s) / period)))
         ts = t0[i] + period * torch.arange(j + 1, dtype=torch.float64)

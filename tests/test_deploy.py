@@ -442,3 +442,27 @@ def test_manual_control_flies_at_arduSubs_boot_gain_and_the_runner_measures_it(e
         result = _runner(out, vehicle, tmp_path, duration_s=6, exit_on_arrival=False, pilot_input="manual_control").run()
     assert any("joystick gain 0.5" in w for w in result["warnings"])
     assert result["gain_in_effect"]["gain"] == pytest.approx(0.5, abs=0.01) and result["expected_gain"] == 0.5
+
+
+def test_goals_are_offsets_from_the_start_with_hold_and_timeout(exported, tmp_path):
+    """A vehicle that does not start at the origin: the goal is reached relative to where it started, held,
+    and a goal out of reach is given up after goal_timeout_s (on the vehicle clock) for the next one."""
+    _, out, _ = exported
+    start = (1.0, -0.5, 2.0)
+    goals = [GOAL, (20.0, 0.0, 0.2, 0.0)]  # the 2nd: 20 m away, out of reach within the timeout
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}, start_position_ned=start) as vehicle:
+        host, port = vehicle.address
+        cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, hold_s=0.5,
+                           goal_timeout_s=4.0, duration_s=30, log=tmp_path / "flight.csv")
+        result = Runner(out, goals, cfg).run()
+    assert [round(v, 2) for v in result["origin_ned"]] == list(start)
+    assert result["goals_ned"][0][:3] == pytest.approx([start[0] + GOAL[0], start[1] + GOAL[1], start[2] + GOAL[2]], abs=1e-3)
+    reached = [r["goal"] for r in result["goals_reached"]]
+    assert reached == [0], result
+    assert any("goal 1 not reached within 4 s" in w for w in result["warnings"])
+    assert 3.9 <= result["cycles"] * 0.1 - result["goals_reached"][0]["t_vehicle_s"] <= 4.4  # then it stopped
+    assert result["vehicle_period_ms"]["within_5pct"] >= 0.95, result["vehicle_period_ms"]
+    meta, cycles, events = read_flight_log(tmp_path / "flight.csv")
+    origin = next(e for e in events if e["flag"] == "origin")
+    assert [float(v) for v in origin["detail"].split()] == pytest.approx(list(start), abs=1e-3)
+    assert meta["goals_relative_to_start"] and meta["goals_ned"][0] == list(GOAL)

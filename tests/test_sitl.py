@@ -110,7 +110,7 @@ def scripted_session(url: str, frame: str) -> dict:
     g.pump(2.0, g.heartbeat, 0.5)
     out["params"] = {name: g.params.get(name) for name in PARAMS}
     g.m.mav.param_set_send(1, 1, b"JS_GAIN_STEPS", 5.0, L.MAV_PARAM_TYPE_REAL32)
-    g.params.pop("JS_GAIN_STEPS")
+    g.params.pop("JS_GAIN_STEPS", None)
     g.until(lambda: "JS_GAIN_STEPS" in g.params, 5)
     out["param_set"] = g.params["JS_GAIN_STEPS"]
     for name, value in (("JS_GAIN_STEPS", 4.0), ("RC_OVERRIDE_TIME", 1.0), ("FS_GCS_TIMEOUT", 1.0)):  # shorter waits
@@ -217,9 +217,11 @@ def test_sitl_bad_input_is_one_clear_error_and_leaves_no_process(tmp_path):
     with pytest.raises(DeployError, match="does not exist"):
         ArduSubSitl(binary=tmp_path / "no-ardusub")
     t0 = time.monotonic()
+    lonely = ArduSubSitl(physics=False, boot_timeout_s=5)
     with pytest.raises(DeployError, match="no physics"):
-        ArduSubSitl(physics=False, boot_timeout_s=5).start()  # nothing answers on UDP 9002
+        lonely.start()  # nothing answers on UDP 9002
     assert time.monotonic() - t0 < 5 + 3
+    assert not _pid_alive(lonely.proc.pid)
     with ArduSubSitl() as first:
         with pytest.raises(DeployError, match="5760 is in use"):
             ArduSubSitl().start()
@@ -237,8 +239,6 @@ def _pid_alive(pid: int) -> bool:
             return f.read().split(")")[-1].split()[0] != "Z"
     except OSError:
         return False
-
-
 
 
 
@@ -357,7 +357,7 @@ class _Monitor:
                     self.armed = armed
                     self.events.append((now, "armed", armed))
             elif k == "SERVO_OUTPUT_RAW":
-                neutral = all(getattr(msg, f"servo{i}_raw") in (0, 1500) for i in range(1, 7))
+                neutral = all(getattr(msg, f"servo{i}_raw") in (0, 1500) for i in range(1, 9))
                 if neutral != self.neutral:
                     self.neutral = neutral
                     self.events.append((now, "neutral", neutral))
@@ -436,7 +436,7 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
                 assert proc.returncode == 0, err
                 t_disarm = monitor.first("armed", False, t_sig)
                 assert t_disarm is not None and t_disarm <= 1.5
-                timings["sigterm"] = {"neutral_s": round(monitor.first("neutral", True, t_sig), 2), "disarmed_s": round(t_disarm, 2)}
+                timings["sigterm"] = {"neutral_s": monitor.first("neutral", True, t_sig), "disarmed_s": round(t_disarm, 2)}
             else:
                 proc.wait(5)
                 time.sleep(7.0)

@@ -462,7 +462,8 @@ def deploy_cmd(
         key = {"helix": "radius", "line": "length"}.get(trajectory, "size")
         wp = make_trajectory(trajectory, spacing=spacing, **{key: size})
         wp[:, :3] += torch.tensor(origin, dtype=wp.dtype)
-        goals = [tuple(row) for row in wp[1:].tolist()]  # the first point is the start itself
+        # the path's first point is the vehicle's start itself unless --origin moves the path away from it
+        goals = [tuple(row) for row in (wp[1:] if not any(origin) else wp).tolist()]
     runner = Runner(policy, goals, cfg)
     signal.signal(signal.SIGTERM, lambda *_: runner.stop())
     print(json.dumps(runner.run(), indent=2))
@@ -538,7 +539,7 @@ def sitl_validate_cmd(
         hold: hold each goal this long (s) before the next, in SITL and in the sim.
         goal_timeout: give up a leg after this long (s).
         steps: also run the pilot-axis step tests (forward, lateral, throttle, yaw at 0.5 and 1.0).
-        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL); its sub.parm/sub-6dof.parm beside it, or $ARDUSUB_DEFAULTS.
+        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL); its sub.parm/sub-6dof.parm beside it, or in the folder $ARDUSUB_DEFAULTS.
         instance: SITL instance (-I): MAVLink TCP 5760+10*i, physics UDP 9002+10*i.
         speedup: SITL --speedup (lockstep: the bridge's speed caps it).
         pilot_input: how the runner sends the pilot axes.

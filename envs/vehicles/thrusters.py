@@ -2,16 +2,18 @@
 
 Everything here is batched torch over a leading ``[...]`` shape.
 
-Pilot axes (ArduSub's ``AP_Motors6DOF`` inputs, SPEC D2 / ARDUSUB.md), each in
+Pilot axes (ArduSub's ``AP_Motors6DOF`` inputs, SPEC D2 / docs/ardusub.md), each in
 ``[-1, 1]``: ``forward`` (+ ahead), ``lateral`` (+ starboard), ``throttle``
 (bidirectional, + **up**, i.e. ``2·(thr − 0.5)`` of ArduSub's 0..1 throttle),
 ``yaw`` (+ clockwise seen from above, +ψ in NED), and on the Heavy frame
 ``roll`` (+ starboard down) and ``pitch`` (+ nose up). These are the
 ``norm_input()`` values ArduSub's MANUAL mode hands to the motor library; a
-MAVLink ``MANUAL_CONTROL`` of ±1000 reaches ±1 with ``JS_GAIN = 1``.
+MAVLink ``RC_CHANNELS_OVERRIDE`` of 1500 ± 400 µs reaches ±1 (``MANUAL_CONTROL``
+±1000 only at joystick gain 1; docs/ardusub.md).
 
 Mixing, as ``AP_Motors6DOF::output_armed_stabilizing`` (ArduSub 4.x; read by
-this project from ArduPilot's source, see ARDUSUB.md for the factor table):
+this project from ArduPilot's source, see docs/ardusub.md; checked against
+ArduSub SITL's ``SERVO_OUTPUT_RAW`` by tests/test_sitl.py):
 
 * ``vectored`` (6 thrusters): ``out_i = clamp(R_i r + P_i p + Y_i y + T_i t +
   F_i f + L_i l, −1, 1)`` with forward/vertical decoupling: on the four
