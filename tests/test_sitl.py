@@ -416,7 +416,8 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
         proxy.close()  # SITL's first port takes one client: free it for the next runner
         assert result["counts"]["bad_data"] >= 1 and result["counts"]["stale_cycles"] >= 1, result["counts"]
         assert t_neutral is not None and t_neutral <= 0.3 + 0.1 + 0.3, monitor.events  # timeout + a period + slack
-        assert t_disarm is not None and t_disarm <= 0.3 + 1.0 + 1.0 + 0.3, monitor.events
+        # the armed state is seen in ArduSub's 1 Hz heartbeat: up to 1 s after the fact
+        assert t_disarm is not None and t_disarm <= 0.3 + 0.1 + 1.0 + 1.0 + 1.0, monitor.events
         timings = {"cut_link": {"neutral_s": round(t_neutral, 2), "disarmed_s": round(t_disarm, 2),
                                 "bad_data_counted": result["counts"]["bad_data"]}}
         # SIGTERM: the runner stops safely by itself
@@ -435,7 +436,7 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
                 out, err = proc.communicate(timeout=20)
                 assert proc.returncode == 0, err
                 t_disarm = monitor.first("armed", False, t_sig)
-                assert t_disarm is not None and t_disarm <= 1.5
+                assert t_disarm is not None and t_disarm <= 1.0 + 1.0  # shutdown + the 1 Hz heartbeat
                 timings["sigterm"] = {"neutral_s": monitor.first("neutral", True, t_sig), "disarmed_s": round(t_disarm, 2)}
             else:
                 proc.wait(5)
@@ -443,7 +444,7 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
                 t_neutral, t_disarm = monitor.first("neutral", True, t_sig), monitor.first("armed", False, t_sig)
                 # ArduSub alone: the last RC override holds RC_OVERRIDE_TIME (3 s), FS_GCS_TIMEOUT (5 s) disarms
                 assert t_neutral is not None and 2.5 <= t_neutral <= 4.0, monitor.events
-                assert t_disarm is not None and 4.5 <= t_disarm <= 6.5, monitor.events
+                assert t_disarm is not None and 4.5 <= t_disarm <= 5.0 + 0.3 + 1.0 + 0.5, monitor.events  # 3.3 Hz check, 1 Hz hb
                 timings["runner_killed"] = {"neutral_s": round(t_neutral, 2), "disarmed_s": round(t_disarm, 2),
                                             "texts": [t for t in monitor.texts if "GCS" in t or "manual" in t]}
         monitor.close()
