@@ -166,7 +166,8 @@ def scripted_session(url: str, frame: str) -> dict:
     t0 = time.monotonic()
     g.until(lambda: not g.armed() or time.monotonic() - t0 > 4.0, 6, every=lambda: None)
     # (its "MYGCS: 255, heartbeat lost" text is rate-limited to one per 30 s from boot: not compared)
-    out["gcs_silence"] = {"disarmed": not g.armed(), "within_s": 2.5 if time.monotonic() - t0 <= 2.5 else 4.0}
+    # within FS_GCS_TIMEOUT + the 3.3 Hz check + the 1 Hz heartbeat that reports it: 1 + 0.3 + 1 s, and slack
+    out["gcs_silence"] = {"disarmed": not g.armed(), "within_s": 3.5 if time.monotonic() - t0 <= 3.5 else 4.0}
     g.m.close()
     return out
 
@@ -206,7 +207,7 @@ def test_conformance_the_test_vehicle_answers_as_ardusub_sitl(frame):
     assert real["manual_control"][1][:4] == [1300, 1300, 1700, 1700]  # full forward at the boot gain 0.5
     assert real["rc_override"][0][:4] == [1100, 1100, 1900, 1900]  # full forward by RC override: full authority
     assert real["foreign_sysid"] == [1500] * N_MOTORS[frame]
-    assert real["gcs_silence"] == {"disarmed": True, "within_s": 2.5}  # FS_GCS_TIMEOUT 1 s, checked at 3.3 Hz
+    assert real["gcs_silence"] == {"disarmed": True, "within_s": 3.5}  # FS_GCS_TIMEOUT 1 s, checked at 3.3 Hz
     assert real["input_stops"]["armed_after_3.8s"]  # no pilot-input failsafe in a SITL build (failsafe.cpp)
     diffs = _agree(real, ours)
     assert not diffs, "test vehicle differs from ArduSub SITL:\n" + "\n".join(diffs)
