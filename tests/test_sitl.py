@@ -330,15 +330,19 @@ class _Proxy:
 
 
 class _Monitor:
-    """Watches SITL on its second MAVLink port (not a GCS: sysid 250, no heartbeat): armed state and motor PWM."""
+    """Watches SITL on its second MAVLink port (not a GCS: sysid 250, no heartbeat): armed state and motor PWM,
+    timed on SITL's own clock (lockstep SITL runs slower than the wall on a loaded machine; its failsafes run on
+    its clock): motor changes at ``SERVO_OUTPUT_RAW.time_usec``, heartbeats at the latest ``ATTITUDE`` time."""
 
     def __init__(self, port: int):
         import threading
 
         self.m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=250, source_component=1)
         self.m.wait_heartbeat(timeout=10)
-        self.m.mav.command_long_send(1, 1, 511, 0, 36, 50_000, 0, 0, 0, 0, 0)  # SERVO_OUTPUT_RAW at 20 Hz
-        self.events: list[tuple[float, str, object]] = []  # (monotonic s, kind, value) on change
+        for msg_id in (36, 30):  # SERVO_OUTPUT_RAW and ATTITUDE at 20 Hz
+            self.m.mav.command_long_send(1, 1, 511, 0, msg_id, 50_000, 0, 0, 0, 0, 0)
+        self.events: list[tuple[float, str, object]] = []  # (SITL time s, kind, value) on change
+        self.tv = None
         self.armed = None
         self.neutral = None
         self.texts: list[str] = []
@@ -351,19 +355,33 @@ class _Monitor:
             msg = self.m.recv_match(blocking=True, timeout=0.1)
             if msg is None:
                 continue
-            k, now = msg.get_type(), time.monotonic()
+            k = msg.get_type()
+            if k == "ATTITUDE":
+                self.tv = msg.time_boot_ms / 1e3
+            now = self.tv if self.tv is not None else 0.0
             if k == "HEARTBEAT" and msg.type == 12:
                 armed = bool(msg.base_mode & 128)
                 if armed != self.armed:
                     self.armed = armed
                     self.events.append((now, "armed", armed))
             elif k == "SERVO_OUTPUT_RAW":
+                now = msg.time_usec / 1e6
                 neutral = all(getattr(msg, f"servo{i}_raw") in (0, 1500) for i in range(1, 9))
                 if neutral != self.neutral:
                     self.neutral = neutral
                     self.events.append((now, "neutral", neutral))
             elif k == "STATUSTEXT":
                 self.texts.append(str(msg.text))
+
+    def now(self) -> float:
+        return self.tv
+
+    def wait_until(self, t: float, wall_timeout: float = 60.0) -> None:
+        """Until SITL's clock reaches ``t`` (s)."""
+        end = time.monotonic() + wall_timeout
+        while self.tv is None or self.tv < t:
+            assert time.monotonic() < end, "SITL's clock stopped"
+            time.sleep(0.02)
 
     def first(self, kind, value, after):
         return next((t - after for t, k, v in self.events if k == kind and v == value and t >= after), None)
@@ -376,7 +394,7 @@ class _Monitor:
 
 @needs_sitl
 def test_failsafes_on_the_real_firmware(policies, tmp_path):
-    """Each failsafe once against ArduSub SITL, and what the firmware did and when:
+    """Each failsafe once against ArduSub SITL, and what the firmware did and when (on SITL's clock):
     a cut downlink (runner: neutral, then disarm), garbage on the link (counted, flight goes on),
     SIGTERM (runner: neutral, disarm, exit 0), the runner killed (ArduSub alone: its RC override times out
     after RC_OVERRIDE_TIME, its GCS failsafe disarms after FS_GCS_TIMEOUT; no pilot-input failsafe in SITL)."""
@@ -408,9 +426,9 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
         proxy.inject += [b"\xfe\x21garbage" + bytes(range(40))] * 5
         time.sleep(1.0)
         assert monitor.armed and th.is_alive()
-        t_cut = time.monotonic()
+        t_cut = monitor.now()
         proxy.cut = True
-        time.sleep(2.5)
+        monitor.wait_until(t_cut + 3.5)
         t_neutral, t_disarm = monitor.first("neutral", True, t_cut), monitor.first("armed", False, t_cut)
         runner.stop()
         th.join(15)
@@ -431,17 +449,18 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
                 assert time.monotonic() < end and proc.poll() is None, proc.communicate()
                 time.sleep(0.05)
             time.sleep(1.0)
-            t_sig = time.monotonic()
+            t_sig = monitor.now()
             proc.send_signal(sig)
             if sig == signal.SIGTERM:
                 out, err = proc.communicate(timeout=20)
                 assert proc.returncode == 0, err
+                monitor.wait_until(t_sig + 2.5)
                 t_disarm = monitor.first("armed", False, t_sig)
                 assert t_disarm is not None and t_disarm <= 1.0 + 1.0  # shutdown + the 1 Hz heartbeat
                 timings["sigterm"] = {"neutral_s": monitor.first("neutral", True, t_sig), "disarmed_s": round(t_disarm, 2)}
             else:
                 proc.wait(5)
-                time.sleep(7.0)
+                monitor.wait_until(t_sig + 7.5)
                 t_neutral, t_disarm = monitor.first("neutral", True, t_sig), monitor.first("armed", False, t_sig)
                 # ArduSub alone: the last RC override holds RC_OVERRIDE_TIME (3 s), FS_GCS_TIMEOUT (5 s) disarms
                 assert t_neutral is not None and 2.5 <= t_neutral <= 4.0, monitor.events
@@ -449,4 +468,4 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
                 timings["runner_killed"] = {"neutral_s": round(t_neutral, 2), "disarmed_s": round(t_disarm, 2),
                                             "texts": [t for t in monitor.texts if "GCS" in t or "manual" in t]}
         monitor.close()
-        print("failsafe timings (s after the event, seen on SITL's second port):", timings)
+        print("failsafe timings (s of SITL time after the event, seen on SITL's second port):", timings)
