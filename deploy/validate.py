@@ -83,10 +83,10 @@ def _interp(rows: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _state_from_truth(model, row: torch.Tensor) -> torch.Tensor:
-    """A model state ``[1, 13]`` from one interpolated truth row (pos, euler, vel NED, body rates)."""
-    row = row.to(torch.float32)
-    return model.state_from_navigation(row[None, 0:3], row[None, 6:9], row[None, 3:6], row[None, 9:12])
+def _state_from_truth(model, rows: torch.Tensor) -> torch.Tensor:
+    """Model states ``[N, 13]`` from interpolated truth rows ``[N, 12]`` (pos, euler, vel NED, body rates)."""
+    rows = rows.to(torch.float32)
+    return model.state_from_navigation(rows[:, 0:3], rows[:, 6:9], rows[:, 3:6], rows[:, 9:12])
 
 
 def _sim_legs(policy, manifest, starts: torch.Tensor, goals: torch.Tensor, steps: int, hold_steps: int):
@@ -186,7 +186,7 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
             continue
         ts = t0 + model.dt * torch.arange(n + 1, dtype=torch.float64)
         rows = _interp(truth, ts)
-        state = _state_from_truth(model, rows[0])
+        state = _state_from_truth(model, rows[:1])
         act = torch.tensor([[gain * amp if a == axis else 0.0 for a in model.action_names]])
         sim = [state]
         for _ in range(n):
@@ -194,7 +194,7 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
             sim.append(state)
         sim = torch.cat(sim, 0)
         nu_sim = torch.cat((sim[:, 7:10], sim[:, 10:13]), -1).double()
-        q = torch.stack([_state_from_truth(model, r)[0, 3:7] for r in rows]).double()
+        q = _state_from_truth(model, rows)[:, 3:7].double()
         v_body = quat_rotate_inverse(q, rows[:, 6:9])
         nu_sitl = torch.cat((v_body, rows[:, 9:12]), -1)
         name, k = _RESPONSE[axis]
@@ -253,7 +253,7 @@ def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: f
 
     model = envs.make_model(man["model"], **man.get("model_options", {}))
     rows = _interp(truth, t0)
-    starts = torch.cat([_state_from_truth(model, r) for r in rows], 0)
+    starts = _state_from_truth(model, rows)
     goal_t = torch.tensor([[*(origin_truth + torch.tensor(g[:3], dtype=torch.float64)).tolist(), g[3]] for g in goals])
     goal_pose = model.pose_from_ned(goal_t[:, :3].float(), goal_t[:, 3].float())
     period = 1.0 / float(man["control_rate_hz"])
