@@ -1,17 +1,20 @@
 """Env steps per second with random actions; prints one JSON object.
 
-    python benchmarks/env_throughput.py [--threads 1] [--batch-sizes 1 256 4096 65536] [--seconds 2] [--compile]
+    python benchmarks/env_throughput.py [--threads 1] [--batch-sizes 1 256 4096 65536] [--seconds 2] [--repeats 5] [--compile]
 
-For each model and batch size three figures (vehicle-steps per second):
+For each model and batch size three figures (vehicle-steps per second), each
+the median of ``--repeats`` measurements (``*_runs`` lists them all):
 
 * ``physics``: the pure batched step function alone (``model.step``).
 * ``env_step``: ``WaypointEnv.step`` through TorchRL's ``EnvBase`` (specs,
   ``"next"`` nesting), no resets.
 * ``env_auto_reset``: ``step_and_maybe_reset`` as a TorchRL collector runs it
   (random actions, episodes end and are partially reset every few steps).
-* with ``--compile``: ``physics_compiled`` and ``env_auto_reset_compiled``, the
-  same with the model built with ``compile=True`` (``torch.compile`` of the
-  step kernel; compile time is excluded and reported as ``compile_s``).
+* with ``--compile``: ``physics_compiled``, ``torch.compile`` of the model's
+  pure step (``model.advance``), and ``env_auto_reset_compiled``, the env
+  built with ``compile=True`` (step, reset and auto-reset merge compiled,
+  :mod:`envs.tasks.base`); ``auto_reset_vs_physics_compiled`` is their
+  ratio. Compile time is excluded and reported as ``compile_s``.
 
 Alongside, in the same run, ``report_style_loop``: one vehicle in numpy doing
 the per-step work of the report's Gymnasium env (SPEC B1 dynamics, a fresh
@@ -26,21 +29,32 @@ import argparse
 import json
 import math
 import platform
+import statistics
 import time
 
 import numpy as np
 import torch
 
 
-def _rate(fn, batch: int, seconds: float, min_iters: int = 3) -> float:
-    fn()  # warm up (allocations, caches)
-    n, start = 0, time.perf_counter()
-    while True:
-        fn()
-        n += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= seconds and n >= min_iters:
-            return batch * n / elapsed
+def _rate(fn, batch: int, seconds: float, repeats: int = 1, min_iters: int = 3) -> list[float]:
+    """Steps per second of ``fn`` (``batch`` vehicle-steps a call), measured ``repeats`` times after a warm-up."""
+    for _ in range(3):
+        fn()  # warm up (allocations, caches)
+    rates = []
+    for _ in range(repeats):
+        n, start = 0, time.perf_counter()
+        while True:
+            fn()
+            n += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= seconds and n >= min_iters:
+                rates.append(batch * n / elapsed)
+                break
+    return rates
+
+
+def _median(xs) -> int:
+    return round(statistics.median(xs))
 
 
 def report_style_loop(seconds: float) -> float:
@@ -86,22 +100,29 @@ def report_style_loop(seconds: float) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def bench_model(model_name: str, batch: int, seconds: float, compiled: bool = False, **opts) -> dict:
+def bench_model(model_name: str, batch: int, seconds: float, repeats: int, compiled: bool = False, **opts) -> dict:
     import envs
 
     env = envs.make("waypoint", model=model_name, batch_size=[batch], seed=0, compile=compiled, **opts)
     torch.manual_seed(0)
     td = env.reset()
     action = env.action_spec.rand()
-    m, params = env.model, td["params"]
+    m, params = env.model, env.params
     state = td["state"]
     noise = torch.randn(batch, m.noise_dim) if m.noise_dim else None
-    start = time.perf_counter()
-    m.step(state, action, params, noise)
-    compile_s = time.perf_counter() - start
-    physics = _rate(lambda: m.step(state, action, params, noise), batch, seconds)
-    td["action"] = action
-    env_step = _rate(lambda: env.step(td.clone(False)), batch, seconds)
+    out = {}
+    if compiled:
+        flags = m.step_flags(params)
+        kernel = torch.compile(lambda s, a, p, n: m.advance(s, a, p, n, flags), dynamic=False)
+        plain = dict(params.items())
+        start = time.perf_counter()
+        kernel(state, action, plain, noise)
+        out["physics_compiled_runs"] = _rate(lambda: kernel(state, action, plain, noise), batch, seconds, repeats)
+    else:
+        out["physics_runs"] = _rate(lambda: m.step(state, action, params, noise), batch, seconds, repeats)
+        td["action"] = action
+        out["env_step_runs"] = _rate(lambda: env.step(td.clone(False)), batch, seconds, repeats)
+        start = time.perf_counter()
 
     carrier = {"td": env.reset()}
 
@@ -110,36 +131,47 @@ def bench_model(model_name: str, batch: int, seconds: float, compiled: bool = Fa
         t["action"] = env.action_spec.rand()
         _, carrier["td"] = env.step_and_maybe_reset(t)
 
-    env_auto = _rate(auto_reset, batch, seconds)
     if compiled:
-        return {"physics_compiled": round(physics), "env_auto_reset_compiled": round(env_auto), "compile_s": round(compile_s, 1)}
-    return {"physics": round(physics), "env_step": round(env_step), "env_auto_reset": round(env_auto)}
+        for _ in range(3):  # the step, reset and merge graphs compile on their first calls
+            auto_reset()
+        out["compile_s"] = round(time.perf_counter() - start, 1)
+    out[f"env_auto_reset{'_compiled' if compiled else ''}_runs"] = _rate(auto_reset, batch, seconds, repeats)
+    for k in [k for k in out if k.endswith("_runs")]:
+        out[k[:-5]] = _median(out[k])
+        out[k] = [round(x) for x in out[k]]
+    if compiled:
+        out["auto_reset_vs_physics_compiled"] = round(out["env_auto_reset_compiled"] / out["physics_compiled"], 3)
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (set on purpose; default 1)")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 256, 4096, 65536])
-    ap.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
+    ap.add_argument("--seconds", type=float, default=2.0, help="measuring time per repeat")
+    ap.add_argument("--repeats", type=int, default=5, help="measurements per figure (the median is reported)")
     ap.add_argument("--compile", action="store_true", help="also measure with torch.compile (batch sizes >= 256; slow to compile)")
     args = ap.parse_args()
     if args.threads < 1:
         ap.error("--threads must be >= 1")
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
     torch.set_num_threads(args.threads)
 
     result = {
         "machine": {"python": platform.python_version(), "torch": torch.__version__, "threads": torch.get_num_threads(),
                     "cpu": platform.processor() or platform.machine()},
         "unit": "vehicle-steps per second",
-        "report_style_loop": round(report_style_loop(args.seconds)),
+        "repeats": args.repeats,
+        "report_style_loop": _median([report_style_loop(args.seconds) for _ in range(args.repeats)]),
         "models": {},
     }
     for name, opts in (("bluerov2_4dof", {}), ("bluerov2_6dof", {"frame": "vectored"})):
-        rows = {str(b): bench_model(name, b, args.seconds, **opts) for b in args.batch_sizes}
+        rows = {str(b): bench_model(name, b, args.seconds, args.repeats, **opts) for b in args.batch_sizes}
         if args.compile:
             for b in args.batch_sizes:
                 if b >= 256:
-                    rows[str(b)].update(bench_model(name, b, args.seconds, compiled=True, **opts))
+                    rows[str(b)].update(bench_model(name, b, args.seconds, args.repeats, compiled=True, **opts))
         result["models"][name] = rows
     loop = result["report_style_loop"]
     result["speedup_vs_report_style_loop"] = {

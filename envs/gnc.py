@@ -35,6 +35,21 @@ __all__ = [
 ]
 
 
+def norm(v: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the last dimension, ``[..., k] -> [...]``, summed component by component.
+
+    The same value as ``v.norm(dim=-1)``; on the batch-innermost layout of the
+    task envs (:mod:`envs.tasks.base`) a reduction over a short last
+    dimension runs ~100x slower on CPU than these ``k`` contiguous products.
+    """
+    return sum(c * c for c in v.unbind(-1)).sqrt()
+
+
+def row_sum(v: torch.Tensor) -> torch.Tensor:
+    """``v.sum(-1)`` component by component (see :func:`norm`)."""
+    return sum(v.unbind(-1))
+
+
 def cross(a: torch.Tensor, b: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """``a × b`` along ``dim`` (size 3).
 

@@ -100,7 +100,8 @@ def make(
     if cls is None:
         raise ValueError(f"unknown model {model!r}; known: {list_models()}")
     model_keys = _model_options(cls)
-    task_keys = set(inspect.signature(TASKS[task].__init__).parameters) - {"self", "model", "batch_size", "device"}
+    # ``compile`` is TorchRL's constructor keyword of every env (envs.tasks.base.TaskEnv.compile)
+    task_keys = set(inspect.signature(TASKS[task].__init__).parameters) - {"self", "model", "batch_size", "device"} | {"compile"}
     unknown = set(overrides) - model_keys - task_keys
     if unknown:
         raise ValueError(

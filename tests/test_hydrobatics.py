@@ -113,11 +113,14 @@ def test_partial_reset_keeps_the_other_elements():
     env = envs.make("hydrobatics", batch_size=[4], seed=3, current_max=0.2, randomise=0.1, **HEAVY)
     td = env.reset()
     td = env.step(td.set("action", torch.full((4, 6), 0.3)))["next"]
-    before = td.clone()  # params are shared with env.params (documented): clone to compare
+    before, params_before = td.clone(), env.params.clone()
     td.set("_reset", torch.tensor([[True], [False], [False], [False]]))
     after = env.reset(td)
-    for key in ("state", "rate", "start", ("params", "mass"), ("params", "current"), ("params", "thrust_scale")):
+    for key in ("state", "rate", "start"):
         assert torch.equal(after[key][1:], before[key][1:]) and not torch.equal(after[key][0], before[key][0]), key
+    for key in ("mass", "current", "thrust_scale"):  # the env's parameters: redrawn for the element reset only
+        p, q = env.params[key], params_before[key]
+        assert torch.equal(p[1:], q[1:]) and not torch.equal(p[0], q[0]), key
     for key in ("twist", "drift_max"):  # the env's own running measures, kept for the elements not reset
         assert torch.equal(after[key][1:], before[key][1:]), key
     assert int(after["step_count"][0]) == 0 and int(after["step_count"][1]) == 1

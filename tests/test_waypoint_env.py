@@ -256,13 +256,13 @@ def test_disturbances_do_not_depend_on_when_other_episodes_end():
     for scale in (0.0, 1.0):
         env = envs.make("waypoint", batch_size=[32], seed=5)
         draws = []
-        step = env.model.step
+        advance = env.model.advance  # the pure step the env calls
 
-        def spy(state, action, params, noise, step=step, draws=draws):
+        def spy(state, action, params, noise, flags, advance=advance, draws=draws):
             draws.append(noise.clone())
-            return step(state, action, params, noise)
+            return advance(state, action, params, noise, flags)
 
-        object.__setattr__(env.model, "step", spy)
+        object.__setattr__(env.model, "advance", spy)
         torch.manual_seed(1)
         env.rollout(40, policy=lambda td: td.set("action", scale * (torch.rand(32, 4) * 2 - 1)),
                     break_when_any_done=False)

@@ -55,7 +55,7 @@ Randomisation (per element, at every reset, from the env's generator)
     start roll/pitch U(±``init_tilt``) rad (0.05), body velocities
     U(±``init_speed``) (0.05 m/s, rad/s), heading U(±π); currents and
     domain randomisation as the tracking task (``current_max``,
-    ``randomise``; :func:`envs.tasks._specs.draw_params`).
+    ``randomise``; :meth:`envs.tasks.base.TaskEnv._on_reset`).
 """
 
 from __future__ import annotations
@@ -64,11 +64,9 @@ import math
 from typing import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-
 from ..gnc import (euler_to_quat, quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate, quat_rotate_inverse, quat_to_rotvec, ssa)
-from ..vehicles.base import sanitize_action
-from ._specs import SeededTaskEnv
+from ..checks import check_range
+from .base import TaskEnv
 
 __all__ = ["HydrobaticsEnv", "MANOEUVRES"]
 
@@ -77,7 +75,7 @@ MANOEUVRES = {"roll": 0, "pitch": 1, "yaw": 2}
 _TOL = math.radians(10.0)
 
 
-class HydrobaticsEnv(SeededTaskEnv):
+class HydrobaticsEnv(TaskEnv):
     """Batched 360° manoeuvres in place (module docstring).
 
     Args:
@@ -91,9 +89,8 @@ class HydrobaticsEnv(SeededTaskEnv):
         drift_limit: the largest drift a success may have (m).
         current_max, randomise: as :class:`~envs.tasks.tracking.TrackingEnv`.
         init_tilt, init_speed: start roll/pitch (rad) and body velocity (m/s, rad/s) ranges.
+        dtype, seed, compile: as :class:`~envs.tasks.waypoint.WaypointEnv`.
     """
-
-    batch_locked = True
 
     def __init__(self, model, batch_size: Sequence[int] = (1,), device=None, *,
                  manoeuvres: str | Sequence[str] = ("roll", "yaw"), rate_range: Sequence[float] = (2.0, 3.5),
@@ -101,9 +98,6 @@ class HydrobaticsEnv(SeededTaskEnv):
                  fail_attitude: float = 1.5, fail_drift: float = 1.5, drift_limit: float = 0.5,
                  current_max: float = 0.0, randomise: float = 0.0, init_tilt: float = 0.05, init_speed: float = 0.05,
                  dtype: torch.dtype = torch.float32, seed: int | None = None):
-        batch_size = torch.Size(batch_size)
-        if len(batch_size) != 1 or batch_size[0] < 1:
-            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
         if getattr(model, "name", None) != "bluerov2_6dof" or getattr(model, "frame", None) != "vectored_6dof":
             raise ValueError("hydrobatics needs the 6-DOF model on the Heavy frame (model='bluerov2_6dof', "
                              "frame='vectored_6dof'): the standard frame cannot command pitch")
@@ -118,30 +112,25 @@ class HydrobaticsEnv(SeededTaskEnv):
             raise ValueError(f"directions must be a non-empty subset of (1, -1), got {directions!r}")
         for name, value, lo, hi in (("ramp_s", ramp_s, 0.0, 10.0), ("hold_s", hold_s, 0.0, 60.0),
                                     ("fail_attitude", fail_attitude, 0.1, math.pi), ("fail_drift", fail_drift, 0.1, 50.0),
-                                    ("drift_limit", drift_limit, 0.01, 50.0), ("current_max", current_max, 0.0, 2.0),
-                                    ("randomise", randomise, 0.0, 0.5), ("init_tilt", init_tilt, 0.0, 1.0),
+                                    ("drift_limit", drift_limit, 0.01, 50.0), ("init_tilt", init_tilt, 0.0, 1.0),
                                     ("init_speed", init_speed, 0.0, 1.0)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
-                raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
+            check_range(name, value, lo, hi)
         if ramp_s > 0 and rate_range[1] > 2 * math.pi / ramp_s:
             raise ValueError(f"rate_range high {rate_range[1]} rad/s turns more than 2π within the {ramp_s} s ramp; "
                              f"keep it <= {2 * math.pi / ramp_s:.2f}")
-        super().__init__(device=device, batch_size=batch_size)
-        self.model, self.dtype_ = model, dtype
+        super().__init__(model, batch_size, device, dtype=dtype, randomise=randomise, current_max=current_max)
+        batch_size = self.batch_size
         self.rate_range, self.directions = rate_range, directions
         self.ramp_s, self.hold_s = float(ramp_s), float(hold_s)
         self.fail_attitude, self.fail_drift, self.drift_limit = float(fail_attitude), float(fail_drift), float(drift_limit)
-        self.current_max, self.randomise = float(current_max), float(randomise)
         self.init_tilt, self.init_speed = float(init_tilt), float(init_speed)
         self.manoeuvre_names = [names[i % len(names)] for i in range(batch_size[0])]
         idx = torch.tensor([MANOEUVRES[n] for n in self.manoeuvre_names], device=self.device)
         self.axis = torch.nn.functional.one_hot(idx, 3).to(dtype)  # [B, 3], body frame of the start attitude
         self._e3 = torch.tensor([0.0, 0.0, 1.0], device=self.device, dtype=dtype)  # NED down
         self.max_steps = self._steps(torch.tensor(rate_range[0])).item()
-        self.base_params = model.default_params(batch_size, device=self.device, dtype=dtype)
-        self.params = self.base_params.clone()
-        self._make_specs()
-        self.set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
+        self._signs = torch.tensor(self.directions, device=self.device, dtype=dtype)
+        self._ready(seed)
 
     observation_dim = 25
 
@@ -168,10 +157,10 @@ class HydrobaticsEnv(SeededTaskEnv):
             rate_now = torch.where(t < 2 * math.pi / w, w, torch.zeros_like(w))
         return torch.sign(rate) * theta.clamp(max=2 * math.pi), torch.sign(rate) * rate_now
 
-    def _make_specs(self):
+    def _carry_specs(self) -> dict:
         u = self._unbounded
-        super()._make_specs(lambda: dict(start=u(7), rate=u(1), twist=u(1), tilt=u(1), heading=u(1), drift=u(1),
-                                        drift_max=u(1), attitude_error=u(1)))
+        return dict(start=u(7), rate=u(1), twist=u(1), tilt=u(1), heading=u(1), drift=u(1), drift_max=u(1),
+                    attitude_error=u(1))
 
     # ------------------------------------------------------------------ geometry
     def _measure(self, state, start, rate, step_count, twist_old=None):
@@ -207,39 +196,32 @@ class HydrobaticsEnv(SeededTaskEnv):
         return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0), {k: v.unsqueeze(-1) for k, v in out.items()}
 
     # ------------------------------------------------------------------ reset/step
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        B, dev, dt = self.batch_size[0], self.device, self.dtype_
-
+    def _draw_reset(self) -> dict:
         u = self._uniform
-        self._redraw_params(tensordict)
-        euler = torch.cat((u(-self.init_tilt, self.init_tilt, 2), u(-math.pi, math.pi, 1)), -1)
-        velocity = u(-self.init_speed, self.init_speed, 6)
-        position = torch.zeros(B, 3, device=dev, dtype=dt)
-        state = torch.cat((position, euler_to_quat(euler), velocity), -1)
-        q_level = euler_to_quat(torch.cat((torch.zeros_like(euler[:, :2]), euler[:, 2:]), -1))
-        signs = torch.tensor(self.directions, device=dev, dtype=dt)
-        sign = signs[torch.randint(len(signs), (B,), generator=self.rng, device=dev)]
-        rate = (sign * u(*self.rate_range)).unsqueeze(-1)
-        start = torch.cat((position, q_level), -1)
-        step_count = torch.zeros(B, 1, dtype=torch.int64, device=dev)
-        obs, out = self._measure(state, start, rate, step_count)
-        false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-        return TensorDict({"state": state, "start": start, "rate": rate, **out, "drift_max": out["drift"].clone(),
-                           "step_count": step_count, "params": self.params, "observation": obs, "success": false,
-                           "success_position": false.clone(), "done": false.clone(), "terminated": false.clone(),
-                           "truncated": false.clone()}, batch_size=self.batch_size, device=dev)
+        B = self.batch_size[0]
+        return {"tilt": u(-self.init_tilt, self.init_tilt, 2), "yaw": u(-math.pi, math.pi, 1),
+                "velocity": u(-self.init_speed, self.init_speed, 6),
+                "sign": torch.randint(len(self._signs), (B,), generator=self.rng, device=self.device),
+                "rate_u": u(0.0, 1.0)}
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        m = self.model
-        action = tensordict["action"]
-        m.check_action(action, self.batch_size)
-        action = sanitize_action(action)
-        state = m.step(tensordict["state"], action, tensordict["params"])
-        start, rate = tensordict["start"], tensordict["rate"]
-        step_count = tensordict["step_count"] + 1
-        obs, out = self._measure(state, start, rate, step_count, tensordict["twist"])
+    def _initial(self, draws, params):
+        B, dev, dt = self.batch_size[0], self.device, self.dtype_
+        euler = torch.cat((draws["tilt"], draws["yaw"]), -1)
+        position = torch.zeros(B, 3, device=dev, dtype=dt)
+        state = torch.cat((position, euler_to_quat(euler), draws["velocity"]), -1)
+        q_level = euler_to_quat(torch.cat((torch.zeros_like(euler[:, :2]), euler[:, 2:]), -1))
+        lo, hi = self.rate_range
+        rate = (self._signs[draws["sign"]] * (lo + (hi - lo) * draws["rate_u"])).unsqueeze(-1)
+        start = torch.cat((position, q_level), -1)
+        obs, out = self._measure(state, start, rate, torch.zeros(B, 1, dtype=torch.int64, device=dev))
+        return {"state": state, "start": start, "rate": rate, **out, "drift_max": out["drift"].clone(), "observation": obs}
+
+    def _transition(self, carry, action, draws, params, flags):
+        state = self.model.advance(carry["state"], action, params, None, flags)
+        start, rate, step_count = carry["start"], carry["rate"], carry["step_count"]
+        obs, out = self._measure(state, start, rate, step_count, carry["twist"])
         e, d = out["attitude_error"].squeeze(-1), out["drift"].squeeze(-1)
-        drift_max = torch.maximum(tensordict["drift_max"], out["drift"])
+        drift_max = torch.maximum(carry["drift_max"], out["drift"])
         failed = ~torch.isfinite(state).all(-1) | ~(e <= self.fail_attitude) | ~(d <= self.fail_drift)
         over = step_count.squeeze(-1) >= self._steps(rate.squeeze(-1))
         truncated = over & ~failed
@@ -253,10 +235,7 @@ class HydrobaticsEnv(SeededTaskEnv):
         reward = (torch.exp(-(e / 0.3) ** 2) + 0.5 * torch.exp(-(e / 0.05) ** 2) - 0.5 * e + torch.exp(-(d / 0.3) ** 2) - d
                   - 0.05 * torch.nan_to_num(rate_error, nan=0.0).square().sum(-1).clamp(max=100.0)
                   - 0.01 * (action * action).sum(-1) - 20.0 * failed.to(e.dtype))
-        terminated = failed.unsqueeze(-1)
-        return TensorDict({"state": state, "start": start, "rate": rate, **out, "drift_max": drift_max,
-                           "step_count": step_count, "params": tensordict["params"], "observation": obs,
-                           "reward": reward.unsqueeze(-1), "success": success.unsqueeze(-1),
-                           "success_position": (truncated & held).unsqueeze(-1), "done": terminated | truncated.unsqueeze(-1),
-                           "terminated": terminated, "truncated": truncated.unsqueeze(-1)},
-                          batch_size=self.batch_size, device=self.device)
+        return {"state": state, "start": start, "rate": rate, **out, "drift_max": drift_max, "observation": obs,
+                "reward": reward.unsqueeze(-1), "success": success.unsqueeze(-1),
+                "success_position": (truncated & held).unsqueeze(-1), "terminated": failed.unsqueeze(-1),
+                "truncated": truncated.unsqueeze(-1)}

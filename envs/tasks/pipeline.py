@@ -74,14 +74,9 @@ import math
 from typing import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase
-
-from ._specs import done_spec, generator
-
+from ..checks import check_range
 from ..vehicles.auv_3dof import PaperAUV3DOF
-from ..vehicles.base import sanitize_action
+from .base import TaskEnv
 
 __all__ = ["PipelineEnv", "TRACKS", "camera_view", "CAMERA", "pipeline_reward", "random_tracks"]
 
@@ -180,7 +175,7 @@ def camera_view(pose: torch.Tensor, track: torch.Tensor, forward=CAMERA["forward
     return visible, torch.where(visible[:, None], far, zero), torch.where(visible[:, None], near, zero)
 
 
-class PipelineEnv(EnvBase):
+class PipelineEnv(TaskEnv):
     """Batched pipeline following (full description in the module docstring).
 
     Args:
@@ -193,26 +188,24 @@ class PipelineEnv(EnvBase):
         inner_steps: PD/RK4 steps per 1 s decision (10: 0.1 s each).
         search_rate: yaw rate of the circular search (rad/s).
         start_noise: scale of the random start (1: as stated; 0: exactly on the pipe at 0.3 m/s).
+        perception, water, altitude: rendered camera and detector in the loop (module docstring).
         dtype, seed: as :class:`~envs.tasks.waypoint.WaypointEnv`.
     """
 
-    batch_locked = True
+    compilable = False  # the camera view loops over vehicles on the host
 
     def __init__(self, batch_size: Sequence[int] = (1,), device=None, *, track: str | Sequence[str] = "analysis",
                  max_steps: int = 20, lost_penalty: float = -100.0, rho: float = 1.025, radius: float = 2.5,
                  inner_steps: int = 10, search_rate: float = 0.3, start_noise: float = 1.0,
                  perception: bool = False, water: str = "clear", altitude: float = 2.0,
                  dtype: torch.dtype = torch.float32, seed: int | None = None):
-        batch_size = torch.Size(batch_size)
-        if len(batch_size) != 1 or batch_size[0] < 1:
-            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
-        for name, value, lo, hi in (("max_steps", max_steps, 1, 100_000), ("lost_penalty", lost_penalty, -1e6, 0.0),
-                                    ("inner_steps", inner_steps, 1, 1000), ("search_rate", search_rate, 0.0, 5.0),
-                                    ("start_noise", start_noise, 0.0, 10.0)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
-                raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
-        super().__init__(device=device, batch_size=batch_size)
-        self.model = PaperAUV3DOF(rho=rho, dt=1.0 / inner_steps, radius=radius)
+        check_range("max_steps", max_steps, 1, 100_000, integer=True)
+        check_range("lost_penalty", lost_penalty, -1e6, 0.0)
+        check_range("inner_steps", inner_steps, 1, 1000, integer=True)
+        check_range("search_rate", search_rate, 0.0, 5.0)
+        check_range("start_noise", start_noise, 0.0, 10.0)
+        super().__init__(PaperAUV3DOF(rho=rho, dt=1.0 / inner_steps, radius=radius), batch_size, device, dtype=dtype)
+        batch_size = self.batch_size
         self.track_names = [track] if isinstance(track, str) else list(track)
         if not self.track_names:
             raise ValueError("track must be a name or a non-empty list of names")
@@ -222,11 +215,8 @@ class PipelineEnv(EnvBase):
         self.track_end = self.tracks[:, -1].clone()
         self.max_steps, self.lost_penalty = int(max_steps), float(lost_penalty)
         self.inner_steps, self.search_rate, self.start_noise = int(inner_steps), float(search_rate), float(start_noise)
-        self.dtype_ = dtype
         self.perception = bool(perception)
         if self.perception:
-            import numpy as np
-
             from perception.camera import PinholeCamera
             from perception.render import WATER
 
@@ -239,48 +229,40 @@ class PipelineEnv(EnvBase):
             if not (math.isfinite(altitude) and 0.3 <= altitude <= 20):
                 raise ValueError(f"altitude must be in [0.3, 20] m, got {altitude!r}")
             self.water, self.altitude, self.camera = water, float(altitude), PinholeCamera()
-            self._np_rng = np.random.default_rng(0 if seed is None else seed)
-        self.params = self.model.default_params(batch_size, device=self.device, dtype=dtype)
         self._m_inv = torch.linalg.inv(self.model.mass_matrix(self.params["rho"]))
-        self._make_specs()
-        self.set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
+        self._ready(seed)
 
     observation_names = ("x1", "y1", "x2", "u")
     observation_dim = 4
+    action_dim = 1
+    _reads = ("lost",)
 
-    def _make_specs(self):
-        B, dev, dt = self.batch_size, self.device, self.dtype_
+    def _carry_specs(self) -> dict:
+        u = self._unbounded
+        return dict(a_prev=u(1), last_side=u(1), lost_steps=u(1, dtype=torch.int64))
 
-        def unb(*shape, dtype=dt):
-            return Unbounded(shape=(*B, *shape), device=dev, dtype=dtype)
+    def _output_specs(self) -> dict:
+        u = self._unbounded
+        return dict(lost=self._flag(), supervisor_action=u(1), e_dist=u(1), e_angle=u(1))
 
-        def flag():
-            return Unbounded(shape=(*B, 1), dtype=torch.bool, device=dev)
+    def _check_action(self, action):
+        if tuple(action.shape) != (*self.batch_size, 1):
+            raise ValueError(f"pipeline: action has shape {tuple(action.shape)}, expected {(*self.batch_size, 1)} (waypoint angle / 90°)")
 
-        state = dict(state=unb(6), a_prev=unb(1), last_side=unb(1), lost_steps=unb(1, dtype=torch.int64),
-                     step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64, device=dev))
-        self.observation_spec = Composite(observation=unb(4), lost=flag(), success=flag(), success_position=flag(),
-                                          supervisor_action=unb(1), e_dist=unb(1), e_angle=unb(1), **state, shape=B, device=dev)
-        self.state_spec = Composite(**state, shape=B, device=dev)
-        self.action_spec = Bounded(-1.0, 1.0, shape=(*B, 1), dtype=dt, device=dev)
-        self.reward_spec = unb(1)
-        self.done_spec = done_spec(B, dev)
-
-    def _set_seed(self, seed):
-        self.rng = generator(self.device, seed)
+    def _seed_host_streams(self, seed: int) -> None:
         if getattr(self, "perception", False):  # the renderer's noise stream follows the env seed
             import numpy as np
 
-            self._np_rng = np.random.default_rng(int(seed) if seed is not None else 0)
+            self._np_rng = np.random.default_rng(seed)
 
     def rng_state(self) -> dict:
-        state = {"reset": self.rng.get_state()}
+        state = super().rng_state()
         if self.perception:
             state["render"] = self._np_rng.bit_generator.state
         return state
 
     def set_rng_state(self, state: dict) -> None:
-        self.rng.set_state(state["reset"])
+        super().set_rng_state(state)
         if self.perception and "render" in state:
             self._np_rng.bit_generator.state = state["render"]
 
@@ -357,45 +339,40 @@ class PipelineEnv(EnvBase):
                 "supervisor_action": view["supervisor_action"].unsqueeze(-1)}
 
     # ------------------------------------------------------------ reset/step
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        B = self.batch_size[0]
-        dev, dt = self.device, self.dtype_
+    def _on_reset(self, mask):
+        if not bool(self.random_rows.any()):
+            return
+        B = self.batch_size[0]  # new random tracks for the elements being reset
+        rows = self.random_rows if mask is None else self.random_rows & mask
+        fresh = random_tracks(B, self.rng, self.device, self.dtype_)  # drawn for all rows: the stream does not depend on the mask
+        P = self.tracks.shape[1]
+        fresh = torch.cat((fresh, fresh[:, -1:].expand(B, P - fresh.shape[1], 2)), 1) if P > fresh.shape[1] else fresh
+        self.tracks = torch.where(rows[:, None, None], fresh, self.tracks)
+        self.track_end = self.tracks[:, -1].clone()
 
-        def u(lo, hi):
-            return lo + (hi - lo) * torch.rand(B, generator=self.rng, device=dev, dtype=dt)
+    def _draw_reset(self) -> dict:
+        return {"lateral": self._uniform(-0.3, 0.3), "heading": self._uniform(-math.radians(10), math.radians(10)),
+                "surge": self._uniform(0.2, 0.35)}
 
-        if bool(self.random_rows.any()):  # new random tracks for the elements being reset
-            rows = self.random_rows
-            if tensordict is not None and "_reset" in tensordict.keys():
-                rows = rows & tensordict["_reset"].reshape(B)
-            fresh = random_tracks(B, self.rng, dev, dt)  # drawn for all rows: the stream does not depend on the mask
-            P = self.tracks.shape[1]
-            fresh = torch.cat((fresh, fresh[:, -1:].expand(B, P - fresh.shape[1], 2)), 1) if P > fresh.shape[1] else fresh
-            self.tracks = torch.where(rows[:, None, None], fresh, self.tracks)
-            self.track_end = self.tracks[:, -1].clone()
+    def _initial(self, draws, params):
+        B, dev, dt = self.batch_size[0], self.device, self.dtype_
         n = self.start_noise
-        state = torch.zeros(B, 6, device=dev, dtype=dt)
-        state[:, 1] = n * u(-0.3, 0.3)
-        state[:, 2] = n * u(-math.radians(10), math.radians(10))
-        state[:, 3] = 0.3 + n * (u(0.2, 0.35) - 0.3)
+        zero = torch.zeros(B, device=dev, dtype=dt)
+        state = torch.stack((zero, n * draws["lateral"], n * draws["heading"], 0.3 + n * (draws["surge"] - 0.3),
+                             zero, zero), -1)
         view = self.view(state)
         zeros = torch.zeros(B, 1, device=dev, dtype=dt)
         izeros = torch.zeros(B, 1, device=dev, dtype=torch.int64)
-        false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-        td = self._out(state, zeros, torch.sign(view["lateral"]).unsqueeze(-1), izeros, izeros.clone(), view)
-        td.update(success=false, success_position=false.clone(), done=false.clone(), terminated=false.clone(),
-                  truncated=false.clone())
-        return TensorDict(td, batch_size=self.batch_size, device=dev)
+        out = self._out(state, zeros, torch.sign(view["lateral"]).unsqueeze(-1), izeros, izeros.clone(), view)
+        del out["step_count"]
+        return out
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict["action"]
-        if tuple(action.shape) != (*self.batch_size, 1):
-            raise ValueError(f"pipeline: action has shape {tuple(action.shape)}, expected {(*self.batch_size, 1)} (waypoint angle / 90°)")
-        a = sanitize_action(action).squeeze(-1) * (math.pi / 2)
-        state = tensordict["state"]
-        was_lost = tensordict["lost"].squeeze(-1)
-        side = tensordict["last_side"].squeeze(-1)
-        m, p = self.model, self.params
+    def _transition(self, carry, action, draws, params, flags):
+        a = action.squeeze(-1) * (math.pi / 2)
+        state = carry["state"]
+        was_lost = carry["lost"].squeeze(-1)
+        side = carry["last_side"].squeeze(-1)
+        m, p = self.model, params
         waypoint = m.waypoint(state, a)
         for _ in range(self.inner_steps):
             tau = m.pd_force(state, waypoint, p)
@@ -407,19 +384,18 @@ class PipelineEnv(EnvBase):
             state = m.step(state, tau, p, self._m_inv)
         view = self.view(state)
         lost = view["lost"]
-        a_prev = tensordict["a_prev"].squeeze(-1)
+        a_prev = carry["a_prev"].squeeze(-1)
         a_exec = torch.where(was_lost, a_prev, a)  # the action is ignored while lost
         reward = pipeline_reward(state[:, 3], view["e_dist"], view["e_angle"], a_exec, a_prev)
         reward = torch.where(view["reward_lost"], torch.full_like(reward, self.lost_penalty), reward)
-        step_count = tensordict["step_count"] + 1
-        lost_steps = tensordict["lost_steps"] + lost.long().unsqueeze(-1)
+        step_count = carry["step_count"]
+        lost_steps = carry["lost_steps"] + lost.long().unsqueeze(-1)
         side = torch.where(lost, side, torch.sign(view["lateral"]))
         at_end = (state[:, 0:2] - self.track_end).norm(dim=-1) < 1.0
         terminated = at_end.unsqueeze(-1)
         truncated = (step_count >= self.max_steps) & ~terminated
-        done = terminated | truncated
-        success = done & (lost_steps == 0)
-        td = self._out(state, a_exec.unsqueeze(-1), side.unsqueeze(-1), lost_steps, step_count, view)
-        td.update(reward=reward.unsqueeze(-1), success=success, success_position=success.clone(), done=done,
-                  terminated=terminated, truncated=truncated)
-        return TensorDict(td, batch_size=self.batch_size, device=self.device)
+        success = (terminated | truncated) & (lost_steps == 0)
+        out = self._out(state, a_exec.unsqueeze(-1), side.unsqueeze(-1), lost_steps, step_count, view)
+        out.update(reward=reward.unsqueeze(-1), success=success, success_position=success.clone(),
+                   terminated=terminated, truncated=truncated)
+        return out

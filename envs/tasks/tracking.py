@@ -59,13 +59,11 @@ import math
 from typing import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-
-from ._specs import SeededTaskEnv
-
+from ..checks import check_range
 from ..gnc import ssa
 from ..trajectories import SHAPES, trajectory
-from ..vehicles.base import VehicleModel, sanitize_action
+from ..vehicles.base import VehicleModel
+from .base import TaskEnv
 
 __all__ = ["TrackingEnv", "SENSOR_SIGMA"]
 
@@ -73,7 +71,7 @@ __all__ = ["TrackingEnv", "SENSOR_SIGMA"]
 SENSOR_SIGMA = {"position": 0.05, "heading": 0.02, "vx": 0.02, "vy": 0.02, "vz": 0.02, "omega": 0.01,
                 "u": 0.02, "v": 0.02, "w": 0.02, "p": 0.01, "q": 0.01, "r": 0.01, "gx": 0.01, "gy": 0.01, "gz": 0.01}
 
-class TrackingEnv(SeededTaskEnv):
+class TrackingEnv(TaskEnv):
     """Batched trajectory tracking (module docstring).
 
     Args:
@@ -89,9 +87,10 @@ class TrackingEnv(SeededTaskEnv):
         randomise: relative range of the domain randomisation (0: off).
         init_speed: maximum initial body velocity per axis (m/s, rad/s).
         max_steps: truncation (decisions); default from the longest path.
+        progress_weight, time_penalty: reward weights (module docstring).
+        sensor_noise: multiple of :data:`SENSOR_SIGMA` seen by the observation (0: off).
+        dtype, seed, compile: as :class:`~envs.tasks.waypoint.WaypointEnv`.
     """
-
-    batch_locked = True
 
     def __init__(self, model: VehicleModel, batch_size: Sequence[int] = (1,), device=None, *,
                  shapes: str | Sequence[str] = "line", size: float = 3.0, spacing: float = 0.25,
@@ -99,27 +98,24 @@ class TrackingEnv(SeededTaskEnv):
                  randomise: float = 0.0, init_speed: float = 0.05, max_steps: int | None = None,
                  progress_weight: float = 20.0, time_penalty: float = 0.05, sensor_noise: float = 0.0,
                  dtype: torch.dtype = torch.float32, seed: int | None = None):
-        batch_size = torch.Size(batch_size)
-        if len(batch_size) != 1 or batch_size[0] < 1:
-            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
         names = [shapes] if isinstance(shapes, str) else list(shapes)
         if not names or any(n not in SHAPES for n in names):
             raise ValueError(f"shapes must be names from {sorted(SHAPES)}, got {shapes!r}")
         if getattr(model, "action_mode", "pilot") != "pilot":
             raise ValueError("tracking needs a model in pilot-axis mode")
         for name, value, lo, hi in (("size", size, 0.5, 100.0), ("spacing", spacing, 0.05, 5.0),
-                                    ("fail_distance", fail_distance, 0.1, 50.0), ("current_max", current_max, 0.0, 2.0),
-                                    ("randomise", randomise, 0.0, 0.5), ("init_speed", init_speed, 0.0, 1.0),
+                                    ("fail_distance", fail_distance, 0.1, 50.0), ("init_speed", init_speed, 0.0, 1.0),
                                     ("progress_weight", progress_weight, 0.0, 1000.0), ("time_penalty", time_penalty, 0.0, 10.0),
                                     ("sensor_noise", sensor_noise, 0.0, 10.0)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
-                raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
+            check_range(name, value, lo, hi)
         if not lookahead or any(int(k) < 1 for k in lookahead):
             raise ValueError(f"lookahead must be positive point offsets, got {lookahead!r}")
-        super().__init__(device=device, batch_size=batch_size)
-        self.model, self.dtype_ = model, dtype
+        if max_steps is not None:
+            check_range("max_steps", max_steps, 1, 10_000_000, integer=True)
+        super().__init__(model, batch_size, device, dtype=dtype, randomise=randomise, current_max=current_max)
+        batch_size = self.batch_size
         self.spacing, self.fail_distance = float(spacing), float(fail_distance)
-        self.current_max, self.randomise, self.init_speed = float(current_max), float(randomise), float(init_speed)
+        self.init_speed = float(init_speed)
         self.progress_weight, self.time_penalty = float(progress_weight), float(time_penalty)
         self.sensor_noise = float(sensor_noise)
         self.feature_sigma = torch.tensor([SENSOR_SIGMA[n] for n in model.motion_feature_names], device=self.device, dtype=dtype)
@@ -137,18 +133,15 @@ class TrackingEnv(SeededTaskEnv):
         self.max_steps = int(max_steps) if max_steps is not None else int(math.ceil(float(self.ref_len.max()) * spacing / 0.1 / model.dt))
         self.window = 16
         self.goal_ahead = 4  # points: 1 m at the default spacing
-        self.base_params = model.default_params(batch_size, device=self.device, dtype=dtype)
-        self.params = self.base_params.clone()
-        self._make_specs()
-        self.set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
+        self._ready(seed)
 
     @property
     def observation_dim(self) -> int:
         return 3 * len(self.lookahead) + 1 + len(self.model.motion_feature_names)
 
-    def _make_specs(self):
+    def _carry_specs(self) -> dict:
         u = self._unbounded
-        super()._make_specs(lambda: dict(progress=u(1, dtype=torch.int64), cross_track=u(1), goal=u(4), heading_error=u(1)))
+        return dict(progress=u(1, dtype=torch.int64), cross_track=u(1), goal=u(4), heading_error=u(1))
 
     # ------------------------------------------------------------------ geometry
     def _gather(self, t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -158,19 +151,25 @@ class TrackingEnv(SeededTaskEnv):
             return t.gather(1, idx)
         return t.gather(1, idx.unsqueeze(-1).expand(*idx.shape, t.shape[-1]))
 
-    def _observe(self, state, progress, rng):
-        """Observation (through the sensor noise drawn from ``rng``, if on) and the true heading error."""
+    def _draw_sensor_noise(self, generator) -> dict:
+        """Standard-normal sensor noise of one observation (none with ``sensor_noise=0``)."""
+        if not self.sensor_noise:
+            return {}
+        n = self._normal
+        return {"pos_noise": n(3, generator=generator), "yaw_noise": n(generator=generator),
+                "feature_noise": n(len(self.feature_sigma), generator=generator)}
+
+    def _observe(self, state, progress, draws):
+        """Observation (through the sensor noise in ``draws``, if on) and the true heading error."""
         m = self.model
         pos, yaw = m.position(state), m.yaw(state)
         features = m.motion_features(state)
         yaw_true = yaw
         if self.sensor_noise:
-            def n(*shape):
-                return self.sensor_noise * torch.randn((*self.batch_size, *shape), generator=rng, device=self.device,
-                                                       dtype=state.dtype)
-            pos = pos + SENSOR_SIGMA["position"] * n(3)
-            yaw = yaw + SENSOR_SIGMA["heading"] * n()
-            features = features + self.feature_sigma * n(len(self.feature_sigma))
+            k = self.sensor_noise
+            pos = pos + k * SENSOR_SIGMA["position"] * draws["pos_noise"]
+            yaw = yaw + k * SENSOR_SIGMA["heading"] * draws["yaw_noise"]
+            features = features + k * self.feature_sigma * draws["feature_noise"]
         pts = self._gather(self.ref_pos, progress + self.lookahead.unsqueeze(0))  # [B, K, 3]
         rel = pts - pos.unsqueeze(1)
         c, s = torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)
@@ -199,50 +198,38 @@ class TrackingEnv(SeededTaskEnv):
         return torch.minimum(best, (self.ref_len - 1).unsqueeze(-1)), e
 
     # ------------------------------------------------------------------ reset/step
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        B, dev, dt = self.batch_size[0], self.device, self.dtype_
-
-        u = self._uniform
-        self._redraw_params(tensordict)
-        yaw = self.ref_yaw[:, 0] + u(-0.2, 0.2)
+    def _draw_reset(self) -> dict:
         n_vel = len(self.model.motion_feature_names) if self.model.name == "bluerov2_4dof" else 6
-        velocity = u(-self.init_speed, self.init_speed, n_vel)
-        state = self.model.initial_state(self.ref_pos[:, 0].clone(), yaw, velocity)
-        progress = torch.zeros(B, 1, dtype=torch.int64, device=dev)
-        obs, heading_err = self._observe(state, progress, self.rng)  # a reset's noise: from the reset stream
-        false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-        return TensorDict({"state": state, "progress": progress, "cross_track": torch.zeros(B, 1, device=dev, dtype=dt),
-                           "goal": self.goal(progress), "heading_error": heading_err.unsqueeze(-1),
-                           "step_count": torch.zeros(B, 1, dtype=torch.int64, device=dev), "params": self.params,
-                           "observation": obs, "success": false, "success_position": false.clone(), "done": false.clone(),
-                           "terminated": false.clone(), "truncated": false.clone()}, batch_size=self.batch_size, device=dev)
+        draws = {"yaw": self._uniform(-0.2, 0.2), "velocity": self._uniform(-self.init_speed, self.init_speed, n_vel)}
+        return {**draws, **self._draw_sensor_noise(self.rng)}  # a reset's noise: from the reset stream
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _draw_step(self) -> dict:
+        return {**super()._draw_step(), **self._draw_sensor_noise(self.noise_rng)}
+
+    def _initial(self, draws, params):
+        B, dev, dt = self.batch_size[0], self.device, self.dtype_
+        yaw = self.ref_yaw[:, 0] + draws["yaw"]
+        state = self.model.initial_state(self.ref_pos[:, 0].clone(), yaw, draws["velocity"])
+        progress = torch.zeros(B, 1, dtype=torch.int64, device=dev)
+        obs, heading_err = self._observe(state, progress, draws)
+        return {"state": state, "progress": progress, "cross_track": torch.zeros(B, 1, device=dev, dtype=dt),
+                "goal": self.goal(progress), "heading_error": heading_err.unsqueeze(-1), "observation": obs}
+
+    def _transition(self, carry, action, draws, params, flags):
         m = self.model
-        action = tensordict["action"]
-        m.check_action(action, self.batch_size)
-        action = sanitize_action(action)
-        noise = None
-        if m.noise_dim:  # the 4-DOF model's identified disturbance, from the env's own generator
-            noise = torch.randn((*self.batch_size, m.noise_dim), generator=self.noise_rng, device=self.device, dtype=self.dtype_)
-        state = m.step(tensordict["state"], action, tensordict["params"], noise)
-        progress_old = tensordict["progress"]
+        state = m.advance(carry["state"], action, params, draws.get("noise"), flags)
+        progress_old = carry["progress"]
         progress, e = self._progress(m.position(state), progress_old)
-        obs, heading_err = self._observe(state, progress, self.noise_rng)
+        obs, heading_err = self._observe(state, progress, draws)
         complete = (progress.squeeze(-1) >= self.ref_len - 1) & (e < 0.3)
         failed = ~torch.isfinite(e) | (e > self.fail_distance)
         failed = failed & ~complete
-        step_count = tensordict["step_count"] + 1
-        terminated = (complete | failed).unsqueeze(-1)
-        truncated = (step_count >= self.max_steps) & ~terminated
         e = torch.nan_to_num(e, nan=self.fail_distance)
         reward = (self.progress_weight * (progress - progress_old).squeeze(-1).to(e.dtype) * self.spacing - 2.0 * e * e
                   - self.time_penalty
                   - 0.1 * heading_err * heading_err - 0.01 * (action * action).sum(-1)
                   + 50.0 * complete.to(e.dtype) - 50.0 * failed.to(e.dtype))
-        return TensorDict({"state": state, "progress": progress, "cross_track": e.unsqueeze(-1), "step_count": step_count,
-                           "goal": self.goal(progress), "heading_error": heading_err.unsqueeze(-1),
-                           "params": tensordict["params"], "observation": obs, "reward": reward.unsqueeze(-1),
-                           "success": complete.unsqueeze(-1), "success_position": complete.unsqueeze(-1).clone(),
-                           "done": terminated | truncated, "terminated": terminated, "truncated": truncated},
-                          batch_size=self.batch_size, device=self.device)
+        return {"state": state, "progress": progress, "cross_track": e.unsqueeze(-1), "goal": self.goal(progress),
+                "heading_error": heading_err.unsqueeze(-1), "observation": obs, "reward": reward.unsqueeze(-1),
+                "success": complete.unsqueeze(-1), "success_position": complete.unsqueeze(-1).clone(),
+                "terminated": (complete | failed).unsqueeze(-1)}

@@ -23,7 +23,8 @@ Action ``[B, action_dim]`` in [−1, 1]
 
 Start state and goals (``preset``)
     ``report``: start yaw ~ U(−2π, 2π); goal at distance R ~ U(0.5, 2) m in a
-    uniformly random direction; goal yaw ~ U(−2π, 2π); success within 0.1 m
+    uniformly random direction (z ~ U(−1, 1), azimuth ~ U(0, 2π), which is
+    uniform on the sphere); goal yaw ~ U(−2π, 2π); success within 0.1 m
     and 0.1 rad (heading error wrapped). ``report_code``: as the report's code
     when its results table was made: start yaw 0; goal uniform in a ball of
     radius 1 m; goal yaw ~ U(−π/2, π/2); success 0.1 m and 0.2 rad.
@@ -51,11 +52,9 @@ Reward (``reward=``, see :data:`REWARDS`), d the distance, e the wrapped heading
     the report's "time penalty" option, available to all four.
 
 Arguments
-    See :class:`WaypointEnv`. Physical parameters live under ``"params"`` in
-    the tensordict (one set per batch element); pass ``params=`` to change them.
-    The tensordict's ``"params"`` share storage with ``env.params`` (they are
-    constant across episodes and not copied every reset): an in-place edit of
-    either changes the physics of that element from the next step on.
+    See :class:`WaypointEnv`. Physical parameters are ``env.params`` (one set
+    per batch element, :mod:`envs.tasks.base`); pass ``params=`` to change
+    them, or edit ``env.params`` in place.
 
 Filtered navigation (``estimate=True``)
     The observation is built from a navigation filter's estimate instead of
@@ -76,14 +75,12 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase
+from tensordict import TensorDictBase
 
-from ._specs import done_spec
-
-from ..gnc import ssa
-from ..vehicles.base import VehicleModel, sanitize_action
+from ..checks import check_choice, check_range
+from ..gnc import norm, row_sum, ssa
+from ..vehicles.base import VehicleModel, stack_last
+from .base import TaskEnv
 
 __all__ = ["WaypointEnv", "WaypointPreset", "PRESETS", "REWARDS", "observe"]
 
@@ -155,33 +152,28 @@ def observe(model: VehicleModel, state: torch.Tensor, goal: torch.Tensor, offset
     in the model's frame (see the module docstring for the layout). The one
     definition of the observation: the env and the MAVLink runner
     (:mod:`deploy.runner`) both call it, so a deployed policy sees exactly
-    what it was trained on.
+    what it was trained on. Computed component by component and stacked
+    batch-innermost (:func:`~envs.vehicles.base.stack_last`).
     """
-    offset = goal[..., :3] - model.position(state)
+    pos = model.position(state)
+    ox, oy, oz = (goal[..., i] - pos[..., i] for i in range(3))
     yaw = model.yaw(state)
     if offset_frame == "body":
         c, s = torch.cos(yaw), torch.sin(yaw)
-        ox, oy = offset[..., 0], offset[..., 1]
-        offset = torch.stack((c * ox + s * oy, -s * ox + c * oy, offset[..., 2]), -1)
+        ox, oy = c * ox + s * oy, -s * ox + c * oy
     elif offset_frame != "world":
         raise ValueError(f"offset_frame must be 'body' or 'world', got {offset_frame!r}")
     heading_err = ssa(goal[..., 3] - yaw)
-    obs = torch.cat((offset, heading_err.unsqueeze(-1), model.motion_features(state)), -1)
+    obs = stack_last((ox, oy, oz, heading_err, *model.motion_features(state).unbind(-1)))
     return obs, heading_err
 
 
-def _choice(name: str, value: str, known) -> str:
-    if value not in known:
-        raise ValueError(f"unknown {name} {value!r}; known: {sorted(known)}")
-    return value
-
-
-class WaypointEnv(EnvBase):
+class WaypointEnv(TaskEnv):
     """Batched waypoint task (full description in the module docstring).
 
     Args:
         model: the vehicle model.
-        batch_size: number of vehicles stepped together, e.g. ``[4096]``.
+        batch_size: number of vehicles stepped together, e.g. ``[4096]`` (any non-empty shape).
         device: torch device (CPU or CUDA).
         preset: ``"report"`` or ``"report_code"``.
         reward: a name in :data:`REWARDS`; default the preset's.
@@ -194,10 +186,13 @@ class WaypointEnv(EnvBase):
         params: physical parameters (a TensorDict of ``batch_size``); default
             the model's.
         dtype: float32 (default) or float64.
-        seed: seed of the env's ``torch.Generator``.
+        seed: seed of the env's generators (None: from the OS).
+        estimate: observe through the navigation filter (module docstring).
+        compile: (TorchRL's constructor keyword) the step's pure parts through ``torch.compile``
+            (:meth:`~envs.tasks.base.TaskEnv.compile`).
     """
 
-    batch_locked = True
+    multi_dim_batch = True
 
     def __init__(
         self,
@@ -220,56 +215,30 @@ class WaypointEnv(EnvBase):
         seed: int | None = None,
         estimate: bool = False,
     ):
-        batch_size = torch.Size(batch_size)
-        if len(batch_size) == 0 or any(b < 1 for b in batch_size):
-            raise ValueError(f"batch_size must be a non-empty shape of positive sizes, got {list(batch_size)}")
-        if dtype not in (torch.float32, torch.float64):
-            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        self.preset = PRESETS[_choice("preset", preset, PRESETS)]
+        self.preset = PRESETS[check_choice("preset", preset, PRESETS)]
         self.preset_name = preset
-        self.reward_name = _choice("reward", reward or self.preset.reward, REWARDS)
-        self.offset_frame = _choice("offset_frame", offset_frame, ("body", "world"))
-        for name, value, lo, hi in (
-            ("max_steps", max_steps, 1, 100_000),
-            ("world_xy", world_xy, 0.1, 1e4),
-            ("world_z", world_z, 0.1, 1e4),
-            ("move_away_margin", move_away_margin, 0.0, 1e4),
-            ("time_penalty", time_penalty, 0.0, 1e4),
-        ):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
-                raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {value!r}")
-        self.success_distance = self.preset.success_distance if success_distance is None else success_distance
-        self.success_heading = self.preset.success_heading if success_heading is None else success_heading
-        for name, value in (("success_distance", self.success_distance), ("success_heading", self.success_heading)):
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-        super().__init__(device=device, batch_size=batch_size)
-        self.model = model
+        self.reward_name = check_choice("reward", reward or self.preset.reward, REWARDS)
+        self.offset_frame = check_choice("offset_frame", offset_frame, ("body", "world"))
+        check_range("max_steps", max_steps, 1, 100_000, integer=True)
+        self.world_xy = float(check_range("world_xy", world_xy, 0.1, 1e4))
+        self.world_z = float(check_range("world_z", world_z, 0.1, 1e4))
+        self.move_away_margin = float(check_range("move_away_margin", move_away_margin, 0.0, 1e4))
+        self.time_penalty = float(check_range("time_penalty", time_penalty, 0.0, 1e4))
+        self.success_distance = float(check_range(
+            "success_distance", self.preset.success_distance if success_distance is None else success_distance, 1e-9, 1e4))
+        self.success_heading = float(check_range(
+            "success_heading", self.preset.success_heading if success_heading is None else success_heading, 1e-9, 1e4))
+        super().__init__(model, batch_size, device, dtype=dtype, params=params)
         self.max_steps = int(max_steps)
-        self.world_xy, self.world_z = float(world_xy), float(world_z)
-        self.move_away_margin = float(move_away_margin)
-        self.time_penalty = float(time_penalty)
-        self.dtype_ = dtype
-        default = model.default_params(batch_size, device=self.device, dtype=dtype)
-        if params is None:
-            params = default
-        else:
-            if tuple(params.batch_size) != tuple(batch_size):
-                raise ValueError(f"params batch_size {list(params.batch_size)} != env batch_size {list(batch_size)}")
-            missing = set(default.keys()) - set(params.keys())
-            if missing:
-                raise ValueError(f"params lack {sorted(missing)} for model {model.name}")
-            params = params.to(self.device)
-        self.params = params
         self.navigation_filter = None
         if estimate:
-            if len(batch_size) != 1:
-                raise ValueError(f"estimate=True needs a 1-D batch, got {list(batch_size)}")
+            if len(self.batch_size) != 1:
+                raise ValueError(f"estimate=True needs a 1-D batch, got {list(self.batch_size)}")
             from perception.navigation import FilteredNavigation
 
-            self.navigation_filter = FilteredNavigation(batch_size[0], model.dt, seed=0 if seed is None else int(seed))
-        self._make_specs()
-        self.set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
+            self.navigation_filter = FilteredNavigation(self.batch_size[0], model.dt, seed=0 if seed is None else int(seed))
+            self.host_hooks = True
+        self._ready(seed)
 
     # ---------------------------------------------------------------- specs
     @property
@@ -280,73 +249,29 @@ class WaypointEnv(EnvBase):
     def observation_names(self) -> tuple[str, ...]:
         return ("off_x", "off_y", "off_z", "off_yaw", *self.model.motion_feature_names)
 
-    def _make_specs(self):
-        B, dev, dt = self.batch_size, self.device, self.dtype_
+    def _carry_specs(self) -> dict:
+        u = self._unbounded
+        return dict(goal=u(4), d0=u(), d_min=u())
 
-        def unb(*shape, dtype=dt):
-            return Unbounded(shape=(*B, *shape), device=dev, dtype=dtype)
-
-        def from_td(td):
-            return Composite(
-                {k: from_td(v) if isinstance(v, TensorDictBase) else Unbounded(shape=v.shape, dtype=v.dtype, device=dev)
-                 for k, v in td.items()},
-                shape=td.shape, device=dev,
-            )
-
-        def state_entries():
-            return dict(
-                state=unb(self.model.state_dim),
-                goal=unb(4),
-                d0=unb(),
-                d_min=unb(),
-                step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64, device=dev),
-                params=from_td(self.params),
-            )
-
-        self.observation_spec = Composite(
-            observation=unb(self.observation_dim),
-            success=Unbounded(shape=(*B, 1), dtype=torch.bool, device=dev),
-            success_position=Unbounded(shape=(*B, 1), dtype=torch.bool, device=dev),
-            **state_entries(),
-            shape=B, device=dev,
-        )
-        self.state_spec = Composite(**state_entries(), shape=B, device=dev)
-        self.action_spec = Bounded(-1.0, 1.0, shape=(*B, self.model.action_dim), dtype=dt, device=dev)
-        self.reward_spec = unb(1)
-        self.done_spec = done_spec(B, dev)
-
-    def _set_seed(self, seed: int | None):
-        # Two streams: episode sampling (resets) and the dynamics noise. The noise
-        # stream is drawn for the whole batch every step, so with the same seed
-        # every controller meets the same disturbances, however its episodes end.
-        seed = int(seed) if seed is not None else 0
-        self.rng = torch.Generator(device=self.device)
-        self.rng.manual_seed(seed)
-        self.noise_rng = torch.Generator(device=self.device)
-        self.noise_rng.manual_seed((seed * 0x9E3779B1 + 0x632BE5AB) % (2**63))
+    def _seed_host_streams(self, seed: int) -> None:
         if getattr(self, "navigation_filter", None) is not None:  # simulated sensor noise follows the env seed
             import numpy as np
 
             self.navigation_filter.rng = np.random.default_rng(seed)
 
     def rng_state(self) -> dict:
-        """Both generator states (for exact checkpoint/resume), and the sensor noise stream with ``estimate``."""
-        state = {"reset": self.rng.get_state(), "noise": self.noise_rng.get_state()}
-        if getattr(self, "navigation_filter", None) is not None:
+        """Both generator states, the parameters, and the sensor noise stream with ``estimate``."""
+        state = super().rng_state()
+        if self.navigation_filter is not None:
             state["sensors"] = self.navigation_filter.rng.bit_generator.state
         return state
 
     def set_rng_state(self, state: dict) -> None:
-        self.rng.set_state(state["reset"])
-        self.noise_rng.set_state(state["noise"])
-        if getattr(self, "navigation_filter", None) is not None and "sensors" in state:
+        super().set_rng_state(state)
+        if self.navigation_filter is not None and "sensors" in state:
             self.navigation_filter.rng.bit_generator.state = state["sensors"]
 
     # -------------------------------------------------------------- helpers
-    def _uniform(self, lo: float, hi: float, shape=()) -> torch.Tensor:
-        u = torch.rand((*self.batch_size, *shape), generator=self.rng, device=self.device, dtype=self.dtype_)
-        return lo + (hi - lo) * u
-
     def _observe(self, state, goal):
         return observe(self.model, state, goal, self.offset_frame)
 
@@ -356,99 +281,67 @@ class WaypointEnv(EnvBase):
         return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
 
     def _distance(self, state, goal):
-        return (goal[..., :3] - self.model.position(state)).norm(dim=-1)
+        return norm(goal[..., :3] - self.model.position(state))
 
     # ------------------------------------------------------------ reset/step
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        p = self.preset
-        B = self.batch_size
-        start_yaw = self._uniform(*p.start_yaw)
-        position = torch.zeros((*B, 3), device=self.device, dtype=self.dtype_)
-        direction = torch.randn((*B, 3), generator=self.rng, device=self.device, dtype=self.dtype_)
-        direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        if p.goal_in_ball:
-            radius = p.goal_radius[1] * self._uniform(0.0, 1.0) ** (1.0 / 3.0)
-        else:
-            radius = self._uniform(*p.goal_radius)
-        goal = torch.cat((position + radius.unsqueeze(-1) * direction, self._uniform(*p.goal_yaw).unsqueeze(-1)), -1)
-        state = self.model.initial_state(position, start_yaw)
-        obs, heading_err = self._observe(state, goal)
-        if self.navigation_filter is not None:
-            mask = tensordict.get("_reset", None) if tensordict is not None else None
-            mask = None if mask is None else mask.reshape(-1).cpu().numpy()
-            obs = self._estimated_observation(self.navigation_filter.reset(self.model.navigation(state), mask), goal)
-        d = self._distance(state, goal)
-        false = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
-        return TensorDict(
-            {
-                # every entry its own tensor: TorchRL's partial reset writes in place
-                # (``where(..., out=...)``), so aliased entries would overwrite each other
-                "state": state, "goal": goal, "d0": d, "d_min": d.clone(),
-                "step_count": torch.zeros((*B, 1), dtype=torch.int64, device=self.device),
-                # the env's per-element parameters (not a copy: they are constant
-                # across episodes; change them with ``env.params`` or ``params=``)
-                "params": self.params,
-                "observation": obs, "success": false, "success_position": false.clone(),
-                "done": false.clone(), "terminated": false.clone(), "truncated": false.clone(),
-            },
-            batch_size=B, device=self.device,
-        )
+    def _draw_reset(self) -> dict:
+        # one draw call for the whole reset (rows: start yaw, goal distance, goal yaw, and the goal direction's
+        # z and azimuth: z ~ U(-1, 1), φ ~ U(0, 2π) is uniform on the sphere, Archimedes' hat-box theorem)
+        u = torch.rand((5, *self.batch_size), generator=self.rng, device=self.device, dtype=self.dtype_)
+        return {"u": u}
 
-    def _transition(self, state, goal, d0, d_min, step_count, action, params, noise):
-        """The pure tensor part of a step: tensors in, tensors out."""
+    def _initial(self, draws, params):
+        p = self.preset
+        u_yaw, u_radius, u_goal_yaw, u_z, u_phi = draws["u"].unbind(0)
+
+        def scale(u, lo, hi):
+            return lo + (hi - lo) * u
+
+        position = torch.zeros((*self.batch_size, 3), device=self.device, dtype=self.dtype_)
+        radius = p.goal_radius[1] * u_radius ** (1.0 / 3.0) if p.goal_in_ball else scale(u_radius, *p.goal_radius)
+        z = 2.0 * u_z - 1.0
+        phi = 2.0 * math.pi * u_phi
+        rho = (1.0 - z * z).clamp_min(0.0).sqrt()
+        direction = (rho * torch.cos(phi), rho * torch.sin(phi), z)
+        goal = stack_last((*(position[..., i] + radius * direction[i] for i in range(3)), scale(u_goal_yaw, *p.goal_yaw)))
+        state = self.model.initial_state(position, scale(u_yaw, *p.start_yaw))
+        obs, _ = self._observe(state, goal)
+        d = self._distance(state, goal)
+        return {"state": state, "goal": goal, "d0": d, "d_min": d.clone(), "observation": obs}
+
+    def _after_reset(self, out, mask):
+        mask = None if mask is None else mask.reshape(-1).cpu().numpy()
+        est = self.navigation_filter.reset(self.model.navigation(out["state"]), mask)
+        out["observation"] = self._estimated_observation(est, out["goal"])
+        return out
+
+    def _transition(self, carry, action, draws, params, flags):
         m = self.model
+        state, goal, d0, d_min = carry["state"], carry["goal"], carry["d0"], carry["d_min"]
         d_prev = self._distance(state, goal)
-        action = sanitize_action(action)
-        state = m.step(state, action, params, noise)
+        state = m.advance(state, action, params, draws.get("noise"), flags)
         obs, heading_err = self._observe(state, goal)
         d = self._distance(state, goal)
         pos = m.position(state)
         at_position = d < self.success_distance
         success = at_position & (heading_err.abs() < self.success_heading)
-        out_of_bounds = (pos[..., :2].abs() > self.world_xy).any(-1) | (pos[..., 2].abs() > self.world_z)
+        out_of_bounds = (pos[..., 0].abs() > self.world_xy) | (pos[..., 1].abs() > self.world_xy) | (pos[..., 2].abs() > self.world_z)
         moved_away = d > d0 + self.move_away_margin
-        nonfinite = ~torch.isfinite(obs.sum(-1))  # NaN/inf anywhere in the state reaches the observation
+        total = row_sum(obs)
+        nonfinite = (total - total) != 0  # NaN/inf anywhere in the state reaches the observation (inf - inf is NaN)
         failed = (out_of_bounds | moved_away | nonfinite) & ~success
-        step_count = step_count + 1
-        terminated = (success | failed).unsqueeze(-1)
-        truncated = (step_count >= self.max_steps) & ~terminated
         dtype = state.dtype
-        reward = REWARDS[self.reward_name](
-            d, d_prev, d_min, heading_err, success.to(dtype), failed.to(dtype), self.time_penalty
-        )
-        if self.time_penalty:
-            reward = reward - self.time_penalty
-        # a diverged element: finite placeholders, the failure reward, terminated (above)
+        reward = REWARDS[self.reward_name](d, d_prev, d_min, heading_err, success.to(dtype), failed.to(dtype),
+                                           self.time_penalty) - self.time_penalty
+        # a diverged element: finite placeholders, the failure reward, terminated
         reward = torch.where(nonfinite, torch.full_like(reward, -1000.0), reward).unsqueeze(-1)
         obs = torch.where(nonfinite.unsqueeze(-1), torch.zeros_like(obs), obs)
-        return (state, obs, torch.minimum(d_min, d), step_count, success.unsqueeze(-1),
-                at_position.unsqueeze(-1), reward, terminated, truncated)
+        return {"state": state, "goal": goal, "d0": d0, "d_min": torch.minimum(d_min, d), "observation": obs,
+                "success": success.unsqueeze(-1), "success_position": at_position.unsqueeze(-1), "reward": reward,
+                "terminated": (success | failed).unsqueeze(-1)}
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _after_step(self, carry, out):
         m = self.model
-        action = tensordict["action"]
-        m.check_action(action, self.batch_size)
-        state = tensordict["state"]
-        noise = None
-        if m.noise_dim:
-            noise = torch.randn((*self.batch_size, m.noise_dim), generator=self.noise_rng, device=self.device, dtype=state.dtype)
-        params = tensordict["params"]
-        (state, obs, d_min, step_count, success, at_position, reward, terminated, truncated) = self._transition(
-            state, tensordict["goal"], tensordict["d0"], tensordict["d_min"],
-            tensordict["step_count"], action, params, noise,
-        )
-        if self.navigation_filter is not None:
-            est = self.navigation_filter.step(m.navigation(tensordict["state"]), m.navigation(state))
-            obs = self._estimated_observation(est, tensordict["goal"])
-        return TensorDict(
-            {
-                # pass-through entries are copied: a later in-place partial reset must
-                # not rewrite earlier steps that a rollout still holds
-                "state": state, "goal": tensordict["goal"].clone(), "d0": tensordict["d0"].clone(), "d_min": d_min,
-                "step_count": step_count, "params": params,
-                "observation": obs, "success": success, "success_position": at_position,
-                "reward": reward,
-                "done": terminated | truncated, "terminated": terminated, "truncated": truncated,
-            },
-            batch_size=self.batch_size, device=self.device,
-        )
+        est = self.navigation_filter.step(m.navigation(carry["state"]), m.navigation(out["state"]))
+        out["observation"] = self._estimated_observation(est, carry["goal"])
+        return out

@@ -66,6 +66,10 @@ class PaperAUV3DOF:
 
     name = "auv_3dof"
     state_dim = 6
+    noise_dim = 0  # deterministic (the paper models no disturbance)
+
+    def step_flags(self, params) -> tuple:
+        return ()
 
     def __post_init__(self):
         for n, v, lo, hi in (("rho", self.rho, 0.0, 2000.0), ("dt", self.dt, 1e-4, 1.0), ("radius", self.radius, 0.1, 100.0)):

@@ -96,28 +96,21 @@ class VehicleModel(abc.ABC):
     def navigation(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
         """``{"position_ned", "velocity_ned", "euler", "body_rates"}`` (each ``[..., 3]``) of a state."""
 
-    def kernel(self):
-        """The model's pure step kernel, through ``torch.compile`` if ``self.compile``.
+    def step_flags(self, params) -> tuple:
+        """Host-side flags of one step (Python values computed eagerly, e.g. "is there a current?"); default none.
 
-        Subclasses implement ``_kernel(state, action, params, *flags)`` with no
-        host syncs or data-dependent Python branches, so that it compiles to one
-        graph; ``step`` computes any flags eagerly and calls this.
+        Computed once per step outside any compiled region and passed to :meth:`advance`.
         """
-        if not getattr(self, "compile", False):
-            return self._kernel
-        cache = self._cache  # a non-compared dataclass field of every model
-        if "fn" not in cache:
-            kernel = self._kernel
+        return ()
 
-            def pure_kernel(state, action, params, *flags):  # a plain function: dynamo captures this frame only
-                return kernel(state, action, params, *flags)
+    @abc.abstractmethod
+    def advance(self, state: torch.Tensor, action: torch.Tensor, params, noise: torch.Tensor | None, flags: tuple) -> torch.Tensor:
+        """The pure step behind :meth:`step`: no checks, no host syncs, no data-dependent Python branches.
 
-            compiled = torch.compile(pure_kernel, dynamic=False)
-            # TensorDict params enter as a plain dict of tensors (no TensorDict guards)
-            cache["fn"] = lambda state, action, params, *flags: compiled(
-                state, action, params if isinstance(params, dict) else dict(params.items()), *flags
-            )
-        return cache["fn"]
+        ``params`` is a TensorDict or a plain dict of its tensors, ``flags``
+        come from :meth:`step_flags`. Safe inside ``torch.compile`` (the task
+        envs' ``compile=True`` traces it as part of the whole step).
+        """
 
     def check_action(self, action: torch.Tensor, batch_shape: Sequence[int]) -> None:
         """Raise a clear ``ValueError`` if ``action`` has the wrong shape."""
@@ -137,4 +130,25 @@ def sanitize_action(action: torch.Tensor) -> torch.Tensor:
     ``±inf`` saturates to ``±1`` like any out-of-range command. The physics
     therefore never sees a non-finite input.
     """
-    return torch.nan_to_num(action, nan=0.0, posinf=1.0, neginf=-1.0).clamp(-1.0, 1.0)
+    # NaN is the one value unequal to itself; clamp saturates ±inf (written with a comparison rather than
+    # nan_to_num, whose NaN test torch.compile's CPU backend runs lane by lane)
+    return torch.where(action != action, torch.zeros_like(action), action).clamp(-1.0, 1.0)
+
+
+def stack_last(rows) -> torch.Tensor:
+    """``[..., k]`` from ``k`` tensors ``[...]``, each component one contiguous block of memory.
+
+    The same values as ``torch.stack(rows, -1)``, laid out component-first
+    (batch innermost): reading one component of a batch, ``x[..., i]``, is
+    then a contiguous row, which is what makes elementwise physics over a
+    large batch vectorise (strided ``[B, k]`` columns run several times slower
+    on CPU, eager or compiled).
+    """
+    return torch.stack(tuple(rows), 0).movedim(0, -1)
+
+
+def batch_inner(x: torch.Tensor) -> torch.Tensor:
+    """``x`` with its leading (batch) dimension innermost in memory (a copy unless it already is); same values and shape."""
+    if x.dim() < 2 or x.stride(0) == 1:
+        return x
+    return x.movedim(0, -1).contiguous().movedim(-1, 0)

@@ -37,13 +37,13 @@ env's generator. With ``disturbance=False`` d = 0.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import ClassVar, Sequence
 
 import torch
 from tensordict import TensorDict
 
-from .base import VehicleModel
+from .base import VehicleModel, stack_last
 
 __all__ = ["BlueROV2_4DOF", "REPORT_COEFFICIENTS", "DISTURBANCE_MEAN", "DISTURBANCE_COV"]
 
@@ -77,13 +77,10 @@ class BlueROV2_4DOF(VehicleModel):
         dt: Euler step and control period (s); the report's 0.1 s. The
             coefficients were identified at this step, so change it only to
             study the integrator.
-        compile: run the step through ``torch.compile`` (fused kernels).
     """
 
     disturbance: bool = True
     dt: float = 0.1
-    compile: bool = False
-    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     name: ClassVar[str] = "bluerov2_4dof"
     state_dim: ClassVar[int] = 8
@@ -126,8 +123,8 @@ class BlueROV2_4DOF(VehicleModel):
         )
 
     def initial_state(self, position, yaw, velocity=None):
-        vel = torch.zeros_like(position[..., :1]).expand(*position.shape[:-1], 4) if velocity is None else velocity
-        return torch.cat((position, yaw.unsqueeze(-1), vel), -1)
+        vel = (torch.zeros_like(yaw),) * 4 if velocity is None else velocity.unbind(-1)
+        return stack_last((*position.unbind(-1), yaw, *vel))
 
     def position(self, state):
         return state[..., 0:3]
@@ -165,19 +162,29 @@ class BlueROV2_4DOF(VehicleModel):
     def step(self, state, action, params, noise=None):
         if self.disturbance and noise is None:
             raise ValueError("bluerov2_4dof: disturbance=True needs `noise` ([..., 4] standard normal)")
-        return self.kernel()(state, action, params, noise)
+        return self.advance(state, action, params, noise, ())
 
-    def _kernel(self, state, action, params, noise):
-        theta = state[..., 3]
-        vel = state[..., 4:8]
-        vx, vy, vz, om = vel.unbind(-1)
-        c, s = torch.cos(theta), torch.sin(theta)
+    def advance(self, state, action, params, noise, flags=()):
+        # Component by component: each of x..ω is one [...] row, so every operation runs over contiguous
+        # memory when the batch is innermost (envs.tasks.base stores per-element tensors that way).
+        x, y, z, th, vx, vy, vz, om = state.unbind(-1)
+        c, s = torch.cos(th), torch.sin(th)
         dt = self.dt
-        pos_rate = torch.stack((vx * c - vy * s, vx * s + vy * c, vz, om), -1)
-        cross = params["cross"]
-        zero = torch.zeros_like(vx)
-        coupling = torch.stack((cross[..., 0] * vy * om, cross[..., 1] * vx * om, zero, cross[..., 2] * vx * vy), -1)
-        acc = params["lin"] * vel + params["quad"] * vel * vel.abs() + coupling + params["gain"] * action
-        if noise is not None:
-            acc = acc + params["dist_mean"] + (params["dist_chol"] @ noise.unsqueeze(-1)).squeeze(-1)
-        return torch.cat((state[..., 0:4] + pos_rate * dt, vel + acc * dt), -1)
+        vel = (vx, vy, vz, om)
+        lin, quad, gain = params["lin"].unbind(-1), params["quad"].unbind(-1), params["gain"].unbind(-1)
+        cxy, cyx, cw = params["cross"].unbind(-1)
+        coupling = (cxy * vy * om, cyx * vx * om, None, cw * vx * vy)
+        act = action.unbind(-1)
+        if noise is not None:  # d = mean + L z, L the Cholesky factor of the covariance
+            mean, chol, n = params["dist_mean"].unbind(-1), params["dist_chol"], noise.unbind(-1)
+            dist = [mean[i] + sum(chol[..., i, j] * n[j] for j in range(4)) for i in range(4)]
+        new_vel = []
+        for i, v in enumerate(vel):
+            acc = lin[i] * v + quad[i] * v * v.abs() + gain[i] * act[i]
+            if coupling[i] is not None:
+                acc = acc + coupling[i]
+            if noise is not None:
+                acc = acc + dist[i]
+            new_vel.append(v + acc * dt)
+        rows = (x + (vx * c - vy * s) * dt, y + (vx * s + vy * c) * dt, z + vz * dt, th + om * dt, *new_vel)
+        return stack_last(rows)

@@ -41,7 +41,7 @@ import torch
 from tensordict import TensorDict
 
 from ..gnc import cross, euler_to_quat, quat_kinematics, quat_rotate, quat_rotate_inverse, quat_to_euler
-from .base import VehicleModel
+from .base import VehicleModel, stack_last
 from .thrusters import FRAMES, THRUST_CURVES, mix
 
 __all__ = ["BlueROV2_6DOF", "PARAMETER_SETS", "GRAVITY"]
@@ -110,8 +110,6 @@ class BlueROV2_6DOF(VehicleModel):
         current: ocean current in NED (m/s), the default for every element;
             per-element values live in the params under ``"current"``.
         dt: control period (s). substeps: RK4 steps per period.
-        compile: run the step through ``torch.compile`` (fused kernels; the
-            first step of each batch shape compiles for tens of seconds).
     """
 
     frame: str = "vectored"
@@ -121,7 +119,6 @@ class BlueROV2_6DOF(VehicleModel):
     current: tuple[float, float, float] = (0.0, 0.0, 0.0)
     dt: float = 0.1
     substeps: int = 2
-    compile: bool = False
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     name: ClassVar[str] = "bluerov2_6dof"
@@ -191,9 +188,9 @@ class BlueROV2_6DOF(VehicleModel):
     # -------------------------------------------------------------- kinematics
     def initial_state(self, position, yaw, velocity=None):
         zero = torch.zeros_like(yaw)
-        q = euler_to_quat(torch.stack((zero, zero, yaw), -1))
-        nu = torch.zeros_like(position[..., :1]).expand(*position.shape[:-1], 6) if velocity is None else velocity
-        return torch.cat((position, q, nu), -1)
+        half = 0.5 * yaw  # level: q = [cos ψ/2, 0, 0, sin ψ/2] (euler_to_quat at zero roll and pitch)
+        nu = (zero,) * 6 if velocity is None else velocity.unbind(-1)
+        return stack_last((*position.unbind(-1), torch.cos(half), zero, zero, torch.sin(half), *nu))
 
     def position(self, state):
         return state[..., 0:3]
@@ -324,11 +321,17 @@ class BlueROV2_6DOF(VehicleModel):
             x = torch.add(x, k1.add_(k4).add_(k2.add_(k3), alpha=2.0), alpha=h / 6.0)
             q = x[3:7]
             q.mul_(q.square().sum(0, keepdim=True).rsqrt())  # renormalise the quaternion
-        return x.movedim(0, -1).contiguous()  # batch-first and contiguous, like the input
+        return x.movedim(0, -1)  # batch-first shape, batch-innermost memory (envs.tasks.base)
 
-    def step(self, state, action, params, noise=None):
+    def step_flags(self, params) -> tuple:
         # Still water skips the current terms (3 cross products per RK4 stage);
         # deciding it costs one host sync per control period.
-        has_current = bool(params["current"].any())
-        self._constants(action.device, action.dtype)  # fill the cache outside any compiled region
-        return self.kernel()(state, action, params, has_current)
+        current = params["current"]
+        self._constants(current.device, current.dtype)  # fill the cache eagerly, outside any compiled region
+        return (bool(current.any()),)
+
+    def step(self, state, action, params, noise=None):
+        return self.advance(state, action, params, noise, self.step_flags(params))
+
+    def advance(self, state, action, params, noise=None, flags=(False,)):
+        return self._kernel(state, action, params, *flags)

@@ -1,0 +1,456 @@
+"""One base for every task env: seed streams, specs, options, done/truncation and a masked auto-reset.
+
+A task subclasses :class:`TaskEnv` and writes only its glue to the physics,
+its observation, its reward and its termination, as pure tensor functions:
+
+* :meth:`TaskEnv._carry_specs`: the entries (besides ``state`` and
+  ``step_count``) a step reads back at the next step, e.g. the waypoint
+  task's ``goal``; and :meth:`TaskEnv._output_specs`, the per-step figures
+  that are observed but not read back (e.g. the pipeline's ``lost``).
+* :meth:`TaskEnv._draw_reset` / :meth:`TaskEnv._draw_step`: every random
+  number a reset / a step needs, drawn eagerly from the env's generators
+  (``self.rng`` for episodes, ``self.noise_rng`` for per-step noise).
+* :meth:`TaskEnv._initial` ``(draws, params) -> dict``: a fresh episode for
+  every element (``state``, the carried entries, ``observation``).
+* :meth:`TaskEnv._transition` ``(carry, action, draws, params, flags) -> dict``:
+  one decision. ``carry`` holds the carried entries with ``step_count``
+  already incremented, ``action`` is sanitised
+  (:func:`~envs.vehicles.base.sanitize_action`). It returns the next
+  carried entries, ``observation``, ``reward``, ``terminated``, ``success``,
+  ``success_position`` (all ``[B, 1]`` where scalar per element) and may
+  return ``truncated`` (default: ``step_count >= max_steps`` and not
+  terminated).
+
+The base turns these into TorchRL's ``_reset``/``_step`` and overrides
+``step_and_maybe_reset`` with a masked auto-reset: the finished elements'
+entries are replaced by fresh ones with one ``where`` per entry, computed out
+of place, so the step data a collector holds is never rewritten.
+
+``compile=True`` (TorchRL's constructor keyword of every env, which calls
+:meth:`TaskEnv.compile`) runs the step, the reset and the reset merge each as
+one ``torch.compile`` graph of plain tensors (``dynamic=False``: one compile
+per batch shape, seconds for the 4-DOF model, about a minute for the 6-DOF
+model), while the TensorDict plumbing around them stays eager. This replaces
+TorchRL's default, which traces the whole ``step_and_maybe_reset`` with its
+TensorDict operations; the compiled graphs also serve the ``_step`` and
+``_reset`` that a :class:`~torchrl.envs.TransformedEnv` calls.
+
+Physical parameters are the env's, not the tensordict's: ``env.params`` (a
+TensorDict of ``batch_size``, one set per element) is read by every step;
+an in-place edit changes that element's physics from the next step on.
+Domain randomisation (``randomise``) and random currents (``current_max``)
+redraw them in place at each element's reset.
+
+Memory layout: every per-element tensor the env makes (``state``, ``goal``,
+``observation``, ``env.params``, ...) has the usual batch-first shape
+``[B, k]`` but batch-innermost memory (strides ``(1, B)``, as
+:func:`~envs.vehicles.base.batch_inner` makes): one component of the whole
+batch, ``x[:, i]``, is a contiguous row, so the elementwise physics
+vectorises (strided columns measured several times slower on CPU, eager and
+compiled). Shapes and values are unaffected; use ``.reshape``, not
+``.view``, to flatten them.
+
+Seeds: ``set_seed(s)`` seeds two ``torch.Generator`` streams, episode draws
+(``rng``) and per-step noise (``noise_rng``, drawn for the whole batch every
+step so that every controller evaluated on the same seed meets the same
+noise at the same step of its first episode, however other elements end).
+``set_seed(None)`` seeds them from the operating system's entropy (not
+reproducible). :meth:`TaskEnv.rng_state` captures both and the parameters.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import ClassVar
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from ..checks import check_range
+from ..vehicles.base import VehicleModel, batch_inner, sanitize_action
+
+__all__ = ["TaskEnv", "RANDOMISED", "done_spec"]
+
+#: physical parameters scaled by the domain randomisation, per model
+RANDOMISED = {"bluerov2_6dof": ("mass", "linear_damping", "quadratic_damping", "thrust_scale"),
+              "bluerov2_4dof": ("lin", "quad", "gain")}
+
+_DONE_KEYS = ("done", "terminated", "truncated")
+
+
+def done_spec(batch_size, device) -> Composite:
+    """``done``, ``terminated``, ``truncated``: boolean ``[*B, 1]`` each."""
+    return Composite({k: Categorical(2, shape=(*batch_size, 1), dtype=torch.bool, device=device) for k in _DONE_KEYS},
+                     shape=batch_size, device=device)
+
+
+def _fresh_seed() -> int:
+    return int.from_bytes(os.urandom(8), "little") % (2**63)
+
+
+def _noise_seed(seed: int) -> int:
+    # the per-step noise stream: a fixed odd-multiplier mix of the episode seed
+    return (int(seed) * 0x9E3779B1 + 0x632BE5AB) % (2**63)
+
+
+class TaskEnv(EnvBase):
+    """Base of the task envs (module docstring gives the contract).
+
+    Args:
+        model: the vehicle model (its ``default_params`` give ``env.params``).
+        batch_size: vehicles stepped together; ``[B]`` unless the task allows more dims.
+        device: torch device (CPU or CUDA).
+        dtype: float32 (default) or float64.
+        params: physical parameters, a TensorDict of ``batch_size`` with every key of the
+            model's defaults; default the model's.
+        randomise: relative range U(1 ± randomise) of the :data:`RANDOMISED` parameters,
+            redrawn at every reset (0: off).
+        current_max: north and east ocean current U(±current_max) m/s redrawn at every reset
+            (models with a ``current`` parameter; 0: the model's own).
+
+    TorchRL's ``compile=`` constructor keyword (True or a dict of
+    ``torch.compile`` options) compiles the pure parts (:meth:`compile`).
+    """
+
+    batch_locked = True
+    #: False for tasks whose step runs host code (rendering, numpy filters): ``compile=True`` is refused
+    compilable: ClassVar[bool] = True
+    #: batch shapes with more than one dimension allowed
+    multi_dim_batch: ClassVar[bool] = False
+
+    def __init__(self, model: VehicleModel, batch_size=(1,), device=None, *, dtype: torch.dtype = torch.float32,
+                 params: TensorDictBase | None = None, randomise: float = 0.0, current_max: float = 0.0):
+        batch_size = torch.Size(batch_size)
+        if self.multi_dim_batch:
+            if len(batch_size) == 0 or any(b < 1 for b in batch_size):
+                raise ValueError(f"batch_size must be a non-empty shape of positive sizes, got {list(batch_size)}")
+        elif len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        super().__init__(device=device, batch_size=batch_size)
+        self.model, self.dtype_ = model, dtype
+        self.randomise = float(check_range("randomise", randomise, 0.0, 0.5))
+        self.current_max = float(check_range("current_max", current_max, 0.0, 2.0))
+        default = model.default_params(batch_size, device=self.device, dtype=dtype)
+        if params is None:
+            params = default
+        else:
+            if not isinstance(params, TensorDictBase):
+                raise ValueError(f"params must be a TensorDict of batch_size {list(batch_size)}, got {type(params).__name__}")
+            if tuple(params.batch_size) != tuple(batch_size):
+                raise ValueError(f"params batch_size {list(params.batch_size)} != env batch_size {list(batch_size)}")
+            missing = set(default.keys()) - set(params.keys())
+            if missing:
+                raise ValueError(f"params lack {sorted(missing)} for model {model.name}")
+            params = params.to(self.device)
+        params = params.apply(batch_inner)  # a copy, batch innermost (see "Memory layout")
+        self.base_params = params  # what randomisation scales; never written
+        self.params = params.clone()
+        self.rng = self.noise_rng = None
+
+    def _ready(self, seed: int | None) -> None:
+        """Build the specs and seed the streams; a task calls this at the end of its ``__init__``."""
+        check_range("max_steps", getattr(self, "max_steps", None), 1, 10_000_000, integer=True)
+        self.max_steps = int(self.max_steps)
+        self._make_specs()
+        B = self.batch_size
+        self._carry_keys = ("state", "step_count", *self._carry_specs(), *self._reads)
+        self._bool_keys = tuple(k for k, spec in self.observation_spec.items() if spec.dtype == torch.bool) + _DONE_KEYS
+        self.eager()
+        self._mask_shape = tuple(B)
+        self.set_seed(seed)
+
+    def compile(self, *, warmup: int | None = None, **kwargs) -> "TaskEnv":
+        """Compile the step, the reset and the auto-reset merge (pure tensor functions); return ``self``.
+
+        ``kwargs`` go to ``torch.compile`` (default ``dynamic=False``). ``warmup``
+        is accepted for TorchRL's signature and has no effect: the first call of
+        each graph compiles it. :meth:`eager` undoes it.
+        """
+        if not self.compilable or self.host_hooks:
+            raise ValueError(f"{type(self).__name__} runs host code in its step (rendering, numpy filters): "
+                             "compile is not available")
+        kwargs.setdefault("dynamic", False)
+        self._step_fn = torch.compile(self._step_pure, **kwargs)
+        self._reset_fn = torch.compile(self._reset_pure, **kwargs)
+        self._merge_fn = torch.compile(self._merge_pure, **kwargs)
+        self._fused_fn = torch.compile(self._fused_pure, **kwargs)
+        self.compiled = True
+        return self
+
+    def eager(self) -> "TaskEnv":
+        """Run the pure parts eagerly again (the default); return ``self``."""
+        self._step_fn, self._reset_fn, self._merge_fn = self._step_pure, self._reset_pure, self._merge_pure
+        self._fused_fn = self._fused_pure
+        self.compiled = False
+        return self
+
+    # ------------------------------------------------------------------ params
+    @property
+    def params(self) -> TensorDictBase:
+        """Per-element physical parameters (read by every step; edit in place, or assign a new TensorDict)."""
+        return self._params
+
+    @params.setter
+    def params(self, value: TensorDictBase) -> None:
+        if tuple(value.batch_size) != tuple(self.batch_size):
+            raise ValueError(f"params batch_size {list(value.batch_size)} != env batch_size {list(self.batch_size)}")
+        self._params = value
+        self._param_dict = {k: v for k, v in value.items()}  # plain tensors for the pure functions
+
+    # ------------------------------------------------------------------ specs
+    @property
+    def observation_dim(self) -> int:
+        raise NotImplementedError
+
+    def _unbounded(self, *shape, dtype=None) -> Unbounded:
+        return Unbounded(shape=(*self.batch_size, *shape), device=self.device, dtype=dtype or self.dtype_)
+
+    def _flag(self) -> Unbounded:
+        return Unbounded(shape=(*self.batch_size, 1), device=self.device, dtype=torch.bool)
+
+    def _carry_specs(self) -> dict:
+        """Entries (besides ``state``, ``step_count``) the next step reads back: name -> fresh spec."""
+        return {}
+
+    def _output_specs(self) -> dict:
+        """Observed per-step entries that are not carried (besides observation, success, success_position)."""
+        return {}
+
+    #: entries of :meth:`_output_specs` that the next step reads (e.g. the pipeline's ``lost``)
+    _reads: tuple[str, ...] = ()
+
+    def _state_specs(self) -> dict:
+        return dict(state=self._unbounded(self.model.state_dim), **self._carry_specs(),
+                    step_count=Bounded(0, self.max_steps, shape=(*self.batch_size, 1), dtype=torch.int64,
+                                       device=self.device))
+
+    @property
+    def action_dim(self) -> int:
+        return self.model.action_dim
+
+    def _make_specs(self) -> None:
+        B, dev = self.batch_size, self.device
+        self.observation_spec = Composite(observation=self._unbounded(self.observation_dim), success=self._flag(),
+                                          success_position=self._flag(), **self._output_specs(), **self._state_specs(),
+                                          shape=B, device=dev)
+        self.state_spec = Composite(**self._state_specs(), shape=B, device=dev)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*B, self.action_dim), dtype=self.dtype_, device=dev)
+        self.reward_spec = self._unbounded(1)
+        self.done_spec = done_spec(B, dev)
+
+    # ------------------------------------------------------------------ seeds
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = _fresh_seed()
+        elif isinstance(seed, bool) or not isinstance(seed, int):
+            try:
+                seed = int(seed)  # numpy integers
+            except (TypeError, ValueError):
+                raise ValueError(f"seed must be an integer or None, got {seed!r}") from None
+        self.seed = int(seed)
+        self.rng = torch.Generator(device=self.device)
+        self.rng.manual_seed(self.seed % (2**63))
+        self.noise_rng = torch.Generator(device=self.device)
+        self.noise_rng.manual_seed(_noise_seed(self.seed))
+        self._seed_host_streams(self.seed)
+
+    def _seed_host_streams(self, seed: int) -> None:
+        """Seed any host-side (numpy) stream a task keeps; default none."""
+
+    def rng_state(self) -> dict:
+        """Both generator states and the current per-element parameters (exact checkpoint/resume)."""
+        return {"reset": self.rng.get_state(), "noise": self.noise_rng.get_state(), "params": self.params.clone()}
+
+    def set_rng_state(self, state: dict) -> None:
+        self.rng.set_state(state["reset"])
+        if "noise" in state:
+            self.noise_rng.set_state(state["noise"])
+        if "params" in state:
+            self.params.update_(state["params"])
+
+    def _uniform(self, lo, hi, *shape, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``[*B, *shape]`` draws from U(lo, hi) on ``generator`` (default the episode stream ``rng``)."""
+        rand = torch.rand((*self.batch_size, *shape), generator=generator or self.rng, device=self.device, dtype=self.dtype_)
+        return batch_inner(lo + (hi - lo) * rand)
+
+    def _normal(self, *shape, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``[*B, *shape]`` standard-normal draws on ``generator`` (default the per-step stream ``noise_rng``)."""
+        return batch_inner(torch.randn((*self.batch_size, *shape), generator=generator or self.noise_rng,
+                                       device=self.device, dtype=self.dtype_))
+
+    # ------------------------------------------------------------ task hooks
+    def _draw_reset(self) -> dict:
+        """Random numbers of a reset of every element (from ``self.rng``); default none."""
+        return {}
+
+    def _draw_step(self) -> dict:
+        """Random numbers of one step (from ``self.noise_rng``): the model's dynamics noise by default."""
+        return {"noise": self._normal(self.model.noise_dim)} if self.model.noise_dim else {}
+
+    def _initial(self, draws: dict, params: dict) -> dict:
+        raise NotImplementedError
+
+    def _transition(self, carry: dict, action: torch.Tensor, draws: dict, params: dict, flags: tuple) -> dict:
+        raise NotImplementedError
+
+    def _on_reset(self, mask: torch.Tensor | None) -> None:
+        """Host-side work before a reset of the elements in ``mask [B]`` (None: all): redraw parameters."""
+        if not (self.randomise or (self.current_max and "current" in self.params.keys())):
+            return
+        B = self.batch_size[0]
+        mask = torch.ones(B, dtype=torch.bool, device=self.device) if mask is None else mask
+        fresh = self.base_params.clone()
+        if self.randomise:
+            for k in RANDOMISED.get(self.model.name, ()):
+                v = fresh[k]
+                fresh[k] = v * self._uniform(1 - self.randomise, 1 + self.randomise, *v.shape[1:])
+        if self.current_max and "current" in fresh.keys():
+            fresh["current"] = torch.cat((self._uniform(-self.current_max, self.current_max, 2),
+                                          fresh["current"].new_zeros(B, 1)), -1)
+        for k, new in fresh.items():
+            old = self.params[k]
+            old.copy_(torch.where(mask.reshape(-1, *([1] * (new.dim() - 1))), new, old))
+
+    #: True where a task post-processes steps on the host (:meth:`_after_step`, :meth:`_after_reset`)
+    host_hooks: bool = False
+
+    def _after_step(self, carry: dict, out: dict) -> dict:
+        return out
+
+    def _after_reset(self, out: dict, mask: torch.Tensor | None) -> dict:
+        return out
+
+    # ------------------------------------------------------------ pure parts
+    def _step_pure(self, carry: dict, action: torch.Tensor, draws: dict, params: dict, flags: tuple) -> dict:
+        step_count = carry["step_count"] + 1
+        out = self._transition({**carry, "step_count": step_count}, sanitize_action(action), draws, params, flags)
+        terminated = out["terminated"]
+        if "truncated" not in out:
+            out["truncated"] = (step_count >= self.max_steps) & ~terminated
+        out["step_count"] = step_count
+        out["done"] = terminated | out["truncated"]
+        return self._pack(out)
+
+    def _reset_pure(self, draws: dict, params: dict) -> dict:
+        out = self._initial(draws, params)
+        false = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        # every entry its own tensor: TorchRL's partial reset writes with ``where(..., out=...)``
+        out.update(step_count=torch.zeros((*self.batch_size, 1), dtype=torch.int64, device=self.device),
+                   success=false, success_position=false.clone(), done=false.clone(), terminated=false.clone(),
+                   truncated=false.clone())
+        return self._pack(out)
+
+    def _merge_pure(self, prev: dict, draws: dict, params: dict, mask: torch.Tensor) -> dict:
+        fresh = self._reset_pure(draws, params)  # flags packed as floats (see _pack)
+        return {k: torch.where(mask.reshape(*mask.shape, *([1] * (v.dim() - mask.dim()))), fresh[k],
+                               v.to(fresh[k].dtype))
+                for k, v in prev.items()}
+
+    def _fused_pure(self, carry: dict, action, draws: dict, reset_draws: dict, params: dict, flags: tuple):
+        """One step and the fresh episodes of the elements it finished: ``(next entries, next step's input entries)``."""
+        out = self._step_pure(carry, action, draws, params, flags)
+        mask = out["done"].squeeze(-1) != 0
+        return out, self._merge_pure({k: out[k] for k in self._reset_keys()}, reset_draws, params, mask)
+
+    def _pack(self, out: dict) -> dict:
+        # Outputs batch innermost (module docstring), and boolean flags as bytes: torch.compile's CPU
+        # backend writes boolean outputs lane by lane (measured several times slower than a uint8 or
+        # float output); _unpack reinterprets the bytes as booleans outside the graph, without a copy.
+        return {k: batch_inner(v.to(self.dtype_) if v.dtype == torch.bool else v) for k, v in out.items()}
+
+    def _unpack(self, out: dict) -> dict:
+        for k in self._bool_keys:
+            if k in out:
+                out[k] = out[k] != 0
+        return out
+
+    # ------------------------------------------------------------ TorchRL
+    def _check_action(self, action: torch.Tensor) -> None:
+        self.model.check_action(action, self.batch_size)
+
+    def _new_td(self, out: dict) -> TensorDictBase:
+        # every value is a tensor of this env's batch and device, made just above: skip TensorDict's validation
+        return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase, copy_passthrough: bool = True) -> TensorDictBase:
+        action = tensordict.get("action")
+        self._check_action(action)
+        carry = {k: tensordict.get(k) for k in self._carry_keys}
+        out = self._unpack(self._step_fn(carry, batch_inner(action), self._draw_step(), self._param_dict,
+                                         self.model.step_flags(self._param_dict)))
+        if self.host_hooks:
+            out = self._after_step(carry, out)
+        if copy_passthrough:  # a passed-through entry is copied: TorchRL's partial reset writes in place later
+            for k, v in out.items():
+                if v is carry.get(k):
+                    out[k] = v.clone()
+        return self._new_td(out)
+
+    def _reset_mask(self, tensordict: TensorDictBase | None) -> torch.Tensor | None:
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        return None if mask is None else mask.reshape(self._mask_shape)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = self._reset_mask(tensordict)
+        self._on_reset(mask)
+        out = self._unpack(self._reset_fn(self._draw_reset(), self._param_dict))
+        if self.host_hooks:
+            out = self._after_reset(out, mask)
+        return self._new_td(out)
+
+    def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """TorchRL's step-then-partial-reset in one pass: the finished elements' entries replaced out of place.
+
+        The same contract as :meth:`torchrl.envs.EnvBase.step_and_maybe_reset`
+        (``tensordict`` gains ``"next"``; the second tensordict is the next
+        step's input, reset where done), without its generic checks: this env's
+        ``_step`` already returns complete, correctly shaped entries. Inputs
+        TorchRL treats specially (partial steps ``"_step"``, a preset
+        ``"next"``) and tasks with host hooks take TorchRL's own path.
+        """
+        if self.host_hooks or "_step" in tensordict.keys() or "next" in tensordict.keys():
+            return super()._step_and_maybe_reset(tensordict)
+        if tensordict.device != self.device:
+            tensordict = tensordict.to(self.device)
+        self._assert_tensordict_shape(tensordict)
+        if self._reset_on_host():
+            # parameters (or tracks) are redrawn on the host for the finished elements: step, then merge
+            # the merge below replaces entries out of place: passed-through entries need no copy
+            tensordict._set_str("next", self._step(tensordict, copy_passthrough=False), validated=True, inplace=False)
+            tensordict_ = self._step_mdp(tensordict)
+            done = tensordict_.get("done")
+            if done.any():
+                mask = done.reshape(self._mask_shape)
+                self._on_reset(mask)
+                prev = {k: tensordict_.get(k) for k in self._reset_keys()}
+                merged = self._unpack(self._merge_fn(prev, self._draw_reset(), self._param_dict, mask))
+                for k, v in merged.items():
+                    tensordict_._set_str(k, v, validated=True, inplace=False)
+            return tensordict, tensordict_
+        # Everything on the device in one graph: the episode draws are made for the whole batch every step
+        # (also when no element finishes), so this path's episode stream differs from TorchRL's generic
+        # one (which draws only at steps with a reset); each is reproducible from the seed.
+        action = tensordict.get("action")
+        self._check_action(action)
+        carry = {k: tensordict.get(k) for k in self._carry_keys}
+        out, merged = self._fused_fn(carry, batch_inner(action), self._draw_step(), self._draw_reset(), self._param_dict,
+                                     self.model.step_flags(self._param_dict))
+        tensordict._set_str("next", self._new_td(self._unpack(out)), validated=True, inplace=False)
+        tensordict_ = self._step_mdp(tensordict)
+        for k, v in self._unpack(merged).items():
+            tensordict_._set_str(k, v, validated=True, inplace=False)
+        return tensordict, tensordict_
+
+    def _reset_on_host(self) -> bool:
+        """True where a reset has host-side work (parameter redraws, tracks): the fused one-graph path is off."""
+        return bool(self.randomise or self.current_max) or type(self)._on_reset is not TaskEnv._on_reset
+
+    def _reset_keys(self) -> tuple[str, ...]:
+        keys = getattr(self, "_reset_key_cache", None)
+        if keys is None:
+            keys = self._reset_key_cache = (*self.observation_spec.keys(), *_DONE_KEYS)
+        return keys
