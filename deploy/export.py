@@ -142,14 +142,16 @@ def export_run(run_dir: Path, out: Path, onnx: bool = True, check_samples: int =
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+    from policies.tasks import task_entry
     from policies.train import load_run
 
     out = Path(out)
     if out.suffix != ".pt":
         raise PolicyFileError(f"--out must end in .pt (the TorchScript file), got {out}")
     cfg, actor, loc, scale = load_run(Path(run_dir))
-    if cfg.env.task != "waypoint":
-        raise PolicyFileError(f"{run_dir} is a {cfg.env.task!r} run; export (and the MAVLink runner) take waypoint-task policies")
+    refusal = task_entry(cfg.env.task).export_refusal
+    if refusal is not None:
+        raise PolicyFileError(f"{run_dir} is a {cfg.env.task!r} run: {refusal}")
     env = cfg.env.make(1, cfg.seed)
     model = env.model
     net, stochastic = _actor_network(actor)
@@ -322,3 +324,28 @@ def policy_latency(module, obs_dim: int, calls: int = 2000) -> dict:
     times.sort()
     return {"calls": calls, "median_us": round(times[len(times) // 2], 1),
             "p99_us": round(times[min(len(times) - 1, math.ceil(0.99 * len(times)) - 1)], 1)}
+
+
+def evaluate_exported(path: Path, *, episodes: int = 1000, seed: int = 12345, baselines=(), trajectory=None,
+                      **overrides) -> dict:
+    """:func:`policies.evaluate.evaluate_policy` of an exported policy file (.pt or its .json manifest).
+
+    The observation normalisation is inside the file; the env is the manifest's ``env_config``.
+    """
+    from tensordict.nn import TensorDictModule
+
+    from policies.configs import EnvConfig
+    from policies.evaluate import eval_overrides, evaluate_policy, trajectory_options
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    module, manifest = load_policy(path)
+    try:
+        env_cfg = EnvConfig(**manifest["env_config"])
+    except (KeyError, TypeError) as exc:
+        raise PolicyFileError(f"{path}: manifest has no usable env_config ({exc})") from None
+    shapes, baselines = trajectory_options(trajectory, overrides.pop("shapes", None), baselines)
+    env_cfg = dataclasses.replace(env_cfg, **eval_overrides(env_cfg.task, shapes=shapes, **overrides))
+    policy = TensorDictModule(module, in_keys=["observation"], out_keys=["action"])
+    return evaluate_policy(env_cfg.make(episodes, seed), env_cfg, policy, f"{manifest['algo']} (exported {path})",
+                           episodes=episodes, seed=seed, baselines=baselines, trajectory=trajectory)

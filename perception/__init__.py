@@ -6,5 +6,10 @@
 * :mod:`perception.pipeline`: the classical detector: frame -> endpoints in pixels and the vehicle frame.
 * :mod:`perception.estimation`: EKF (filterpy) over IMU, depth, USBL and heading, with gating,
   delayed-fix handling and reset; sensor simulators with stated noise figures.
-* :mod:`perception.bench`: the figures of ``torchsub perception-bench``.
+* :mod:`perception.navigation`: the filter run per vehicle inside a batched env.
+
+The figures of ``torchsub perception-bench`` and the ``perception-demo``
+flight sit in the application layer (:mod:`torchsub.perception_bench`,
+:mod:`torchsub.perception_demo`): they fly the pipeline task's tracks, and
+perception, the lowest layer, imports nothing above it.
 """

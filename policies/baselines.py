@@ -165,3 +165,18 @@ def make_baseline(name: str, model: VehicleModel, task: str | None = None) -> Te
     if task is not None and task not in BASELINE_TASKS[name]:
         raise ValueError(f"baseline {name!r} drives the {' and '.join(BASELINE_TASKS[name])} task(s), not {task!r}")
     return BASELINES[name](model)
+
+
+def make_controller(name: str, env):
+    """A controller for ``env`` by name: a classic baseline, or ``"random"`` / ``"zero"`` actions."""
+    import torch
+    from torchrl.envs.utils import RandomPolicy
+
+    import envs
+
+    if name == "random":
+        return RandomPolicy(env.action_spec)
+    if name == "zero":
+        return lambda td: td.set("action", torch.zeros(env.action_spec.shape, dtype=env.action_spec.dtype, device=env.device))
+    task = next((t for t, cls in envs.TASKS.items() if type(env) is cls), None)
+    return make_baseline(name, env.model, task)

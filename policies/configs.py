@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import tyro
+
+from envs.checks import check_range
 
 __all__ = [
     "EnvConfig", "NetConfig", "OnPolicyConfig", "PPOConfig", "A2CConfig", "OffPolicyConfig", "SACConfig", "TD3Config", "DDPGConfig",
@@ -27,23 +28,7 @@ ALGOS = ("ppo", "a2c", "sac", "td3", "ddpg")
 DEFAULT_FRAMES = {"ppo": 1_000_000, "a2c": 5_000_000, "sac": 1_000_000, "td3": 1_000_000, "ddpg": 1_000_000}
 
 
-def _check(name: str, value, lo=None, hi=None, integer=False):
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if ok and integer:
-        ok = float(value).is_integer()
-    if ok and lo is not None:
-        ok = value >= lo
-    if ok and hi is not None:
-        ok = value <= hi
-    if not ok:
-        rng = f" in [{lo}, {hi}]" if lo is not None or hi is not None else ""
-        raise ValueError(f"{name} must be a finite {'integer' if integer else 'number'}{rng}, got {value!r}")
-
-
-#: EnvConfig options that belong to some tasks only
-_TASK_ONLY = {"track": ("pipeline",), "shapes": ("tracking",), "sensor_noise": ("tracking",),
-              "manoeuvres": ("hydrobatics",), "rate_range": ("hydrobatics",),
-              "current_max": ("tracking", "hydrobatics"), "randomise": ("tracking", "hydrobatics")}
+_check = check_range  # the one option validator (envs.checks)
 
 
 @dataclass(frozen=True)
@@ -111,48 +96,30 @@ class EnvConfig:
             raise ValueError(f"--device {self.device!r} is not a torch device") from None
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"--device {self.device!r}: CUDA is not available on this machine")
-        for name, tasks in _TASK_ONLY.items():  # an option of another task would be silently lost
-            if getattr(self, name) not in (None, 0, 0.0) and self.task not in tasks:
+        from .tasks import TASKS, task_entry
+
+        entry = task_entry(self.task)
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for name in sorted({o for e in TASKS.values() for o in e.options}):  # another task's option would be lost
+            if getattr(self, name) != defaults[name] and name not in entry.options:
+                tasks = [t for t, e in TASKS.items() if name in e.options]
                 raise ValueError(f"--{name.replace('_', '-')} applies to the {' and '.join(tasks)} task{'s' * (len(tasks) > 1)} only")
-        if self.preset != "report_code" and self.task != "waypoint":
-            raise ValueError("--preset applies to the waypoint task only")
         for name in ("track", "shapes", "manoeuvres"):
             value = getattr(self, name)
             if value is not None and not all(part.strip() for part in value.split(",")):
                 raise ValueError(f"--{name} must be comma-separated names, got {value!r}")
         if self.current_max and self.model != "bluerov2_6dof":
             raise ValueError("--current-max needs the 6-DOF model (the 4-DOF model has its identified disturbance instead)")
-        if (self.task == "pipeline") != (self.model == "auv_3dof"):
-            raise ValueError(f"task {self.task!r} with model {self.model!r}: the pipeline task flies auv_3dof (--model auv_3dof), "
-                             "the waypoint task a BlueROV2 model")
-        if self.task == "pipeline":
-            if (self.frame is not None or self.disturbance is not None or self.reward is not None or self.estimate
-                    or self.action_mode is not None):
-                raise ValueError("--frame, --action-mode, --disturbance, --reward and --estimate do not apply to the pipeline task")
-            return envs.make("pipeline", batch_size=[int(batch_size)], device=self.device, seed=seed,
-                             track=(self.track or "analysis").split(","))
-        if self.task == "hydrobatics":
-            if self.model != "bluerov2_6dof":
-                raise ValueError("the hydrobatics task flies the Heavy BlueROV2: --model bluerov2_6dof")
-            if self.estimate or self.reward is not None:
-                raise ValueError("--estimate and --reward do not apply to the hydrobatics task")
-            return envs.make("hydrobatics", model=self.model, batch_size=[int(batch_size)], device=self.device, seed=seed,
-                             current_max=self.current_max, randomise=self.randomise,
-                             **({"manoeuvres": self.manoeuvres.split(",")} if self.manoeuvres else {}),
-                             **({"rate_range": tuple(self.rate_range)} if self.rate_range is not None else {}),
-                             **self.model_options())
-        if self.task == "tracking":
-            if self.estimate or self.reward is not None:
-                raise ValueError("--estimate and --reward do not apply to the tracking task")
-            return envs.make("tracking", model=self.model, batch_size=[int(batch_size)], device=self.device, seed=seed,
-                             shapes=(self.shapes or "line").split(","), current_max=self.current_max,
-                             sensor_noise=self.sensor_noise,
-                             randomise=self.randomise, **self.model_options())
-        extra = {"estimate": True} if self.estimate else {}
-        return envs.make(
-            self.task, model=self.model, batch_size=[int(batch_size)], device=self.device,
-            preset=self.preset, reward=self.reward, seed=seed, **self.model_options(), **extra,
-        )
+        if entry.own_model is not None or self.model == "auv_3dof":
+            if self.model != entry.own_model:
+                raise ValueError(f"task {self.task!r} with model {self.model!r}: the pipeline task flies auv_3dof "
+                                 "(--model auv_3dof), the other tasks a BlueROV2 model")
+            if self.frame is not None or self.disturbance is not None or self.action_mode is not None:
+                raise ValueError(f"--frame, --action-mode and --disturbance do not apply to the {self.task} task")
+        if self.task == "hydrobatics" and self.model != "bluerov2_6dof":
+            raise ValueError("the hydrobatics task flies the Heavy BlueROV2: --model bluerov2_6dof")
+        return envs.make(self.task, model=self.model, batch_size=[int(batch_size)], device=self.device, seed=seed,
+                         **entry.env_options(self), **self.model_options())
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,8 @@ import time
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["run_episodes", "episode_metrics", "evaluate", "tracking_metrics", "hydrobatics_metrics"]
+__all__ = ["run_episodes", "episode_metrics", "evaluate", "tracking_metrics", "hydrobatics_metrics", "evaluate_run",
+           "evaluate_policy", "eval_overrides"]
 
 
 @torch.no_grad()
@@ -164,3 +165,105 @@ def hydrobatics_metrics(rollout: TensorDictBase, env) -> dict:
             "reference_s": round(float(reference[sel].mean()), 2),
         }
     return out
+
+
+def eval_overrides(task: str, **values) -> dict:
+    """The EnvConfig overrides of an evaluation, checked against the task's entry (None: not given).
+
+    ``rate`` (hydrobatics: fix the reference's peak rate, rad/s) becomes ``rate_range``.
+    """
+    from .tasks import task_entry
+
+    entry = task_entry(task)
+    rate = values.pop("rate", None)
+    if rate is not None:
+        if not (isinstance(rate, (int, float)) and not isinstance(rate, bool) and rate > 0):
+            raise ValueError(f"--rate must be a positive rate in rad/s, got {rate!r}")
+        values["rate_range"] = (float(rate), float(rate))
+    out = {k: v for k, v in values.items() if v is not None and v is not False}
+    for name in out:
+        if name not in entry.eval_options:
+            flag = "--rate" if name == "rate_range" else f"--{name.replace('_', '-')}"
+            users = [t for t, e in _entries().items() if name in e.eval_options]
+            raise ValueError(f"{flag} applies to {' and '.join(users)} runs, not {task!r} runs")
+    return out
+
+
+def _entries():
+    from .tasks import TASKS
+
+    return TASKS
+
+
+def evaluate_policy(env, env_cfg, policy, label: str, *, episodes: int, seed: int, baselines=(),
+                    trajectory: str | None = None) -> dict:
+    """Deterministic evaluation of ``policy`` on ``env`` (one episode per element), baselines on the same episodes.
+
+    ``env_cfg`` (an :class:`~policies.configs.EnvConfig`) builds each baseline's env with the same seed, so
+    every controller meets the same goals and disturbances. With ``trajectory`` (tracking) the result is
+    ``{"trajectory", "controllers": {policy, los, report_pid, ...}}``.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from .baselines import make_controller
+    from .tasks import task_entry
+
+    entry = task_entry(env_cfg.task)
+    for name in baselines:
+        if name not in entry.baselines:
+            raise ValueError(f"baseline {name!r} does not drive the {env_cfg.task} task (it takes {list(entry.baselines)})")
+    start = time.perf_counter()
+
+    def metrics(e, pol):
+        rollout = run_episodes(e, pol)
+        out = episode_metrics(rollout)
+        if entry.metrics is not None:
+            out.update({k: v for k, v in entry.metrics(rollout, getattr(e, "base_env", e)).items() if k not in out})
+        return out
+
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        result = metrics(env, policy)
+    result.update(policy=label, deterministic=True, model=env_cfg.model, preset=env_cfg.preset, seed=seed,
+                  observation="filtered estimate" if env_cfg.estimate else "true state",
+                  wall_time_s=round(time.perf_counter() - start, 3))
+    if baselines:
+        result["baselines"] = {}
+        if env_cfg.estimate:
+            result["baselines_observe"] = "true state (the classic baselines read the state, not the observation)"
+        for name in baselines:
+            benv = env_cfg.make(episodes, seed)  # same seed: same goals and disturbance draws
+            result["baselines"][name] = metrics(benv, make_controller(name, benv))
+    if trajectory is not None:
+        result = {"trajectory": trajectory, "episodes": episodes, "seed": seed, "model": env_cfg.model,
+                  "current_max": env_cfg.current_max, "randomise": env_cfg.randomise,
+                  "controllers": {"policy": {k: v for k, v in result.items() if k != "baselines"}, **result["baselines"]}}
+    return result
+
+
+def trajectory_options(trajectory: str | None, shapes: str | None, baselines: tuple) -> tuple:
+    """``(shapes, baselines)`` of an evaluation: ``trajectory`` (one tracking shape) adds the LOS and PID trackers."""
+    if trajectory is None:
+        return shapes, tuple(baselines)
+    if shapes is not None:
+        raise ValueError("give --trajectory or --shapes, not both")
+    return trajectory, tuple(dict.fromkeys((*baselines, "los", "report_pid")))
+
+
+def evaluate_run(run, *, episodes: int = 1000, seed: int = 12345, baselines=(), trajectory: str | None = None,
+                 **overrides) -> dict:
+    """:func:`evaluate_policy` of a run directory written by ``torchsub train`` (overrides: :func:`eval_overrides`)."""
+    import dataclasses
+
+    from .train import build_env, load_run
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    cfg, policy, loc, scale = load_run(run)
+    shapes, baselines = trajectory_options(trajectory, overrides.pop("shapes", None), baselines)
+    if trajectory is not None and cfg.env.task != "tracking":
+        raise ValueError("--trajectory applies to tracking runs (torchsub train tracking)")
+    changes = eval_overrides(cfg.env.task, shapes=shapes, **overrides)
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, **changes))
+    env = build_env(cfg, episodes, seed, loc, scale, train=False)
+    return evaluate_policy(env, cfg.env, policy, f"{cfg.algo} ({run})", episodes=episodes, seed=seed,
+                           baselines=baselines, trajectory=trajectory)

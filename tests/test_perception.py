@@ -95,7 +95,7 @@ def test_black_and_saturated_frames_are_none_not_errors():
 
 
 def test_perception_demo_writes_strip_video_and_plot(tmp_path):
-    from perception.demo import estimate_plot, flight_strip
+    from torchsub.perception_demo import estimate_plot, flight_strip
 
     r = flight_strip(tmp_path, decisions=5, every=2)
     assert r["frames"] == 5 and r["detected"] >= 4

@@ -51,21 +51,6 @@ def envs_cmd() -> None:
     }, indent=2))
 
 
-def _baseline_policy(name: str, env):
-    import torch
-    from torchrl.envs.utils import RandomPolicy
-
-    import envs
-    from policies import make_baseline
-
-    if name == "random":
-        return RandomPolicy(env.action_spec)
-    if name == "zero":
-        return lambda td: td.set("action", torch.zeros(env.action_spec.shape, dtype=env.action_spec.dtype, device=env.device))
-    task = next((t for t, cls in envs.TASKS.items() if type(env) is cls), None)
-    return make_baseline(name, env.model, task)
-
-
 def rollout_cmd(
     env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = EnvConfig(),
     controller: Literal["report_pid", "random", "zero"] = "report_pid",
@@ -86,6 +71,7 @@ def rollout_cmd(
     """
     import torch
 
+    from policies import make_controller
     from policies.evaluate import episode_metrics, run_episodes
 
     _threads(threads)
@@ -94,7 +80,7 @@ def rollout_cmd(
     start = time.perf_counter()
     e = env.make(episodes, seed)
     torch.manual_seed(seed)
-    rollout = run_episodes(e, _baseline_policy(controller, e))
+    rollout = run_episodes(e, make_controller(controller, e))
     metrics = episode_metrics(rollout)
     metrics.update(controller=controller, task=env.task, model=env.model, preset=env.preset,
                    reward=e.reward_name, seed=seed, wall_time_s=round(time.perf_counter() - start, 3))
@@ -173,79 +159,19 @@ def eval_cmd(
         json_output: print one JSON object (otherwise a short summary).
         threads: torch CPU threads.
     """
-    import dataclasses
-
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from policies.evaluate import episode_metrics, run_episodes
-    from policies.train import build_env, load_run
-
     _threads(threads)
-    if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {episodes}")
-    start = time.perf_counter()
-    if trajectory is not None:
-        if shapes is not None:
-            raise ValueError("give --trajectory or --shapes, not both")
-        shapes, baselines = trajectory, tuple(dict.fromkeys((*baselines, "los", "report_pid")))
-    if rate is not None:
-        if not (isinstance(rate, (int, float)) and rate > 0):
-            raise ValueError(f"--rate must be a positive rate in rad/s, got {rate!r}")
-        rate = (float(rate), float(rate))
-    overrides = {k: v for k, v in (("preset", preset), ("estimate", estimate or None), ("shapes", shapes),
-                                   ("manoeuvres", manoeuvres), ("rate_range", rate), ("current_max", current_max),
-                                   ("sensor_noise", sensor_noise))
-                 if v is not None}
-    if run.is_file():  # an exported policy: normalisation is inside it, the env is the manifest's
-        env_cfg, policy, manifest = _exported_policy(run)
-        if rate is not None and env_cfg.task != "hydrobatics":
-            raise ValueError("--rate applies to hydrobatics runs (torchsub train hydrobatics)")
-        env_cfg = dataclasses.replace(env_cfg, **overrides)
-        env = env_cfg.make(episodes, seed)
-        label = f"{manifest['algo']} (exported {run})"
+    options = dict(episodes=episodes, seed=seed, baselines=baselines, trajectory=trajectory, preset=preset,
+                   estimate=estimate, shapes=shapes, manoeuvres=manoeuvres, rate=rate, current_max=current_max,
+                   sensor_noise=sensor_noise)
+    if run.is_file():  # an exported policy
+        from deploy.export import evaluate_exported
+
+        result = evaluate_exported(run, **options)
     else:
-        cfg, policy, loc, scale = load_run(run)
-        if rate is not None and cfg.env.task != "hydrobatics":
-            raise ValueError("--rate applies to hydrobatics runs (torchsub train hydrobatics)")
-        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, **overrides))
-        env_cfg = cfg.env
-        env = build_env(cfg, episodes, seed, loc, scale, train=False)
-        label = f"{cfg.algo} ({run})"
-    def metrics(e, pol):
-        rollout = run_episodes(e, pol)
-        out = episode_metrics(rollout)
-        if env_cfg.task == "tracking":  # completion and cross-track figures too
-            from policies.evaluate import tracking_metrics
+        from policies.evaluate import evaluate_run
 
-            base = getattr(e, "base_env", e)
-            track = tracking_metrics(rollout, base.ref_len, base.model.dt)
-            track.pop("per_episode")
-            out.update({k: v for k, v in track.items() if k not in out})
-        if env_cfg.task == "hydrobatics":  # per-manoeuvre revolution, level, drift and time figures
-            from policies.evaluate import hydrobatics_metrics
-
-            out["manoeuvres"] = hydrobatics_metrics(rollout, getattr(e, "base_env", e))
-        return out
-
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        result = metrics(env, policy)
-    result.update(policy=label, deterministic=True, model=env_cfg.model, preset=env_cfg.preset, seed=seed,
-                  observation="filtered estimate" if env_cfg.estimate else "true state",
-                  wall_time_s=round(time.perf_counter() - start, 3))
-    if baselines:
-        result["baselines"] = {}
-        if env_cfg.estimate:
-            result["baselines_observe"] = "true state (the classic baselines read the state, not the observation)"
-        for name in baselines:
-            benv = env_cfg.make(episodes, seed)  # same seed: same goals and disturbance draws
-            result["baselines"][name] = metrics(benv, _baseline_policy(name, benv))
-    if trajectory is not None:
-        if env_cfg.task != "tracking":
-            raise ValueError("--trajectory applies to tracking runs (torchsub train tracking)")
-        result = {"trajectory": trajectory, "episodes": episodes, "seed": seed, "model": env_cfg.model,
-                  "current_max": env_cfg.current_max, "randomise": env_cfg.randomise,
-                  "controllers": {"policy": {k: v for k, v in result.items() if k != "baselines"}, **result["baselines"]}}
-        json_output = True
+        result = evaluate_run(run, **options)
+    json_output = json_output or trajectory is not None
     if json_output:
         print(json.dumps(result, indent=2))
     else:
@@ -254,20 +180,6 @@ def eval_cmd(
             print(f"{name:>10}: success {m['success_rate']:.1%} (position only {m['success_rate_position_only']:.1%}), "
                   f"return {m['mean_return']:.1f} ± {m['std_return']:.1f}, length {m['mean_length']:.2f} ± {m['std_length']:.2f}"
                   f" over {m['episodes']} episodes")
-
-
-def _exported_policy(path: Path):
-    """(EnvConfig, TensorDictModule, manifest) of an exported policy file."""
-    from tensordict.nn import TensorDictModule
-
-    from deploy.export import load_policy
-
-    module, manifest = load_policy(path)
-    try:
-        env_cfg = EnvConfig(**manifest["env_config"])
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: manifest has no usable env_config ({exc})") from None
-    return env_cfg, TensorDictModule(module, in_keys=["observation"], out_keys=["action"]), manifest
 
 
 def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12345) -> None:
@@ -279,11 +191,6 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
         seed: env seed of those episodes.
     """
     import torch
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from policies.evaluate import run_episodes
-    from policies.plots import plot_learning_curve, plot_waypoint_trajectories
-    from policies.train import build_env, load_run, read_progress
 
     torch.set_num_threads(1)
     if run.is_file():  # a flight log written by `torchsub deploy --log`
@@ -291,110 +198,9 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
 
         print(json.dumps({"flight": str(plot_flight_log(run))}, indent=2))
         return
-    if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {episodes}")
-    cfg, actor, loc, scale = load_run(run)
-    if cfg.env.task == "tracking":
-        print(json.dumps(_plot_tracking_run(run, cfg, actor, loc, scale, seed), indent=2))
-        return
-    if cfg.env.task == "hydrobatics":
-        print(json.dumps(_plot_hydrobatics_run(run, cfg, actor, loc, scale, seed), indent=2))
-        return
-    if cfg.env.task != "waypoint":  # pipeline runs: the learning curve here, their paths in `torchsub paper`
-        rows = read_progress(run / "progress.csv")
-        if not rows:
-            raise ValueError(f"{run} has no progress.csv to plot")
-        print(json.dumps({"learning_curve": str(plot_learning_curve(rows, run / "learning_curve.png",
-                                                                     title=f"{cfg.algo} on {cfg.env.task}"))}, indent=2))
-        return
-    env = build_env(cfg, episodes, seed, loc, scale, train=False)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = run_episodes(env, actor)
-    paths = {"trajectories": str(plot_waypoint_trajectories(rollout, env.base_env.model, run / "trajectories.png",
-                                                            max_episodes=episodes, title=f"{cfg.algo} on {cfg.env.model} ({cfg.env.preset})"))}
-    rows = read_progress(run / "progress.csv")
-    if rows:
-        paths["learning_curve"] = str(plot_learning_curve(rows, run / "learning_curve.png", title=f"{cfg.algo} on {cfg.env.model} ({cfg.env.preset})"))
-    print(json.dumps(paths, indent=2))
+    from policies.reports import plot_run
 
-
-def _one_episode(cfg, controller: str, seed: int, actor, loc, scale):
-    """One deterministic episode of ``controller`` ('policy' or a baseline name) on ``cfg``'s env: ``(rollout, base env, length)``."""
-    import torch
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from policies.evaluate import run_episodes
-    from policies.train import build_env
-
-    if controller == "policy":
-        env = build_env(cfg, 1, seed, loc, scale, train=False)
-        base, pol = env.base_env, actor
-    else:
-        env = base = cfg.env.make(1, seed)
-        pol = _baseline_policy(controller, env)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        r = run_episodes(env, pol)
-    done = r["next", "done"][0, :, 0]
-    end = int(done.float().argmax()) + 1 if bool(done.any()) else done.shape[0]
-    return r, base, end
-
-
-def _plot_tracking_run(run: Path, cfg, actor, loc, scale, seed: int) -> dict:
-    """One episode per shape for the policy and both classic trackers -> tracking.png (+ the learning curve)."""
-    import dataclasses
-
-    import torch
-
-    from policies.plots import plot_learning_curve, plot_tracking
-    from policies.train import read_progress
-
-    shapes = {}
-    for shape in ("line", "square", "lemniscate", "helix"):
-        c = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, shapes=shape))
-        paths = {}
-        for name in ("policy", "los", "report_pid"):
-            r, base, end = _one_episode(c, name, seed, actor, loc, scale)
-            states = torch.cat((r["state"][0, :1], r["next", "state"][0, :end]))
-            paths[name] = base.model.navigation(states)["position_ned"].numpy()
-        ref = base.ref_ned[0, : int(base.ref_len[0])].numpy()
-        shapes[shape] = {"reference": ref, "paths": paths}
-    out = {"tracking": str(plot_tracking(shapes, run / "tracking.png", title=f"{cfg.algo} tracking on {cfg.env.model}"
-                                         f" (current ±{cfg.env.current_max} m/s, ±{cfg.env.randomise:.0%} parameters)"))}
-    rows = read_progress(run / "progress.csv")
-    if rows:
-        out["learning_curve"] = str(plot_learning_curve(rows, run / "learning_curve.png", title=f"{cfg.algo} tracking"))
-    return out
-
-
-def _plot_hydrobatics_run(run: Path, cfg, actor, loc, scale, seed: int) -> dict:
-    """One episode per manoeuvre for the policy and the attitude PD (pilot axes only) -> hydrobatics.png."""
-    import dataclasses
-
-    from envs.gnc import quat_to_rotmat
-    from policies.plots import plot_hydrobatics, plot_learning_curve
-    from policies.train import read_progress
-
-    names = (cfg.env.manoeuvres or "roll,yaw").split(",")
-    controllers = ["policy"] + (["attitude_pd"] if (cfg.env.action_mode or "pilot") == "pilot" else [])
-    panels = {}
-    for name in names:
-        c = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, manoeuvres=name))
-        panels[name] = {}
-        for ctrl in controllers:
-            r, base, end = _one_episode(c, ctrl, seed, actor, loc, scale)
-            nxt = r["next"][0, :end]
-            t = (nxt["step_count"][:, 0].double() * base.model.dt)
-            theta, _ = base.reference(t.to(base.dtype_), r["rate"][0, :end, 0])
-            panels[name][ctrl] = {"t": t.numpy(), "twist": nxt["twist"][:, 0].numpy(), "reference": theta.numpy(),
-                                  "tilt": nxt["tilt"][:, 0].numpy(), "attitude_error": nxt["attitude_error"][:, 0].numpy(),
-                                  "drift": nxt["drift"][:, 0].numpy(), "rotmat": quat_to_rotmat(nxt["state"][:, 3:7]).numpy()}
-    out = {"hydrobatics": str(plot_hydrobatics(panels, run / "hydrobatics.png", title=f"{cfg.algo} hydrobatics, Heavy BlueROV2 "
-                                               f"({cfg.env.action_mode or 'pilot'} actions, current ±{cfg.env.current_max} m/s, "
-                                               f"±{cfg.env.randomise:.0%} parameters)"))}
-    rows = read_progress(run / "progress.csv")
-    if rows:
-        out["learning_curve"] = str(plot_learning_curve(rows, run / "learning_curve.png", title=f"{cfg.algo} hydrobatics"))
-    return out
+    print(json.dumps(plot_run(run, episodes=episodes, seed=seed), indent=2))
 
 
 def export_cmd(run: tyro.conf.Positional[Path], out: Path, onnx: bool = True, threads: int = 1) -> None:
@@ -643,7 +449,7 @@ def perception_bench_cmd(frames: int = 20, seconds: float = 600.0, seed: int = 0
     """
     import numpy as np
 
-    from perception.bench import detector_bench, estimator_bench
+    from torchsub.perception_bench import detector_bench, estimator_bench
 
     if frames < 1 or seconds < 60:
         raise ValueError(f"--frames must be >= 1 and --seconds >= 60, got {frames}, {seconds}")
@@ -686,7 +492,7 @@ def perception_demo_cmd(out: Path, water: Literal["clear", "coastal_3C", "coasta
         decisions: flight length (1 s decisions of the paper's AUV, flown by the heuristic supervisor).
         seed: seed of the rendering noise and the sensors.
     """
-    from perception.demo import estimate_plot, flight_strip
+    from torchsub.perception_demo import estimate_plot, flight_strip
 
     if decisions < 1:
         raise ValueError(f"--decisions must be >= 1, got {decisions}")

@@ -17,9 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import PinholeCamera
-from .pipeline import detect
-from .render import render, visible_endpoints
+from perception.camera import PinholeCamera
+from perception.pipeline import detect
+from perception.render import render, visible_endpoints
 
 __all__ = ["flight_strip", "estimate_plot"]
 

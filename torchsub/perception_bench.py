@@ -22,10 +22,10 @@ import numpy as np
 
 from envs.tasks.pipeline import TRACKS
 
-from .camera import PinholeCamera
-from .estimation import lawnmower, run_estimator, simulate_sensors
-from .pipeline import detect
-from .render import WATER, render, visible_endpoints
+from perception.camera import PinholeCamera
+from perception.estimation import lawnmower, run_estimator, simulate_sensors
+from perception.pipeline import detect
+from perception.render import WATER, render, visible_endpoints
 
 __all__ = ["detector_bench", "estimator_bench", "random_view"]
 
