@@ -17,10 +17,10 @@ the median of ``--repeats`` measurements (``*_runs`` lists them all):
   ratio. Compile time is excluded and reported as ``compile_s``.
 
 Alongside, in the same run, ``report_style_loop``: one vehicle in numpy doing
-the per-step work of the report's Gymnasium env (SPEC B1 dynamics, a fresh
+the per-step work of the report's Gymnasium env (docs/spec.md §B1 dynamics, a fresh
 ``scipy.stats.multivariate_normal(...).rvs()`` draw every step, a dict
 observation, Python bookkeeping for reward and termination). It is written
-here from the SPEC's equations to reproduce that cost, not copied.
+here from the equations of docs/spec.md §B1 to reproduce that cost, not copied.
 """
 
 from __future__ import annotations

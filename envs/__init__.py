@@ -2,9 +2,16 @@
 
 ``envs.make(task, model=..., batch_size=[B], device=..., **overrides)`` builds a
 TorchRL env; ``envs.list_tasks()`` / ``envs.list_models()`` list the registry.
-Gymnasium ids are registered by importing :mod:`envs.gym`.
+Importing :mod:`envs` registers the Gymnasium ids of :mod:`envs.gym`, so
+``import envs`` then ``gym.make("torchsub/Waypoint-BlueROV2-4DOF-v0")`` works,
+and so does ``gym.make("envs:torchsub/Waypoint-BlueROV2-4DOF-v0")`` with no
+import of ours (Gymnasium imports the module named before the colon).
+Gymnasium 1.x has no entry-point plugin loading (the ``gymnasium.envs``
+group of Gymnasium 0.2x was removed in 1.0), so nothing registers the ids
+before one of these imports.
 """
 
+from . import gym as _gym  # noqa: F401  (registers the Gymnasium ids)
 from .registry import MODELS, TASKS, list_models, list_tasks, make, make_model
 
 __all__ = ["make", "make_model", "MODELS", "TASKS", "list_models", "list_tasks"]

@@ -1,12 +1,12 @@
 """Gymnasium registrations over the same torch code (no second physics copy).
 
 >>> import gymnasium as gym
->>> import envs.gym  # registers the ids below
+>>> import envs  # registers the ids below
 >>> env = gym.make("torchsub/Waypoint-BlueROV2-4DOF-v0")
 >>> obs, info = env.reset(seed=0)
 
-(``gym.make("envs.gym:torchsub/Waypoint-BlueROV2-4DOF-v0")`` imports this
-module itself.) Each Gymnasium env wraps a TorchRL env of batch size 1 built
+(``gym.make("envs:torchsub/Waypoint-BlueROV2-4DOF-v0")`` imports the package
+itself.) Each Gymnasium env wraps a TorchRL env of batch size 1 built
 by :func:`envs.make`; keyword arguments of ``gym.make`` go to
 :func:`envs.make` (``preset=``, ``reward=``, ``frame=``, ...).
 

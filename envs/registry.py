@@ -18,30 +18,47 @@ from typing import Callable, Sequence
 
 import torch
 
-from .tasks.hydrobatics import HydrobaticsEnv
-from .tasks.pipeline import PipelineEnv
-from .tasks.tracking import TrackingEnv
-from .tasks.waypoint import WaypointEnv
+import importlib
+import pkgutil
+
 from .vehicles.base import VehicleModel
 from .vehicles.bluerov2_4dof import BlueROV2_4DOF
 from .vehicles.bluerov2_6dof import BlueROV2_6DOF
 
-__all__ = ["make", "make_model", "MODELS", "TASKS", "list_models", "list_tasks"]
+__all__ = ["make", "make_model", "MODELS", "TASKS", "list_models", "list_tasks", "register_task"]
 
 #: vehicle model name -> class (a frozen dataclass of its options)
 MODELS: dict[str, type[VehicleModel]] = {
     BlueROV2_4DOF.name: BlueROV2_4DOF,
     BlueROV2_6DOF.name: BlueROV2_6DOF,
 }
-#: task name -> env class taking ``(model, batch_size, device, **options)``
-TASKS: dict[str, Callable[..., object]] = {
-    "waypoint": WaypointEnv,
-    "pipeline": PipelineEnv,
-    "tracking": TrackingEnv,
-    "hydrobatics": HydrobaticsEnv,
-}
+#: task name -> env class taking ``(model, batch_size, device, **options)``; filled by :func:`register_task`
+TASKS: dict[str, Callable[..., object]] = {}
 #: tasks tied to one vehicle of their own (not a :data:`MODELS` entry); options go to the task
-OWN_MODEL_TASKS = {"pipeline": "auv_3dof"}
+OWN_MODEL_TASKS: dict[str, str] = {}
+
+
+def register_task(name: str, own_model: str | None = None):
+    """Class decorator: register a task env under ``name`` (``own_model``: the vehicle it builds itself)."""
+
+    def decorate(cls):
+        if name in TASKS and TASKS[name] is not cls:
+            raise ValueError(f"task {name!r} is registered twice ({TASKS[name].__name__}, {cls.__name__})")
+        TASKS[name] = cls
+        if own_model is not None:
+            OWN_MODEL_TASKS[name] = own_model
+        return cls
+
+    return decorate
+
+
+def _discover_tasks() -> None:
+    # every module of envs.tasks registers its env on import: adding a task is adding its module
+    from . import tasks
+
+    for info in pkgutil.iter_modules(tasks.__path__):
+        if not info.name.startswith("_"):
+            importlib.import_module(f"{tasks.__name__}.{info.name}")
 
 
 def list_models() -> list[str]:
@@ -110,3 +127,6 @@ def make(
         )
     vehicle = make_model(model, **{k: v for k, v in overrides.items() if k in model_keys})
     return TASKS[task](vehicle, batch_size, device, **{k: v for k, v in overrides.items() if k in task_keys})
+
+
+_discover_tasks()

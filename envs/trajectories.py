@@ -1,4 +1,4 @@
-"""Reference trajectories of the report (SPEC B): helix, lemniscate, square, line, as batched torch.
+"""Reference trajectories of the report (docs/spec.md §B): helix, lemniscate, square, line, as batched torch.
 
 Each generator returns waypoints ``[N, 4]`` (float64) = ``[north, east, down,
 ψ_ref]`` (m, NED from the start point; ψ_ref the path tangent's heading,

@@ -1,7 +1,7 @@
 """Pinhole camera on the vehicle, looking forward-down at the seabed.
 
 Intrinsics: a BlueROV2-like camera. A public 1920×1080 calibration gives
-fx ≈ 1078 px (HFOV ≈ 83°, PERCEPTION.md); scaled to ``width × height``
+fx ≈ 1078 px (HFOV ≈ 83°, docs/perception.md); scaled to ``width × height``
 (default 640×480) with square pixels, ``fx = fy = (width/2)/tan(HFOV/2)``,
 principal point at the centre, no distortion (rendered frames have none).
 

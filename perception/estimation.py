@@ -19,14 +19,14 @@ taken as level (a BlueROV2 in its stabilised modes; their AHRS is trusted).
   states, covariances and IMU inputs; a fix stamped at ``t_meas`` is fused at
   that time and the stored IMU inputs are re-applied up to now.
 
-Sensor figures (PERCEPTION.md): gyro noise density 4 mdps/√Hz, accelerometer
+Sensor figures (docs/perception.md): gyro noise density 4 mdps/√Hz, accelerometer
 100 µg/√Hz (ICM-20602 class, the Navigator's), Bar30 depth 0.2 mbar ≈ 2 mm
 resolution (σ 0.01 m used), USBL σ = √(0.5² + (sin 5.3°·slant)²) m
 (Cerulean ROV Locator's expected error with a 0.5 m GNSS term) at 1 Hz,
 0.3 s latency, 10 % dropouts and 2 % outliers of 20 m (Water Linked UGPS
 field reports), AHRS heading σ 0.05 rad.
 filterpy supplies the filter algebra; gating and the delay buffer are
-written here because filterpy has neither (PERCEPTION.md).
+written here because filterpy has neither (docs/perception.md).
 """
 
 from __future__ import annotations

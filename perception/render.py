@@ -17,7 +17,7 @@ colour channel ``c`` and range ``z`` (m, along the ray)::
 ``J`` = albedo × illumination (a lamp on the vehicle: ambient 0.35 plus a
 spot of 0.9 along the optical axis falling off with the angle and
 ``1/(1 + 0.15 z²)`` — the uneven lighting). Water types (:data:`WATER`):
-β^D from PERCEPTION.md — ``clear`` = Jerlov 1C diffuse attenuation Kd
+β^D from docs/perception.md — ``clear`` = Jerlov 1C diffuse attenuation Kd
 (R 0.45, G 0.12, B 0.25 m⁻¹; Kd is diffuse, so the beam attenuation of real
 1C water is somewhat larger), ``coastal_3C`` from its per-metre
 transmission (0.71/0.82/0.80 -> 0.34/0.20/0.22 m⁻¹), ``coastal_5C`` = Kd 5C
@@ -57,7 +57,7 @@ class WaterType:
 
 
 WATER = {
-    "clear": WaterType("clear", (0.45, 0.12, 0.25), (0.05, 0.45, 0.60), "Jerlov 1C Kd (PERCEPTION.md)"),
+    "clear": WaterType("clear", (0.45, 0.12, 0.25), (0.05, 0.45, 0.60), "Jerlov 1C Kd (docs/perception.md)"),
     "coastal_3C": WaterType("coastal_3C", (0.34, 0.20, 0.22), (0.08, 0.50, 0.62), "Jerlov 3C transmission"),
     "coastal_5C": WaterType("coastal_5C", (0.54, 0.30, 0.56), (0.10, 0.55, 0.55), "Jerlov 5C Kd"),
     "turbid_9C": WaterType("turbid_9C", (0.60, 0.78, 1.24), (0.20, 0.60, 0.45), "Jerlov 9C transmission"),

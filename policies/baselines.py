@@ -21,7 +21,7 @@ __all__ = ["ReportPID", "LOSTracker", "AttitudePD", "make_baseline", "BASELINES"
 
 
 class ReportPIDCore(nn.Module):
-    """The report's proportional controller (SPEC B, "PID baseline").
+    """The report's proportional controller (docs/spec.md §B, "PID baseline").
 
     Body-frame error mapping, with ``e`` the world-frame goal error and θ the
     heading::

@@ -2,7 +2,7 @@
 
 Every batch element of the env runs exactly one episode (its first), so
 ``episodes`` episodes take ``max_steps`` batched steps, not ``episodes`` times
-that. Metrics follow SPEC B: success rate (with and without the heading
+that. Metrics follow docs/spec.md §B: success rate (with and without the heading
 condition), return and episode length (mean and standard deviation).
 """
 

@@ -1,4 +1,4 @@
-"""The paper's learners (SPEC A3–A4) as batched update modules on TensorDicts, and its experiments.
+"""The paper's learners (docs/spec.md §A3–A4) as batched update modules on TensorDicts, and its experiments.
 
 Every learner is one row of a batch: ``L`` learners (5 repeats × several
 variants) fly ``L`` vehicles of one :class:`~envs.tasks.pipeline.PipelineEnv`
@@ -22,7 +22,7 @@ every update is the paper's rule on the weights ``[L, n]``:
   features), greedy action by scanning −90°..90° in 9° steps, Gaussian
   exploration around it with the same σ schedule, ``Q += α_Q δ ψ(s, a)``.
 
-Choices the text leaves open (SPEC A2), stated here and in the README: σ in
+Choices the text leaves open (docs/spec.md §A2), stated here and in the README: σ in
 radians, linear from 1 to 0.01 over the episodes; actions clipped to ±90°;
 ``a`` in eq. 12 is the RL action (Rosenstein & Barto); SARSA's rate
 ``α_Q = 0.4`` (the critic's); a decision whose next state has lost the pipe
@@ -57,7 +57,7 @@ HALF_PI = math.pi / 2
 
 @dataclass(frozen=True)
 class PaperConfig:
-    """Hyper-parameters of SPEC A2–A4 (paper values unless said)."""
+    """Hyper-parameters of docs/spec.md §A2–A4 (paper values unless said)."""
 
     alpha_v: float = 0.4  # critic rate (paper)
     alpha_a: float = 0.2  # actor rate (paper)

@@ -1,4 +1,4 @@
-"""The paper's experiments (SPEC A5) in one batched run: ``torchsub paper --out DIR``.
+"""The paper's experiments (docs/spec.md §A5) in one batched run: ``torchsub paper --out DIR``.
 
 1. **Analysis** (left-turn track, 500 episodes × 5 repeats, all variants in
    one batch of vehicles): SARSA, CACLA, CACLA with skew Δγ = 11.25°, 22.5°,
@@ -256,7 +256,7 @@ def _ppo_validation(out: Path, frames: int, seed: int, progress: bool) -> dict:
 
 def run_paper(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, ppo_frames: int = 300_000,
               progress: bool = True, cfg: PaperConfig = PaperConfig()) -> dict:
-    """All of SPEC A5 (module docstring); returns the summary (also written to ``out/summary.json``)."""
+    """All of docs/spec.md §A5 (module docstring); returns the summary (also written to ``out/summary.json``)."""
     if repeats < 1 or episodes < 1:
         raise ValueError(f"--repeats and --episodes must be >= 1, got {repeats}, {episodes}")
     out = Path(out)

@@ -1,6 +1,6 @@
 """Normalised radial-basis-function (RBF) features on a grid of centres.
 
-Source: SPEC A3 (function approximation of the AUV pipeline-following paper).
+Source: docs/spec.md §A3 (function approximation of the AUV pipeline-following paper).
 The paper writes ``psi_i = exp(-beta ||x - c_i||^2) / sum_j exp(-beta ||x - c_j||^2)``
 and speaks of a width *vector*; read per dimension this is
 
@@ -13,7 +13,7 @@ over dimensions, the normalised feature vector is the outer product of one
 normalised 1-D Gaussian vector per dimension; :class:`NormalisedRBF` computes
 it that way, which is cheap and numerically safe.
 
-Module constants hold the paper's grids (SPEC A3/A4): :data:`PAPER_STATE_CENTRES`
+Module constants hold the paper's grids (docs/spec.md §A3/A4): :data:`PAPER_STATE_CENTRES`
 (x1, y1, x2 in metres, u in m/s; 7*6*7*6 = 1764 features) and
 :data:`PAPER_ACTION_CENTRES_DEG` (waypoint angle, degrees, the 12 printed
 positions; use :func:`paper_action_centres_rad` for radians).
@@ -34,7 +34,7 @@ __all__ = [
     "default_widths",
 ]
 
-#: Paper state grid (SPEC A3), one list per state dimension, in this order:
+#: Paper state grid (docs/spec.md §A3), one list per state dimension, in this order:
 #: ``x1`` [m] and ``y1`` [m] of the far endpoint of the visible pipe segment,
 #: ``x2`` [m] of the near endpoint (camera/vehicle frame), surge speed ``u`` [m/s].
 #: 7 * 6 * 7 * 6 = 1764 basis functions.
@@ -45,7 +45,7 @@ PAPER_STATE_CENTRES: list[list[float]] = [
     [-0.25, -0.156, 0.031, 0.219, 0.406, 0.5],  # u [m/s]
 ]
 
-#: Paper action centres (SPEC A4, continuous SARSA), waypoint angle in degrees:
+#: Paper action centres (docs/spec.md §A4, continuous SARSA), waypoint angle in degrees:
 #: endpoints and midpoints of 10 cells of 18 deg, the 12 printed positions.
 #: (The paper's total 22 932 = 13 * 1764 implies 13; this is the printed list.)
 PAPER_ACTION_CENTRES_DEG: list[float] = [-90.0, -81.0, -63.0, -45.0, -27.0, -9.0, 9.0, 27.0, 45.0, 63.0, 81.0, 90.0]
@@ -75,7 +75,7 @@ def _check_centres(centres: Sequence[Sequence[float]]) -> list[list[float]]:
 def default_widths(centres: Sequence[Sequence[float]]) -> list[float]:
     """Default width per dimension: half the largest gap between neighbouring centres.
 
-    SPEC A3: "half the largest distance between centres", read as neighbouring
+    docs/spec.md §A3: "half the largest distance between centres", read as neighbouring
     centres. Same units as the centres. Raises ``ValueError`` for a dimension
     with a single centre (no gap: pass widths explicitly).
     """
@@ -99,7 +99,7 @@ class NormalisedRBF(torch.nn.Module):
             dimension's units (e.g. :data:`PAPER_STATE_CENTRES`, metres and m/s).
         widths: ``sigma_d`` per dimension (``D`` positive numbers, same units as
             the centres). Default: half the largest gap between neighbouring
-            centres of each dimension (SPEC A3), see :func:`default_widths`.
+            centres of each dimension (docs/spec.md §A3), see :func:`default_widths`.
 
     Attributes:
         n_features: ``prod(len(c) for c in centres)``.

@@ -1,6 +1,6 @@
 """Azzalini's skew-normal distribution as a batched ``torch.distributions.Distribution``.
 
-Used by the skew-normal exploration policy of SPEC A4 (location ``A(s)``,
+Used by the skew-normal exploration policy of docs/spec.md §A4 (location ``A(s)``,
 scale ``sigma``, state-dependent shape ``gamma(s)``).
 
 Reference: A. Azzalini (1985), "A class of distributions which includes the

@@ -1,4 +1,4 @@
-"""The 4-DOF model against an independent scalar transcription of SPEC B1."""
+"""The 4-DOF model against an independent scalar transcription of docs/spec.md §B1."""
 
 import math
 
@@ -8,7 +8,7 @@ import torch
 
 from envs.vehicles.bluerov2_4dof import DISTURBANCE_COV, DISTURBANCE_MEAN, BlueROV2_4DOF
 
-# SPEC B1, typed in again here (not imported) so that a wrong constant in the
+# docs/spec.md §B1, typed in again here (not imported) so that a wrong constant in the
 # model cannot also be wrong in the reference.
 SPEC = dict(
     a_vx=-0.5265, a_vy=-0.5357, a_vz=-1.0653, a_vw=-4.2579,
@@ -19,7 +19,7 @@ SPEC = dict(
 
 
 def reference_step(s, w, d, dt=0.1):
-    """Plain-Python transcription of the SPEC B1 equations (explicit Euler, old state on the right)."""
+    """Plain-Python transcription of the docs/spec.md §B1 equations (explicit Euler, old state on the right)."""
     x, y, z, th, vx, vy, vz, om = s
     p = SPEC
     return [
@@ -78,7 +78,7 @@ def test_batched_equals_per_element_and_any_batch_shape():
 
 
 def test_top_speeds_match_spec():
-    # SPEC B1: 0.84 m/s surge, 0.38 m/s sway, 0.73 m/s heave, 0.63 rad/s yaw at full command
+    # docs/spec.md §B1: 0.84 m/s surge, 0.38 m/s sway, 0.73 m/s heave, 0.63 rad/s yaw at full command
     model = BlueROV2_4DOF(disturbance=False)
     params = model.default_params([4], dtype=torch.float64)
     state = torch.zeros(4, 8, dtype=torch.float64)

@@ -50,3 +50,14 @@ def test_task_figures_reach_info():
     env = gym.make("torchsub/Tracking-BlueROV2-6DOF-v0", shapes="square")
     _, info = env.reset(seed=0)
     assert "cross_track" in info and "distance" not in info
+
+
+def test_gym_make_needs_no_import_of_ours():
+    # Gymnasium 1.x has no entry-point plugins: the "module:id" form imports the package, which registers the ids
+    import subprocess
+    import sys
+
+    code = ("import gymnasium as gym; env = gym.make('envs:torchsub/Waypoint-BlueROV2-4DOF-v0'); "
+            "obs, info = env.reset(seed=0); print(obs.shape)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "(8,)", out.stderr

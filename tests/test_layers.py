@@ -61,3 +61,16 @@ def test_every_layer_imports_alone(package):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
     importlib.import_module(package)
+
+
+def test_the_repository_stands_alone():
+    # no doc or docstring points at files outside the checkout (the project's sources are restated in docs/)
+    paths = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    for package in (*LAYERS, "benchmarks", "tests"):
+        paths += sorted((ROOT / package).rglob("*.py"))
+    needles = ("../" + "shared", "shared/" + "seeds")  # spelled in parts so this file does not match itself
+    hits = [f"{p.relative_to(ROOT)}:{i}" for p in paths for i, line in enumerate(p.read_text().splitlines(), 1)
+            if any(n in line for n in needles)]
+    assert hits == []
+    for doc in ("spec.md", "ardusub.md", "perception.md"):
+        assert (ROOT / "docs" / doc).is_file(), doc

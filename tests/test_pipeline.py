@@ -1,4 +1,4 @@
-"""The paper's AUV, camera, reward, pipeline env, learners and the `paper` command (SPEC A)."""
+"""The paper's AUV, camera, reward, pipeline env, learners and the `paper` command (docs/spec.md §A)."""
 
 import json
 import math
@@ -18,7 +18,7 @@ from policies.paper_experiment import make_learners, run_learners
 EXE = shutil.which("torchsub")
 
 
-# ------------------------------------------------------------------ vehicle (SPEC A1)
+# ------------------------------------------------------------------ vehicle (docs/spec.md §A1)
 def test_matrices_as_printed():
     m = PaperAUV3DOF()
     rho = torch.tensor([1.025], dtype=torch.float64)
@@ -75,7 +75,7 @@ def test_waypoints_lie_on_the_circle_at_the_decision_angle():
         assert math.atan2(float(wp[1] - 2.0), float(wp[0] - 1.0)) == pytest.approx(0.3 + a, abs=1e-5)
 
 
-# ------------------------------------------------------------------ camera and reward (SPEC A2)
+# ------------------------------------------------------------------ camera and reward (docs/spec.md §A2)
 def _view(pose, track):
     vis, far, near = camera_view(torch.tensor([pose], dtype=torch.float64), torch.tensor([track], dtype=torch.float64))
     return bool(vis[0]), far[0].tolist(), near[0].tolist()
@@ -148,7 +148,7 @@ def test_supervisor_points_at_the_far_endpoint():
     assert float(view["supervisor_action"]) == pytest.approx(math.atan2(-1.0, 2.0))
 
 
-# ------------------------------------------------------------------ learners (SPEC A3-A4)
+# ------------------------------------------------------------------ learners (docs/spec.md §A3-A4)
 def test_sigma_schedule_is_linear_from_1_to_0_01():
     cfg = PaperConfig()
     assert sigma_schedule(0, 500, cfg) == 1.0 and sigma_schedule(499, 500, cfg) == pytest.approx(0.01)

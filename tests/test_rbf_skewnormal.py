@@ -1,4 +1,4 @@
-"""Tests for the normalised RBF features (SPEC A3) and the skew-normal distribution (SPEC A4)."""
+"""Tests for the normalised RBF features (docs/spec.md §A3) and the skew-normal distribution (docs/spec.md §A4)."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def test_paper_grid_shape_and_constants() -> None:
     assert len(PAPER_ACTION_CENTRES_DEG) == 12
     assert paper_action_centres_rad() == pytest.approx([math.radians(a) for a in PAPER_ACTION_CENTRES_DEG])
     assert paper_action_centres_rad()[0] == pytest.approx(-math.pi / 2)
-    # the action grid's default width is 9 degrees (SPEC A3)
+    # the action grid's default width is 9 degrees (docs/spec.md §A3)
     assert default_widths([PAPER_ACTION_CENTRES_DEG]) == pytest.approx([9.0])
 
 

@@ -416,7 +416,7 @@ def test_vehicle_cmd(
 
 def paper_cmd(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, ppo_frames: int = 300_000,
               quiet: bool = False) -> None:
-    """Run the paper's experiments (SPEC A5): Fig. 5-7 learning curves, Table 1 validation; print the summary JSON.
+    """Run the paper's experiments (docs/spec.md §A5): Fig. 5-7 learning curves, Table 1 validation; print the summary JSON.
 
     Args:
         out: output directory (table1.json, curves.json, fig5/6/7.png, validation.png, summary.json, ppo/).

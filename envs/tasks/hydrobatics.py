@@ -1,4 +1,4 @@
-"""Hydrobatics (SPEC B's stated aim): a full 360° roll, pitch loop or yaw spin in place, batched TorchRL env.
+"""Hydrobatics (docs/spec.md §B's stated aim): a full 360° roll, pitch loop or yaw spin in place, batched TorchRL env.
 
 Description
     The Heavy BlueROV2 (:class:`~envs.vehicles.bluerov2_6dof.BlueROV2_6DOF`,
@@ -66,6 +66,7 @@ from typing import Sequence
 import torch
 from ..gnc import (euler_to_quat, quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate, quat_rotate_inverse, quat_to_rotvec, ssa)
 from ..checks import check_range
+from ..registry import register_task
 from .base import TaskEnv
 
 __all__ = ["HydrobaticsEnv", "MANOEUVRES"]
@@ -75,6 +76,7 @@ MANOEUVRES = {"roll": 0, "pitch": 1, "yaw": 2}
 _TOL = math.radians(10.0)
 
 
+@register_task("hydrobatics")
 class HydrobaticsEnv(TaskEnv):
     """Batched 360° manoeuvres in place (module docstring).
 

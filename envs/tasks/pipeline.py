@@ -1,11 +1,11 @@
-"""The paper's pipeline-following task (SPEC A) as a batched, stateless TorchRL env.
+"""The paper's pipeline-following task (docs/spec.md §A) as a batched, stateless TorchRL env.
 
 Description
     A torpedo AUV (:class:`~envs.vehicles.auv_3dof.PaperAUV3DOF`) flies over a
     pipeline lying on the seabed, seen by a downward camera. Each decision
     (1 Hz) picks a waypoint angle ``a``; the earth-frame PD controller flies
     towards the waypoint at ``a`` on a circle of radius R for 1 s (10 inner
-    RK4 steps of 0.1 s). Episodes are 20 decisions (SPEC A2).
+    RK4 steps of 0.1 s). Episodes are 20 decisions (docs/spec.md §A2).
 
 Pipelines (``track=``), polylines in the horizontal NED plane (m), the
 vehicle starting at the origin heading north (ψ = 0) 1 m along the first
@@ -27,12 +27,12 @@ A list of names gives element ``i`` the track ``names[i % len(names)]``.
 
 Camera (the visible rectangle, paper Fig. 2): in the vehicle frame,
 forward 0–3 m and lateral −1–1 m (the ranges of the RBF centres of
-``y1`` and ``x1``, ``x2``: SPEC A3). The visible pipe is the pipeline clipped
+``y1`` and ``x1``, ``x2``: docs/spec.md §A3). The visible pipe is the pipeline clipped
 to it; of its connected visible pieces the one furthest along the pipeline is
 used: its far end ``(x1, y1)`` and its near end ``(x2, y2)`` in camera
 coordinates, **x lateral (+ starboard), y forward** (m).
 
-Observation ``[B, 4]``: ``[x1, y1, x2, u]`` (m, m, m, m/s; SPEC A2). While the
+Observation ``[B, 4]``: ``[x1, y1, x2, u]`` (m, m, m, m/s; docs/spec.md §A2). While the
 pipe is not in view it is ``[0, 0, 0, u]`` and ``lost`` is True.
 
 Action ``[B, 1]`` in [−1, 1]: the waypoint angle ``a = action · π/2`` (rad,
@@ -47,9 +47,9 @@ image centre line) and ``e_angle = atan2(x1 − x2, y1 − y2)`` (rad, its angle
 from the image vertical). While the pipe is lost the safety behaviour flies
 (a circular search: surge and sway damped to zero, yaw rate 0.3 rad/s towards
 the side the pipe was last seen on) and every decision costs ``h`` (default
-−100, SPEC A2); the action is ignored. ``supervisor_action`` holds the
+−100, docs/spec.md §A2); the action is ignored. ``supervisor_action`` holds the
 heuristic supervisor's angle (rad): the direction of the visible pipe
-endpoint furthest from the vehicle (SPEC A4), clipped to ±90°.
+endpoint furthest from the vehicle (docs/spec.md §A4), clipped to ±90°.
 
 Perception in the loop (``perception=True``): the observation, the lost
 flag, the side last seen and the supervisor's angle come from a rendered
@@ -76,6 +76,7 @@ from typing import Sequence
 import torch
 from ..checks import check_range
 from ..vehicles.auv_3dof import PaperAUV3DOF
+from ..registry import register_task
 from .base import TaskEnv
 
 __all__ = ["PipelineEnv", "TRACKS", "camera_view", "CAMERA", "pipeline_reward", "random_tracks"]
@@ -175,6 +176,7 @@ def camera_view(pose: torch.Tensor, track: torch.Tensor, forward=CAMERA["forward
     return visible, torch.where(visible[:, None], far, zero), torch.where(visible[:, None], near, zero)
 
 
+@register_task("pipeline", own_model="auv_3dof")
 class PipelineEnv(TaskEnv):
     """Batched pipeline following (full description in the module docstring).
 

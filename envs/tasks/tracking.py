@@ -1,4 +1,4 @@
-"""Trajectory tracking (SPEC B's trajectories) as a batched, stateless TorchRL env.
+"""Trajectory tracking (docs/spec.md §B's trajectories) as a batched, stateless TorchRL env.
 
 Description
     The vehicle starts at the start of a reference path (:mod:`envs.trajectories`:
@@ -63,6 +63,7 @@ from ..checks import check_range
 from ..gnc import ssa
 from ..trajectories import SHAPES, trajectory
 from ..vehicles.base import VehicleModel
+from ..registry import register_task
 from .base import TaskEnv
 
 __all__ = ["TrackingEnv", "SENSOR_SIGMA"]
@@ -71,6 +72,7 @@ __all__ = ["TrackingEnv", "SENSOR_SIGMA"]
 SENSOR_SIGMA = {"position": 0.05, "heading": 0.02, "vx": 0.02, "vy": 0.02, "vz": 0.02, "omega": 0.01,
                 "u": 0.02, "v": 0.02, "w": 0.02, "p": 0.01, "q": 0.01, "r": 0.01, "gx": 0.01, "gy": 0.01, "gz": 0.01}
 
+@register_task("tracking")
 class TrackingEnv(TaskEnv):
     """Batched trajectory tracking (module docstring).
 

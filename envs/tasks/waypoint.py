@@ -45,7 +45,7 @@ Reward (``reward=``, see :data:`REWARDS`), d the distance, e the wrapped heading
     ``e^{−d²} + 0.1e^{−e²} + 1000·success``.
     ``progress`` (eq. 4): ``1000·success + e^{−d²} + e^{−e²} + 20(d_{t−1} − d_t)
     − 500·[bounds or moving away]``.
-    ``report_code`` (the report's code for its table, SPEC B1):
+    ``report_code`` (the report's code for its table, docs/spec.md §B1):
     ``e^{−d³} + e^{−e²} + 15(d_min − d) − 500·terminated + 1500·success``
     with ``d_min`` the closest distance before this step.
     Every reward then has ``time_penalty`` (default 0) subtracted per step:
@@ -80,6 +80,7 @@ from tensordict import TensorDictBase
 from ..checks import check_choice, check_range
 from ..gnc import norm, row_sum, ssa
 from ..vehicles.base import VehicleModel, stack_last
+from ..registry import register_task
 from .base import TaskEnv
 
 __all__ = ["WaypointEnv", "WaypointPreset", "PRESETS", "REWARDS", "observe"]
@@ -103,12 +104,12 @@ PRESETS: dict[str, WaypointPreset] = {
     "report": WaypointPreset(
         start_yaw=(-2 * math.pi, 2 * math.pi), goal_radius=(0.5, 2.0), goal_in_ball=False,
         goal_yaw=(-2 * math.pi, 2 * math.pi), success_distance=0.1, success_heading=0.1,
-        reward="progress", source="report text §3 (generalisable policy), SPEC B",
+        reward="progress", source="report text §3 (generalisable policy), docs/spec.md §B",
     ),
     "report_code": WaypointPreset(
         start_yaw=(0.0, 0.0), goal_radius=(0.0, 1.0), goal_in_ball=True,
         goal_yaw=(-math.pi / 2, math.pi / 2), success_distance=0.1, success_heading=0.2,
-        reward="report_code", source="report repository at its results-table commit, SPEC B1",
+        reward="report_code", source="report repository at its results-table commit, docs/spec.md §B1",
     ),
 }
 
@@ -168,6 +169,7 @@ def observe(model: VehicleModel, state: torch.Tensor, goal: torch.Tensor, offset
     return obs, heading_err
 
 
+@register_task("waypoint")
 class WaypointEnv(TaskEnv):
     """Batched waypoint task (full description in the module docstring).
 

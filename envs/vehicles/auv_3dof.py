@@ -1,6 +1,6 @@
-"""The paper's 3-DOF torpedo AUV (SPEC A1) and its earth-frame PD waypoint controller, batched.
+"""The paper's 3-DOF torpedo AUV (docs/spec.md §A1) and its earth-frame PD waypoint controller, batched.
 
-Equations (SPEC A1, the paper's eq. 16)::
+Equations (docs/spec.md §A1, the paper's eq. 16)::
 
     M ν̇ + C(ν) ν + D(ν) ν = τ,     η̇ = R(ψ) ν
 
@@ -16,17 +16,17 @@ kg/m³ = 1025 the added-mass terms become physically plausible, about 27 kg
 in surge and 41 kg in sway). The printed ``C`` carries its added-mass terms
 with the opposite sign to Fossen's form (Fossen: C13 = −(80 + 0.04ρ)v −
 0.0135ρr): negligible at ρ = 1.025, not at 1025; implemented as printed.
-``D₂₃ = 7.5``, ``D₃₂ = 0.0313`` and ``D₃₃ = 1.90`` as SPEC A1 reads the
+``D₂₃ = 7.5``, ``D₃₂ = 0.0313`` and ``D₃₃ = 1.90`` as docs/spec.md §A1 reads the
 OCR (``d33`` is configurable: ``params["D"]``).
 
-The PD waypoint controller "in an earth-fixed reference frame" (SPEC A1):
+The PD waypoint controller "in an earth-fixed reference frame" (docs/spec.md §A1):
 the waypoint error ``e = p_wp − [x, y]`` is taken in the earth frame and
 rotated into the body frame, the heading error is the wrapped bearing to the
 waypoint, ``τ = K_p ⊙ [e_u, e_v, e_ψ] − K_d ⊙ ν`` with
 ``K_p = [1.5, 0.3, 1]``, ``K_d = [6, 4, 2]`` (as printed; no saturation is
 given, none is applied). Waypoints lie on a circle of radius ``R`` around the
 vehicle at angle ``a ∈ [−90°, 90°]`` from its heading; ``R = 2.5 m`` by
-default (SPEC A1: 2–3 m fits the paper's speed range, 0.32–0.45 m/s).
+default (docs/spec.md §A1: 2–3 m fits the paper's speed range, 0.32–0.45 m/s).
 
 Integration: classical RK4 at ``dt = 0.1 s`` (the controller's inner rate,
 10 Hz; the RL decision rate is 1 Hz, so 10 inner steps per decision).
@@ -45,9 +45,9 @@ from ..gnc import ssa
 
 __all__ = ["PaperAUV3DOF", "KP", "KD"]
 
-KP = (1.5, 0.3, 1.0)  # SPEC A1 (paper): surge, sway, yaw gains
-KD = (6.0, 4.0, 2.0)  # SPEC A1 (paper)
-D_LINEAR = ((0.72, 0.0, 0.0), (0.0, 0.8896, 7.5), (0.0, 0.0313, 1.90))  # SPEC A1
+KP = (1.5, 0.3, 1.0)  # docs/spec.md §A1 (paper): surge, sway, yaw gains
+KD = (6.0, 4.0, 2.0)  # docs/spec.md §A1 (paper)
+D_LINEAR = ((0.72, 0.0, 0.0), (0.0, 0.8896, 7.5), (0.0, 0.0313, 1.90))  # docs/spec.md §A1
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,7 @@ class PaperAUV3DOF:
 
     @staticmethod
     def mass_matrix(rho: torch.Tensor) -> torch.Tensor:
-        """``M [..., 3, 3]`` as printed (SPEC A1)."""
+        """``M [..., 3, 3]`` as printed (docs/spec.md §A1)."""
         z = torch.zeros_like(rho)
         return torch.stack((
             torch.stack((80 + 0.026 * rho, z, z), -1),
@@ -99,7 +99,7 @@ class PaperAUV3DOF:
 
     @staticmethod
     def coriolis(nu: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
-        """``C(ν) [..., 3, 3]`` as printed (SPEC A1; skew-symmetric)."""
+        """``C(ν) [..., 3, 3]`` as printed (docs/spec.md §A1; skew-symmetric)."""
         u, v, r = nu.unbind(-1)
         z = torch.zeros_like(u)
         c13 = (0.04 * rho - 80) * v + 0.0135 * rho * r
@@ -112,7 +112,7 @@ class PaperAUV3DOF:
 
     @staticmethod
     def damping(nu: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
-        """``D(ν) = D + D_n(ν) [..., 3, 3]`` (SPEC A1)."""
+        """``D(ν) = D + D_n(ν) [..., 3, 3]`` (docs/spec.md §A1)."""
         u, v, r = nu.abs().unbind(-1)
         us = nu[..., 0]
         z = torch.zeros_like(u)

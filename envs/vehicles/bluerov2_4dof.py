@@ -1,7 +1,8 @@
-"""The report's identified 4-DOF BlueROV2 model (SPEC B1), batched.
+"""The report's identified 4-DOF BlueROV2 model (docs/spec.md §B1), batched.
 
-Source: the BlueROV2 hydrobatics report (``shared/seeds/001_…``) and its public
-repository (``bluerov2_gym/envs/core/dynamics.py``), restated in SPEC §B1.
+Source: the BlueROV2 hydrobatics report (Team Offset, docs/spec.md §B) and its
+public repository (https://github.com/Offset-official/bluerov_hydrobatics,
+``bluerov2_gym/envs/core/dynamics.py``), restated in docs/spec.md §B1.
 The coefficients come from a system identification shared with the report's
 authors; they are per-unit-mass accelerations, so the model has no mass.
 
@@ -47,7 +48,7 @@ from .base import VehicleModel, stack_last
 
 __all__ = ["BlueROV2_4DOF", "REPORT_COEFFICIENTS", "DISTURBANCE_MEAN", "DISTURBANCE_COV"]
 
-#: Identified coefficients, SPEC B1 (report repository, ``Dynamics.params``).
+#: Identified coefficients, docs/spec.md §B1 (report repository, ``Dynamics.params``).
 #: Units: ``a_v*`` 1/s, ``a_v*2`` 1/m (1/rad for ω), cross terms 1/rad (vy ω, vx ω) and
 #: 1/m (vx vy), ``b_v*`` m/s² (rad/s² for yaw) per unit command.
 REPORT_COEFFICIENTS: dict[str, float] = {
@@ -56,9 +57,9 @@ REPORT_COEFFICIENTS: dict[str, float] = {
     "a_vyw": -0.5350, "a_vwx": -1.2633, "a_vxy": -0.9808,
     "b_vx": 1.2810, "b_vy": 0.9512, "b_vz": 0.7820, "b_vw": 2.6822,
 }
-#: Disturbance mean (m/s², m/s², m/s², rad/s²), SPEC B1.
+#: Disturbance mean (m/s², m/s², m/s², rad/s²), docs/spec.md §B1.
 DISTURBANCE_MEAN = (-0.01461447, -0.02102184, -0.00115958, 0.05391866)
-#: Disturbance covariance, SPEC B1.
+#: Disturbance covariance, docs/spec.md §B1.
 DISTURBANCE_COV = (
     (2.89596342e-2, 5.90296868e-3, -4.22672521e-5, -6.38837738e-3),
     (5.90296868e-3, 2.05937494e-2, 8.59805304e-5, 2.92258483e-3),

@@ -2,7 +2,7 @@
 
 Everything here is batched torch over a leading ``[...]`` shape.
 
-Pilot axes (ArduSub's ``AP_Motors6DOF`` inputs, SPEC D2 / docs/ardusub.md), each in
+Pilot axes (ArduSub's ``AP_Motors6DOF`` inputs, docs/spec.md §D2 / docs/ardusub.md), each in
 ``[-1, 1]``: ``forward`` (+ ahead), ``lateral`` (+ starboard), ``throttle``
 (bidirectional, + **up**, i.e. ``2·(thr − 0.5)`` of ArduSub's 0..1 throttle),
 ``yaw`` (+ clockwise seen from above, +ψ in NED), and on the Heavy frame
@@ -30,7 +30,7 @@ Thrust: motor output ``out ∈ [−1, 1]`` (PWM ``1500 + 400·out`` µs) -> forc
 along the thruster's axis. Default curve: von Benzon et al. 2022 (JMSE,
 Table A1) ``F(V) = −140.3V⁹ + 389.9V⁷ − 404.1V⁵ + 176.0V³ + 8.9V`` N
 (≈ 30.4 N at |V| = 1), with the T200 dead band 1472–1528 µs at 16 V (Blue
-Robotics test data, SPEC D1) i.e. ``|out| < 0.07`` gives no thrust, and
+Robotics test data, docs/spec.md §D1) i.e. ``|out| < 0.07`` gives no thrust, and
 saturation at ``|out| = 1``. Alternative: ArduSub's own SITL sub,
 ``F = 51.48·out·|out|`` N with dead band 1475–1525 µs.
 """
@@ -90,7 +90,7 @@ class Frame:
 
 
 # Horizontal thrusters: ±0.156 m x, ±0.111 m y, giving the 0.1888 m yaw arm of
-# SPEC D1 (0.707·(0.156 + 0.111)); mounted in the plane of the CG (z = 0, the
+# docs/spec.md §D1 (0.707·(0.156 + 0.111)); mounted in the plane of the CG (z = 0, the
 # literature gives no offset we could source). M1 front-right, M2 front-left,
 # M3 rear-right, M4 rear-left, as the factor table implies.
 _H = ((0.156, 0.111, 0.0), (0.156, -0.111, 0.0), (-0.156, 0.111, 0.0), (-0.156, -0.111, 0.0))
@@ -98,7 +98,7 @@ _HF = ((0, 0, 1, 0, -1, 1), (0, 0, -1, 0, -1, -1), (0, 0, -1, 0, 1, 1), (0, 0, 1
 
 FRAMES: dict[str, Frame] = {
     # Standard BlueROV2, SUB_FRAME_VECTORED. Verticals: roll arm ±0.218 m,
-    # pitch arm −0.12 m (SPEC D1): x = 0.12 m, y = ±0.218 m.
+    # pitch arm −0.12 m (docs/spec.md §D1): x = 0.12 m, y = ±0.218 m.
     "vectored": Frame(
         name="vectored",
         axes=("forward", "lateral", "throttle", "yaw"),

@@ -1,0 +1,1 @@
+"""The task envs; each module registers its env with :func:`envs.registry.register_task`."""
