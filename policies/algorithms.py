@@ -75,16 +75,26 @@ class OnPolicy:
                 group["lr"] = self.a.lr * max(1.0 - progress, 0.0)
         with torch.no_grad():
             self.gae(data)
-        flat = data.reshape(-1)
+        # only what the loss reads: indexing every env entry of the batch was ~14 % of a PPO run (cProfile)
+        flat = data.select(*self._loss_keys(data)).reshape(-1)
         if self.cfg.algo == "a2c":
             return self._step(flat)
         logs = []
         n, mb = flat.numel(), min(self.a.minibatch, flat.numel())
         for _ in range(self.a.epochs):
-            perm = torch.randperm(n, device=flat.device)
+            shuffled = flat[torch.randperm(n, device=flat.device)]  # one gather per epoch, then contiguous slices
             for i in range(0, n - mb + 1, mb):
-                logs.append(self._step(flat[perm[i : i + mb]]))
+                logs.append(self._step(shuffled[i : i + mb]))
         return _mean_logs(logs)
+
+    def _loss_keys(self, data: TensorDictBase) -> list:
+        keys = getattr(self, "_keys", None)
+        if keys is None:  # the loss's inputs once GAE has written advantage and value target ("next" not needed)
+            present = set(data.keys(True, True))
+            wanted = [k for k in self.loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
+            wanted += [self.loss.tensor_keys.advantage, self.loss.tensor_keys.value_target]
+            keys = self._keys = [k for k in dict.fromkeys(wanted) if k in present]
+        return keys
 
     def state_dict(self) -> dict:
         return {"loss": self.loss.state_dict(), "optim": self.optim.state_dict()}

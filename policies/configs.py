@@ -26,6 +26,8 @@ __all__ = [
 ALGOS = ("ppo", "a2c", "sac", "td3", "ddpg")
 #: default frame budget per algorithm (what the README's figures used)
 DEFAULT_FRAMES = {"ppo": 1_000_000, "a2c": 5_000_000, "sac": 1_000_000, "td3": 1_000_000, "ddpg": 1_000_000}
+#: the on-policy settings a task's entry (policies.tasks) does not set
+ALGO_FALLBACKS = {"ppo": {"gamma": 0.99, "steps_per_env": 32, "epochs": 4}, "a2c": {"gamma": 0.99, "steps_per_env": 8}}
 
 
 _check = check_range  # the one option validator (envs.checks)
@@ -142,13 +144,14 @@ class OnPolicyConfig:
     """Settings shared by the GAE actor-critic algorithms."""
 
     lr: float = 3e-3
-    gamma: float = 0.99
+    gamma: Optional[float] = None
+    """discount; default the task's (policies.tasks: 0.98 on the waypoint task), else 0.99"""
     lmbda: float = 0.95
     """GAE lambda"""
     entropy_coeff: float = 1e-3
     critic_coeff: float = 0.5
-    steps_per_env: int = 32
-    """collector steps per env per batch (batch = num_envs * steps_per_env frames)"""
+    steps_per_env: Optional[int] = None
+    """collector steps per env per batch (batch = num_envs * steps_per_env frames); default the task's, else PPO 32, A2C 8"""
     max_grad_norm: float = 1.0
     anneal_lr: bool = False
     """decay the learning rate linearly to 0 over the frame budget"""
@@ -156,11 +159,15 @@ class OnPolicyConfig:
 
 @dataclass(frozen=True)
 class PPOConfig(OnPolicyConfig):
-    """PPO (TorchRL ClipPPOLoss + GAE)."""
+    """PPO (TorchRL ClipPPOLoss + GAE).
+
+    ``None`` fields take the task's defaults (:data:`policies.tasks.TASKS`,
+    ``train_defaults``), else :data:`ALGO_FALLBACKS`.
+    """
 
     clip_epsilon: float = 0.2
-    epochs: int = 4
-    """passes over each batch"""
+    epochs: Optional[int] = None
+    """passes over each batch; default the task's (2 on the waypoint task), else 4"""
     minibatch: int = 4096
 
 
@@ -168,7 +175,6 @@ class PPOConfig(OnPolicyConfig):
 class A2CConfig(OnPolicyConfig):
     """A2C (TorchRL A2CLoss + GAE): one gradient step per collected batch."""
 
-    steps_per_env: int = 8
     anneal_lr: bool = True
     """decay the learning rate linearly to 0 over the frame budget (A2C collapses without it at this lr)"""
 
@@ -259,8 +265,17 @@ class TrainConfig:
         """Check every value; return the config with defaults resolved (frames)."""
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; known: {list(ALGOS)}")
+        from .tasks import task_entry
+
+        task_defaults = task_entry(self.env.task).train_defaults
         if self.frames is None:
-            return dataclasses.replace(self, frames=DEFAULT_FRAMES[self.algo]).validate()
+            frames = task_defaults.get("frames", {}).get(self.algo, DEFAULT_FRAMES[self.algo])
+            return dataclasses.replace(self, frames=frames).validate()
+        a = self.algo_config
+        unset = {f.name for f in dataclasses.fields(a) if getattr(a, f.name) is None}
+        if unset:  # the task's defaults, then the algorithm's
+            chosen = {**ALGO_FALLBACKS.get(self.algo, {}), **task_defaults.get(self.algo, {})}
+            return dataclasses.replace(self, **{self.algo: dataclasses.replace(a, **{k: chosen[k] for k in unset})}).validate()
         _check("frames", self.frames, 1, 1e12, integer=True)
         _check("num_envs", self.num_envs, 1, 10_000_000, integer=True)
         _check("collectors", self.collectors, 1, 64, integer=True)

@@ -7,7 +7,8 @@ import subprocess
 import pytest
 
 EXE = shutil.which("torchsub")
-pytestmark = pytest.mark.skipif(EXE is None, reason="torchsub console script not installed (pip install -e .)")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(EXE is None, reason="torchsub console script not installed (pip install -e .)")]
 
 
 def run(*args, check=True):
@@ -35,8 +36,20 @@ def test_rollout_prints_evaluation_json_and_plots(tmp_path, preset):
 
 
 def test_rollout_on_the_heavy_6dof_frame():
+    import torch
+
+    from policies import make_controller
+    from policies.configs import EnvConfig
+    from policies.evaluate import episode_metrics, run_episodes
+
     out = json.loads(run("rollout", "--model", "bluerov2_6dof", "--frame", "vectored_6dof", "--episodes", "20").stdout)
-    assert out["frame"] == "vectored_6dof" and 0.0 <= out["success_rate"] <= 1.0
+    assert out["frame"] == "vectored_6dof"
+    # the command's figures are the library's on the same seed (seed 0 is the command's default)
+    env = EnvConfig(model="bluerov2_6dof", frame="vectored_6dof").make(20, 0)
+    torch.manual_seed(0)
+    ref = episode_metrics(run_episodes(env, make_controller("report_pid", env)))
+    assert out["success_rate"] == ref["success_rate"] and out["mean_length"] == ref["mean_length"]
+    assert out["success_rate"] >= 0.9  # the PID's 99.8 % on 1000 episodes (README); 20 episodes of that
 
 
 def test_bad_values_give_one_clear_line():

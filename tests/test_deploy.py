@@ -92,6 +92,7 @@ def test_exported_policy_runs_with_plain_torch_only(exported):
     assert torch.allclose(torch.tensor(json.loads(proc.stdout)), expected, atol=1e-7)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")
 def test_eval_of_the_policy_file_equals_eval_of_the_run(exported):
     run, out, _ = exported
@@ -403,6 +404,7 @@ def test_runner_refuses_a_vehicle_that_is_not_a_submarine(exported):
         plane.close()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")
 def test_deploy_cli_errors_are_one_line(tmp_path, exported):
     _, out, _ = exported

@@ -23,6 +23,7 @@ def cli(*args, check=True):
     return proc
 
 
+@pytest.mark.slow
 @needs_cli
 @pytest.mark.parametrize("algo", ["ppo", "a2c", "sac", "td3", "ddpg"])
 def test_train_eval_plot_end_to_end(tmp_path, algo):
@@ -45,12 +46,14 @@ def test_train_eval_plot_end_to_end(tmp_path, algo):
     assert (run / "trajectories.png").stat().st_size > 10_000 and paths["trajectories"].endswith("trajectories.png")
 
 
+@pytest.mark.slow
 def test_ppo_learns_the_report_code_task_on_a_small_budget(ppo_run):
     _, m = ppo_run  # 400 k frames, 512 envs, seed 0 (tests/conftest.py)
     assert m["success_rate"] >= 0.9, m  # 1.0 at 1 M frames (README); 400 k is enough for 90 %
     assert m["mean_length"] < 30
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_resume_reproduces_the_uninterrupted_run(tmp_path, algo):
     common = dict(algo=algo, num_envs=32, eval_episodes=10, seed=3, checkpoint_every=1)
@@ -94,6 +97,7 @@ def test_bad_configs_and_missing_runs_are_clear_errors(tmp_path):
         train(TrainConfig(frames=10), tmp_path / "empty", resume=True, progress=False)
 
 
+@pytest.mark.slow
 @needs_cli
 def test_cli_errors_name_the_problem(tmp_path):
     proc = cli("eval", str(tmp_path / "missing"), check=False)
@@ -104,6 +108,7 @@ def test_cli_errors_name_the_problem(tmp_path):
     assert proc.returncode != 0 and "dqn" in proc.stderr
 
 
+@pytest.mark.slow
 def test_multi_process_collection(tmp_path):
     cfg = TrainConfig(algo="ppo", frames=8192, num_envs=128, collectors=2, eval_episodes=20,
                       ppo=PPOConfig(steps_per_env=16, minibatch=1024, epochs=1))
@@ -113,6 +118,7 @@ def test_multi_process_collection(tmp_path):
     assert len(rows) == 1 + 4  # 4 batches of 2048 frames from two worker processes
 
 
+@pytest.mark.slow
 def test_ray_backend_on_a_local_ray_instance(tmp_path):
     pytest.importorskip("ray", reason="the 'distributed' extra (ray) is not installed: pip install '.[distributed]'")
     cfg = TrainConfig(algo="ppo", frames=4096, num_envs=64, collectors=2, backend="ray", eval_episodes=10,
@@ -126,6 +132,7 @@ def test_ray_backend_on_a_local_ray_instance(tmp_path):
     assert m["frames"] >= 4096 and m["episodes"] == 10
 
 
+@pytest.mark.slow
 def test_resume_keeps_the_saved_budget_and_refuses_a_smaller_one(tmp_path):
     cfg = TrainConfig(algo="ppo", frames=1024, num_envs=32, eval_episodes=5, ppo=PPOConfig(steps_per_env=16, minibatch=256, epochs=1))
     train(cfg, tmp_path / "r", progress=False)

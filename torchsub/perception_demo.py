@@ -89,7 +89,7 @@ def estimate_plot(out_dir: Path, seconds: float = 600.0, seed: int = 0) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .estimation import lawnmower, run_estimator, simulate_sensors
+    from perception.estimation import lawnmower, run_estimator, simulate_sensors
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
