@@ -9,7 +9,8 @@ the median of ``--repeats`` measurements (``*_runs`` lists them all):
 * ``env_step``: ``WaypointEnv.step`` through TorchRL's ``EnvBase`` (specs,
   ``"next"`` nesting), no resets.
 * ``env_auto_reset``: ``step_and_maybe_reset`` as a TorchRL collector runs it
-  (random actions, episodes end and are partially reset every few steps).
+  (random actions drawn beforehand and cycled, episodes end and are
+  partially reset every few steps; ``report_code`` goals).
 * with ``--compile``: ``physics_compiled``, ``torch.compile`` of the model's
   pure step (``model.advance``), and ``env_auto_reset_compiled``, the env
   built with ``compile=True`` (step, reset and auto-reset merge compiled,
@@ -103,7 +104,7 @@ def report_style_loop(seconds: float) -> float:
 def bench_model(model_name: str, batch: int, seconds: float, repeats: int, compiled: bool = False, **opts) -> dict:
     import envs
 
-    env = envs.make("waypoint", model=model_name, batch_size=[batch], seed=0, compile=compiled, **opts)
+    env = envs.make("waypoint", model=model_name, batch_size=[batch], seed=0, preset="report_code", compile=compiled, **opts)
     torch.manual_seed(0)
     td = env.reset()
     action = env.action_spec.rand()
@@ -124,11 +125,13 @@ def bench_model(model_name: str, batch: int, seconds: float, repeats: int, compi
         out["env_step_runs"] = _rate(lambda: env.step(td.clone(False)), batch, seconds, repeats)
         start = time.perf_counter()
 
-    carrier = {"td": env.reset()}
+    carrier = {"td": env.reset(), "i": 0}
+    actions = [env.action_spec.rand() for _ in range(16)]  # drawn beforehand: the figure is the env's, not the sampler's
 
     def auto_reset():
         t = carrier["td"]
-        t["action"] = env.action_spec.rand()
+        t["action"] = actions[carrier["i"] % len(actions)]
+        carrier["i"] += 1
         _, carrier["td"] = env.step_and_maybe_reset(t)
 
     if compiled:

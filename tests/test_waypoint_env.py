@@ -268,3 +268,31 @@ def test_disturbances_do_not_depend_on_when_other_episodes_end():
                     break_when_any_done=False)
         seen.append(torch.stack(draws))
     assert torch.equal(seen[0], seen[1])
+
+
+@pytest.mark.parametrize("compile_env", [False, True])
+def test_fused_auto_reset_matches_torchrl_generic_path(compile_env):
+    # the task base's one-pass step_and_maybe_reset against TorchRL's generic step + partial reset
+    from torchrl.envs import EnvBase
+
+    kw = dict(batch_size=[64], seed=3, preset="report_code", max_steps=5)
+    fused, generic = envs.make("waypoint", compile=compile_env, **kw), envs.make("waypoint", **kw)
+    a, b = fused.reset(), generic.reset()
+    torch.testing.assert_close(a["observation"], b["observation"])  # compiled: equal up to rounding
+    g = torch.Generator().manual_seed(0)
+    truncations = 0
+    for t in range(12):
+        action = torch.rand(64, 4, generator=g) * 2 - 1
+        out_a, a = fused.step_and_maybe_reset(a.set("action", action))
+        out_b, b = EnvBase._step_and_maybe_reset(generic, b.set("action", action.clone()))
+        if t < 5:  # the same transitions until the first resets (the streams then differ by design)
+            for key in ("observation", "reward", "done", "terminated", "truncated", "success", "state", "step_count"):
+                torch.testing.assert_close(out_a["next", key], out_b["next", key], msg=key)
+        done = out_a["next", "done"].squeeze(-1)
+        assert (a["step_count"][done] == 0).all() and not a["done"].any()
+        assert (a["step_count"][~done] == out_a["next", "step_count"][~done]).all()
+        torch.testing.assert_close(a["d0"][done], a["d_min"][done])  # fresh episodes: d_min starts at d0
+        kept = ~done
+        torch.testing.assert_close(a["goal"][kept], out_a["next", "goal"][kept])
+        truncations += int(out_a["next", "truncated"].sum())
+    assert truncations > 0  # max_steps 5: time limits ended episodes, and were reset like the others

@@ -174,6 +174,12 @@ class TaskEnv(EnvBase):
             raise ValueError(f"{type(self).__name__} runs host code in its step (rendering, numpy filters): "
                              "compile is not available")
         kwargs.setdefault("dynamic", False)
+        # Every compiled env (task, batch shape, dtype) is one more compilation of the same functions, and
+        # dynamo gives up on a function after `recompile_limit` of them (8 by default), silently running it
+        # eagerly from then on (measured: a benchmark building 6 envs fell back). Allow 64 per process.
+        import torch._dynamo
+
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         self._step_fn = torch.compile(self._step_pure, **kwargs)
         self._reset_fn = torch.compile(self._reset_pure, **kwargs)
         self._merge_fn = torch.compile(self._merge_pure, **kwargs)
