@@ -166,26 +166,18 @@ class BlueROV2_4DOF(VehicleModel):
         return self.advance(state, action, params, noise, ())
 
     def advance(self, state, action, params, noise, flags=()):
-        # Component by component: each of x..ω is one [...] row, so every operation runs over contiguous
-        # memory when the batch is innermost (envs.tasks.base stores per-element tensors that way).
-        x, y, z, th, vx, vy, vz, om = state.unbind(-1)
+        # Whole [..., 4] blocks where the equations allow (few operations: the B = 1 runner and test vehicle
+        # pay per operation), single components where they mix, stacked batch-innermost (base.stack_last).
+        th, vel = state[..., 3], state[..., 4:8]
+        vx, vy, vz, om = vel.unbind(-1)
         c, s = torch.cos(th), torch.sin(th)
         dt = self.dt
-        vel = (vx, vy, vz, om)
-        lin, quad, gain = params["lin"].unbind(-1), params["quad"].unbind(-1), params["gain"].unbind(-1)
-        cxy, cyx, cw = params["cross"].unbind(-1)
-        coupling = (cxy * vy * om, cyx * vx * om, None, cw * vx * vy)
-        act = action.unbind(-1)
+        pos = stack_last((state[..., 0] + (vx * c - vy * s) * dt, state[..., 1] + (vx * s + vy * c) * dt,
+                          state[..., 2] + vz * dt, th + om * dt))
+        cross = params["cross"]
+        coupling = stack_last((cross[..., 0] * vy * om, cross[..., 1] * vx * om, torch.zeros_like(vx),
+                               cross[..., 2] * vx * vy))
+        acc = params["lin"] * vel + params["quad"] * vel * vel.abs() + coupling + params["gain"] * action
         if noise is not None:  # d = mean + L z, L the Cholesky factor of the covariance
-            mean, chol, n = params["dist_mean"].unbind(-1), params["dist_chol"], noise.unbind(-1)
-            dist = [mean[i] + sum(chol[..., i, j] * n[j] for j in range(4)) for i in range(4)]
-        new_vel = []
-        for i, v in enumerate(vel):
-            acc = lin[i] * v + quad[i] * v * v.abs() + gain[i] * act[i]
-            if coupling[i] is not None:
-                acc = acc + coupling[i]
-            if noise is not None:
-                acc = acc + dist[i]
-            new_vel.append(v + acc * dt)
-        rows = (x + (vx * c - vy * s) * dt, y + (vx * s + vy * c) * dt, z + vz * dt, th + om * dt, *new_vel)
-        return stack_last(rows)
+            acc = acc + params["dist_mean"] + (params["dist_chol"] * noise.unsqueeze(-2)).sum(-1)
+        return torch.cat((pos, vel + acc * dt), -1)
