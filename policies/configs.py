@@ -145,7 +145,7 @@ class OnPolicyConfig:
 
     lr: float = 3e-3
     gamma: Optional[float] = None
-    """discount; default the task's (policies.tasks: 0.98 on the waypoint task), else 0.99"""
+    """discount; default the task's (policies.tasks: 0.98 on the 4-DOF waypoint task), else 0.99"""
     lmbda: float = 0.95
     """GAE lambda"""
     entropy_coeff: float = 1e-3
@@ -167,7 +167,7 @@ class PPOConfig(OnPolicyConfig):
 
     clip_epsilon: float = 0.2
     epochs: Optional[int] = None
-    """passes over each batch; default the task's (2 on the waypoint task), else 4"""
+    """passes over each batch; default the task's (2 on the 4-DOF waypoint task), else 4"""
     minibatch: int = 4096
 
 
@@ -267,7 +267,7 @@ class TrainConfig:
             raise ValueError(f"unknown algo {self.algo!r}; known: {list(ALGOS)}")
         from .tasks import task_entry
 
-        task_defaults = task_entry(self.env.task).train_defaults
+        task_defaults = task_entry(self.env.task).train_defaults.get(self.env.model, {})
         if self.frames is None:
             frames = task_defaults.get("frames", {}).get(self.algo, DEFAULT_FRAMES[self.algo])
             return dataclasses.replace(self, frames=frames).validate()

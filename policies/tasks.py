@@ -51,7 +51,7 @@ class TaskEntry:
     export_refusal: Optional[str]
     #: the vehicle model it flies when it has its own (not a BlueROV2 model)
     own_model: Optional[str] = None
-    #: training defaults for this task: ``{"frames": {algo: n}, algo: {field: value}}`` (policies.configs.TrainConfig)
+    #: training defaults per vehicle model: ``{model: {"frames": {algo: n}, algo: {field: value}}}`` (TrainConfig)
     train_defaults: dict = field(default_factory=dict)
 
     @property
@@ -74,10 +74,13 @@ TASKS: dict[str, TaskEntry] = {
         name="waypoint", options=("preset", "reward", "estimate"), env_options=_waypoint_options,
         baselines=("report_pid",), metrics=None, plot=reports.plot_waypoint_run,
         eval_options=("preset", "estimate"), export_refusal=None,
-        # measured by benchmarks/ppo_sweep.py: 98 % training success in 6-9 s (seeds 0-2) against 13 s for
-        # the fallbacks (32 steps, 4 epochs, γ 0.99, 1 M frames); A2C's γ 0.98 as PPO's
-        train_defaults={"frames": {"ppo": 655_360}, "ppo": {"gamma": 0.98, "steps_per_env": 16, "epochs": 2},
-                        "a2c": {"gamma": 0.98}}),
+        # measured by benchmarks/ppo_sweep.py on the 4-DOF model: 98 % training success in 6-9 s (seeds 0-2)
+        # against 13 s for the fallbacks (32 steps, 4 epochs, γ 0.99, 1 M frames); A2C's γ 0.98 as PPO's.
+        # Not for the 6-DOF models: a standard-frame policy trained with them reached 100 % from rest but
+        # tumbled on chained goals (5 % on ArduSub SITL's 20-goal validation, against 100 % with the fallbacks)
+        train_defaults={"bluerov2_4dof": {"frames": {"ppo": 655_360},
+                                          "ppo": {"gamma": 0.98, "steps_per_env": 16, "epochs": 2},
+                                          "a2c": {"gamma": 0.98}}}),
     "tracking": TaskEntry(
         name="tracking", options=("shapes", "sensor_noise", "current_max", "randomise"),
         env_options=lambda cfg: {"shapes": _names(cfg.shapes, "line"), "current_max": cfg.current_max,
