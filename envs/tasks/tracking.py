@@ -46,7 +46,7 @@ Sensor noise (``sensor_noise``: a multiple of the nominal model, default 0: off)
 Randomisation (per element, drawn at every reset from the env's generator)
     * Start: heading error U(±0.2) rad, body velocities U(±``init_speed``).
     * Ocean current (6-DOF only): north and east U(±``current_max``) m/s, written to
-      ``params["current"]``.
+      ``env.params["current"]``.
     * Domain randomisation: each physical parameter scaled by U(1 ± ``randomise``).
       For the 6-DOF model these are mass, linear and quadratic damping, and
       thrust scale; for the 4-DOF model, linear and quadratic damping and
