@@ -335,17 +335,14 @@ def evaluate_exported(path: Path, *, episodes: int = 1000, seed: int = 12345, ba
     from tensordict.nn import TensorDictModule
 
     from policies.configs import EnvConfig
-    from policies.evaluate import eval_overrides, evaluate_policy, trajectory_options
+    from policies.evaluate import eval_setup, evaluate_policy
 
-    if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {episodes}")
     module, manifest = load_policy(path)
     try:
         env_cfg = EnvConfig(**manifest["env_config"])
     except (KeyError, TypeError) as exc:
         raise PolicyFileError(f"{path}: manifest has no usable env_config ({exc})") from None
-    shapes, baselines = trajectory_options(trajectory, overrides.pop("shapes", None), baselines)
-    env_cfg = dataclasses.replace(env_cfg, **eval_overrides(env_cfg.task, shapes=shapes, **overrides))
+    env_cfg, baselines = eval_setup(env_cfg, episodes=episodes, baselines=baselines, trajectory=trajectory, **overrides)
     policy = TensorDictModule(module, in_keys=["observation"], out_keys=["action"])
     return evaluate_policy(env_cfg.make(episodes, seed), env_cfg, policy, f"{manifest['algo']} (exported {path})",
                            episodes=episodes, seed=seed, baselines=baselines, trajectory=trajectory)

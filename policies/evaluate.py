@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDictBase
 
 __all__ = ["run_episodes", "episode_metrics", "evaluate", "tracking_metrics", "hydrobatics_metrics", "evaluate_run",
-           "evaluate_policy", "eval_overrides"]
+           "evaluate_policy", "eval_overrides", "eval_setup"]
 
 
 @torch.no_grad()
@@ -172,7 +172,7 @@ def eval_overrides(task: str, **values) -> dict:
 
     ``rate`` (hydrobatics: fix the reference's peak rate, rad/s) becomes ``rate_range``.
     """
-    from .tasks import task_entry
+    from .tasks import TASKS, task_entry
 
     entry = task_entry(task)
     rate = values.pop("rate", None)
@@ -184,15 +184,9 @@ def eval_overrides(task: str, **values) -> dict:
     for name in out:
         if name not in entry.eval_options:
             flag = "--rate" if name == "rate_range" else f"--{name.replace('_', '-')}"
-            users = [t for t, e in _entries().items() if name in e.eval_options]
+            users = [t for t, e in TASKS.items() if name in e.eval_options]
             raise ValueError(f"{flag} applies to {' and '.join(users)} runs, not {task!r} runs")
     return out
-
-
-def _entries():
-    from .tasks import TASKS
-
-    return TASKS
 
 
 def evaluate_policy(env, env_cfg, policy, label: str, *, episodes: int, seed: int, baselines=(),
@@ -240,30 +234,34 @@ def evaluate_policy(env, env_cfg, policy, label: str, *, episodes: int, seed: in
     return result
 
 
-def trajectory_options(trajectory: str | None, shapes: str | None, baselines: tuple) -> tuple:
-    """``(shapes, baselines)`` of an evaluation: ``trajectory`` (one tracking shape) adds the LOS and PID trackers."""
-    if trajectory is None:
-        return shapes, tuple(baselines)
-    if shapes is not None:
-        raise ValueError("give --trajectory or --shapes, not both")
-    return trajectory, tuple(dict.fromkeys((*baselines, "los", "report_pid")))
+def eval_setup(env_cfg, *, episodes: int, baselines=(), trajectory: str | None = None, **overrides):
+    """``(env_cfg, baselines)`` of an evaluation: the overrides applied (:func:`eval_overrides`), and with
+    ``trajectory`` (one tracking shape) the LOS and PID trackers added to the baselines."""
+    import dataclasses
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    baselines = tuple(baselines)
+    if trajectory is not None:
+        if env_cfg.task != "tracking":
+            raise ValueError("--trajectory applies to tracking runs (torchsub train tracking)")
+        if overrides.get("shapes") is not None:
+            raise ValueError("give --trajectory or --shapes, not both")
+        overrides["shapes"] = trajectory
+        baselines = tuple(dict.fromkeys((*baselines, "los", "report_pid")))
+    return dataclasses.replace(env_cfg, **eval_overrides(env_cfg.task, **overrides)), baselines
 
 
 def evaluate_run(run, *, episodes: int = 1000, seed: int = 12345, baselines=(), trajectory: str | None = None,
                  **overrides) -> dict:
-    """:func:`evaluate_policy` of a run directory written by ``torchsub train`` (overrides: :func:`eval_overrides`)."""
+    """:func:`evaluate_policy` of a run directory written by ``torchsub train`` (overrides: :func:`eval_setup`)."""
     import dataclasses
 
     from .train import build_env, load_run
 
-    if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {episodes}")
     cfg, policy, loc, scale = load_run(run)
-    shapes, baselines = trajectory_options(trajectory, overrides.pop("shapes", None), baselines)
-    if trajectory is not None and cfg.env.task != "tracking":
-        raise ValueError("--trajectory applies to tracking runs (torchsub train tracking)")
-    changes = eval_overrides(cfg.env.task, shapes=shapes, **overrides)
-    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, **changes))
+    env_cfg, baselines = eval_setup(cfg.env, episodes=episodes, baselines=baselines, trajectory=trajectory, **overrides)
+    cfg = dataclasses.replace(cfg, env=env_cfg)
     env = build_env(cfg, episodes, seed, loc, scale, train=False)
     return evaluate_policy(env, cfg.env, policy, f"{cfg.algo} ({run})", episodes=episodes, seed=seed,
                            baselines=baselines, trajectory=trajectory)

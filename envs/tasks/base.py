@@ -156,11 +156,13 @@ class TaskEnv(EnvBase):
         check_range("max_steps", getattr(self, "max_steps", None), 1, 10_000_000, integer=True)
         self.max_steps = int(self.max_steps)
         self._make_specs()
-        B = self.batch_size
         self._carry_keys = ("state", "step_count", *self._carry_specs(), *self._reads)
         self._bool_keys = tuple(k for k, spec in self.observation_spec.items() if spec.dtype == torch.bool) + _DONE_KEYS
+        #: what a reset writes into the next step's input (every observed entry and the done flags)
+        self._reset_keys = (*self.observation_spec.keys(), *_DONE_KEYS)
+        # a reset with host-side work (parameter redraws, tracks) cannot be one graph with the step
+        self._reset_on_host = bool(self.randomise or self.current_max) or type(self)._on_reset is not TaskEnv._on_reset
         self.eager()
-        self._mask_shape = tuple(B)
         self.set_seed(seed)
 
     def compile(self, *, warmup: int | None = None, **kwargs) -> "TaskEnv":
@@ -360,13 +362,14 @@ class TaskEnv(EnvBase):
         """One step and the fresh episodes of the elements it finished: ``(next entries, next step's input entries)``."""
         out = self._step_pure(carry, action, draws, params, flags)
         mask = out["done"].squeeze(-1) != 0
-        return out, self._merge_pure({k: out[k] for k in self._reset_keys()}, reset_draws, params, mask)
+        return out, self._merge_pure({k: out[k] for k in self._reset_keys}, reset_draws, params, mask)
 
     def _pack(self, out: dict) -> dict:
-        # Outputs batch innermost (module docstring), and boolean flags as bytes: torch.compile's CPU
-        # backend writes boolean outputs lane by lane (measured several times slower than a uint8 or
-        # float output); _unpack reinterprets the bytes as booleans outside the graph, without a copy.
-        return {k: batch_inner(v.to(self.dtype_) if v.dtype == torch.bool else v) for k, v in out.items()}
+        # Carried entries batch innermost (module docstring: the next step computes on them), and boolean
+        # flags as floats: torch.compile's CPU backend writes boolean outputs lane by lane (measured ~30 us
+        # per [4096, 1] flag); _unpack turns them back into booleans outside the graph.
+        return {k: batch_inner(v) if k in self._carry_keys else v.to(self.dtype_) if v.dtype == torch.bool else v
+                for k, v in out.items()}
 
     def _unpack(self, out: dict) -> dict:
         for k in self._bool_keys:
@@ -398,7 +401,7 @@ class TaskEnv(EnvBase):
 
     def _reset_mask(self, tensordict: TensorDictBase | None) -> torch.Tensor | None:
         mask = tensordict.get("_reset", None) if tensordict is not None else None
-        return None if mask is None else mask.reshape(self._mask_shape)
+        return None if mask is None else mask.reshape(self.batch_size)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = self._reset_mask(tensordict)
@@ -423,16 +426,16 @@ class TaskEnv(EnvBase):
         if tensordict.device != self.device:
             tensordict = tensordict.to(self.device)
         self._assert_tensordict_shape(tensordict)
-        if self._reset_on_host():
+        if self._reset_on_host:
             # parameters (or tracks) are redrawn on the host for the finished elements: step, then merge
             # the merge below replaces entries out of place: passed-through entries need no copy
             tensordict._set_str("next", self._step(tensordict, copy_passthrough=False), validated=True, inplace=False)
             tensordict_ = self._step_mdp(tensordict)
             done = tensordict_.get("done")
             if done.any():
-                mask = done.reshape(self._mask_shape)
+                mask = done.reshape(self.batch_size)
                 self._on_reset(mask)
-                prev = {k: tensordict_.get(k) for k in self._reset_keys()}
+                prev = {k: tensordict_.get(k) for k in self._reset_keys}
                 merged = self._unpack(self._merge_fn(prev, self._draw_reset(), self._param_dict, mask))
                 for k, v in merged.items():
                     tensordict_._set_str(k, v, validated=True, inplace=False)
@@ -450,13 +453,3 @@ class TaskEnv(EnvBase):
         for k, v in self._unpack(merged).items():
             tensordict_._set_str(k, v, validated=True, inplace=False)
         return tensordict, tensordict_
-
-    def _reset_on_host(self) -> bool:
-        """True where a reset has host-side work (parameter redraws, tracks): the fused one-graph path is off."""
-        return bool(self.randomise or self.current_max) or type(self)._on_reset is not TaskEnv._on_reset
-
-    def _reset_keys(self) -> tuple[str, ...]:
-        keys = getattr(self, "_reset_key_cache", None)
-        if keys is None:
-            keys = self._reset_key_cache = (*self.observation_spec.keys(), *_DONE_KEYS)
-        return keys
