@@ -365,11 +365,11 @@ class TaskEnv(EnvBase):
         return out, self._merge_pure({k: out[k] for k in self._reset_keys}, reset_draws, params, mask)
 
     def _pack(self, out: dict) -> dict:
-        # Carried entries batch innermost (module docstring: the next step computes on them), and boolean
-        # flags as floats: torch.compile's CPU backend writes boolean outputs lane by lane (measured ~30 us
-        # per [4096, 1] flag); _unpack turns them back into booleans outside the graph.
-        return {k: batch_inner(v) if k in self._carry_keys else v.to(self.dtype_) if v.dtype == torch.bool else v
-                for k, v in out.items()}
+        # Outputs batch innermost (module docstring), and boolean flags as floats: torch.compile's CPU
+        # backend writes boolean outputs lane by lane (measured ~30 us per [4096, 1] flag); _unpack turns
+        # them back into booleans outside the graph. (Keeping only the carried entries batch-innermost
+        # measured no faster eagerly and slower compiled.)
+        return {k: batch_inner(v.to(self.dtype_) if v.dtype == torch.bool else v) for k, v in out.items()}
 
     def _unpack(self, out: dict) -> dict:
         for k in self._bool_keys:
