@@ -1,14 +1,15 @@
-"""Gymnasium registrations over the same torch code (no second physics copy).
+"""Gymnasium registrations over the same torch code (no second physics copy): single and vector envs.
 
 >>> import gymnasium as gym
 >>> import envs  # registers the ids below
 >>> env = gym.make("torchsub/Waypoint-BlueROV2-4DOF-v0")
 >>> obs, info = env.reset(seed=0)
+>>> vec = gym.make_vec("torchsub/Waypoint-BlueROV2-4DOF-v0", num_envs=4096)  # one batched torch env
+>>> obs, info = vec.reset(seed=0)                                             # obs: (4096, 8) float32
 
 (``gym.make("envs:torchsub/Waypoint-BlueROV2-4DOF-v0")`` imports the package
-itself.) Each Gymnasium env wraps a TorchRL env of batch size 1 built
-by :func:`envs.make`; keyword arguments of ``gym.make`` go to
-:func:`envs.make` (``preset=``, ``reward=``, ``frame=``, ...).
+itself.) Keyword arguments of ``gym.make``/``gym.make_vec`` go to
+:func:`envs.make` (``preset=``, ``reward=``, ``frame=``, ``compile=``, ...).
 
 Registered ids (v0 = first release; a behaviour change gets a new version):
 
@@ -20,11 +21,51 @@ Registered ids (v0 = first release; a behaviour change gets a new version):
 ``torchsub/Hydrobatics-BlueROV2Heavy-v0``     360° manoeuvres, Heavy frame (``manoeuvres=``, ...)
 ============================================  ======================================
 
-Observation and action spaces are ``Box`` float32 with the layouts of the
-task env (:mod:`envs.tasks`); ``info`` carries ``success``,
+Single env (:class:`TorchsubGymEnv`): a TorchRL env of batch size 1 stepped
+through its plain-tensor path (:meth:`envs.tasks.base.TaskEnv.step_entries`,
+no TensorDict per step). ``compile=True`` compiles that step
+(:meth:`envs.tasks.base.TaskEnv.compile`; seconds on the first step for the
+4-DOF model, about a minute for the 6-DOF one) and is the fastest way to
+step one vehicle.
+
+Vector env (:class:`TorchsubVectorEnv`, Gymnasium's ``vector_entry_point`` of
+every id, so ``gym.make_vec(id, num_envs=N)`` builds it): one batched torch
+env of ``N`` vehicles, not ``N`` copies. Its auto-reset follows Gymnasium
+1.x's documented modes (https://farama.org/Vector-Autoreset-Mode), chosen with
+``autoreset_mode=``:
+
+* ``"next_step"`` (default, Gymnasium's own default, which every Gymnasium
+  vector wrapper accepts): the step that ends an episode returns its last
+  observation; the next ``step`` of that element ignores its action and
+  returns the fresh episode's first observation with reward 0 and both
+  flags False.
+* ``"same_step"``: the step that ends an episode returns the fresh
+  episode's first observation; the last one is in ``info["final_obs"]``
+  (an object array, ``None`` where no episode ended) and that step's info in
+  ``info["final_info"]``, with masks ``info["_final_obs"]`` and
+  ``info["_final_info"]``. This is TorchRL's ``step_and_maybe_reset`` and
+  SB3's ``VecEnv`` convention (:mod:`envs.sb3`), and the cheapest.
+* ``"disabled"``: no auto-reset; ``reset(options={"reset_mask": mask})``
+  resets the elements where ``mask`` holds (refused in the other modes).
+
+In ``"next_step"`` the discarded step of a finished element still runs the
+task's host-side per-step work: with the waypoint task's ``estimate=True``
+its navigation filter has taken that step (a 0.1 s prediction from the fresh
+start); use ``"same_step"`` there for an exact filter.
+
+Seeds: one integer seeds the whole batch (the torch env's two generators,
+:mod:`envs.tasks.base`); a list of per-element seeds is refused, because
+the elements share those generators.
+
+Both envs: observation and action spaces are ``Box`` float32 with the
+layouts of the task env (:mod:`envs.tasks`). ``info`` carries ``success``,
 ``success_position`` and the task's figures: ``distance`` (m, waypoint),
 ``cross_track`` and ``heading_error`` (tracking), ``twist``, ``tilt``,
-``heading``, ``drift`` and ``attitude_error`` (hydrobatics).
+``heading``, ``drift`` and ``attitude_error`` (hydrobatics); in the vector
+env one array per figure over the batch, each with Gymnasium's ``_name``
+mask. A wrongly shaped action raises ``ValueError``; NaN action components
+are neutralised and out-of-range ones saturated, as in every torch env
+(:func:`envs.vehicles.base.sanitize_action`).
 """
 
 from __future__ import annotations
@@ -33,70 +74,238 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
-from torchrl.envs.utils import step_mdp
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
 
+from .checks import check_choice, check_range
 from .registry import make
+from .tasks.base import masked_where
 
-__all__ = ["TorchsubGymEnv", "GYM_IDS"]
+__all__ = ["TorchsubGymEnv", "TorchsubVectorEnv", "GYM_IDS", "task_figures"]
 
 
 #: per-step figures of each task copied into ``info`` (m, rad)
-_INFO_KEYS = {"tracking": ("cross_track", "heading_error"), "hydrobatics": ("twist", "tilt", "heading", "drift", "attitude_error")}
+_INFO_KEYS = {"waypoint": ("distance",), "tracking": ("cross_track", "heading_error"), "hydrobatics": ("twist", "tilt", "heading", "drift", "attitude_error")}
+
+
+def task_figures(task: str, entries: dict) -> dict[str, torch.Tensor]:
+    """The figures ``info`` carries, each a ``[B]`` tensor, from a step's or reset's entries."""
+    figures = {"success": entries["success"][:, 0], "success_position": entries["success_position"][:, 0]}
+    for key in _INFO_KEYS.get(task, ()):
+        figures[key] = entries[key][:, 0]
+    return figures
+
+
+def _spaces(env) -> tuple[spaces.Box, spaces.Box]:
+    return (spaces.Box(-np.inf, np.inf, shape=(env.observation_dim,), dtype=np.float32),
+            spaces.Box(-1.0, 1.0, shape=(env.model.action_dim,), dtype=np.float32))
+
+
+def _as_action(env, action, shape: tuple[int, ...]) -> torch.Tensor:
+    """``action`` (array-like or tensor) as a tensor of the env's dtype and device, of ``shape`` or ValueError."""
+    if isinstance(action, torch.Tensor):
+        a = action.detach()
+    else:
+        try:
+            a = torch.from_numpy(np.asarray(action, dtype=np.float32))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action must be a numeric array of shape {shape}: {exc}") from None
+    if tuple(a.shape) != shape:
+        raise ValueError(f"action has shape {tuple(a.shape)}, expected {shape} (axes {', '.join(env.model.action_names)})")
+    return a.to(device=env.device, dtype=env.dtype_)
+
+
+def _check_seed(seed):
+    if seed is None or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)):
+        return seed
+    raise ValueError(f"seed must be an integer or None (one seed seeds the whole batch: its elements share the "
+                     f"env's generators), got {seed!r}")
+
+
+def _check_render_mode(render_mode) -> None:
+    # Plots of episodes come from `torchsub plot`, not from the env. TypeError, as for any keyword a callable
+    # does not take: SB3's make_vec_env asks for "rgb_array" first and retries without it on a TypeError.
+    if render_mode is not None:
+        raise TypeError(f"render_mode {render_mode!r} is not supported: these envs do not render (render_mode=None)")
+
+
+def _numpy(x: torch.Tensor, dtype=None) -> np.ndarray:
+    # a copy in C order (torch env tensors are batch-innermost in memory), never a view a later step rewrites
+    return np.array(x.detach().cpu().numpy(), dtype=dtype, order="C")
 
 
 class TorchsubGymEnv(gym.Env):
-    """A single-vehicle Gymnasium view of a torchsub TorchRL env."""
+    """A single-vehicle Gymnasium view of a torchsub TorchRL env (module docstring)."""
 
     metadata = {"render_modes": []}
 
-    def __init__(self, task: str = "waypoint", **make_kwargs):
+    def __init__(self, task: str = "waypoint", render_mode: str | None = None, **make_kwargs):
+        _check_render_mode(render_mode)
         make_kwargs.setdefault("device", "cpu")
         self._task = task
         self._env = make(task, batch_size=[1], **make_kwargs)
-        n_obs = self._env.observation_dim
-        n_act = self._env.model.action_dim
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n_obs,), dtype=np.float32)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
-        self._td = None
+        self.observation_space, self.action_space = _spaces(self._env)
+        self._entries = None
 
     @property
     def torchrl_env(self):
         """The underlying batched TorchRL env (batch size 1)."""
         return self._env
 
-    def _obs(self, td) -> np.ndarray:
-        return td["observation"][0].to(torch.float32).numpy()
+    def _obs(self, entries) -> np.ndarray:
+        return _numpy(entries["observation"][0], np.float32)
 
-    def _info(self, td) -> dict:
-        info = {"success": bool(td["success"][0, 0]), "success_position": bool(td["success_position"][0, 0])}
-        if self._task == "waypoint":
-            info["distance"] = float((td["goal"][0, :3] - self._env.model.position(td["state"][0])).norm())
-        for key in _INFO_KEYS.get(self._task, ()):
-            info[key] = float(td[key][0, 0])
+    def _info(self, entries) -> dict:
+        return {k: (bool(v[0]) if v.dtype == torch.bool else float(v[0]))
+                for k, v in task_figures(self._task, entries).items()}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=_check_seed(seed))
+        if seed is not None:
+            self._env.set_seed(int(seed))
+        elif self._entries is None:
+            self._env.set_seed(int(self.np_random.integers(0, 2**62)))
+        with torch.no_grad():
+            self._entries = self._env.reset_entries()
+        return self._obs(self._entries), self._info(self._entries)
+
+    def step(self, action):
+        if self._entries is None:
+            raise RuntimeError("call reset() before step()")
+        a = _as_action(self._env, action, self.action_space.shape)
+        with torch.no_grad():
+            out = self._env.step_entries(self._entries, a.unsqueeze(0))
+        self._entries = out
+        return (self._obs(out), float(out["reward"][0, 0]), bool(out["terminated"][0, 0]), bool(out["truncated"][0, 0]),
+                self._info(out))
+
+
+_MODES = {m.name.lower(): m for m in AutoresetMode}  # "next_step", "same_step", "disabled"
+
+
+class TorchsubVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` vehicles as one Gymnasium vector env over one batched torch env (module docstring).
+
+    Args:
+        num_envs: vehicles stepped together (an integer >= 1).
+        task: a task of :func:`envs.make`.
+        autoreset_mode: ``"next_step"`` (default), ``"same_step"``, ``"disabled"`` or an
+            :class:`gymnasium.vector.AutoresetMode`.
+        **make_kwargs: the rest of :func:`envs.make`'s options (``model=``, ``preset=``,
+            ``device=`` (default CPU), ``compile=``, ...).
+
+    Steps return numpy arrays: observations ``(num_envs, obs_dim)`` float32,
+    rewards float64, terminations and truncations bool, as Gymnasium's own
+    vector envs do. :attr:`torchrl_env` is the batched TorchRL env.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, task: str = "waypoint", autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+                 render_mode: str | None = None, **make_kwargs):
+        _check_render_mode(render_mode)
+        num_envs = int(check_range("num_envs", int(num_envs) if isinstance(num_envs, np.integer) else num_envs, 1,
+                                   10_000_000, integer=True))
+        if isinstance(autoreset_mode, str):
+            autoreset_mode = _MODES[check_choice("autoreset_mode", autoreset_mode, tuple(_MODES))]
+        elif not isinstance(autoreset_mode, AutoresetMode):
+            raise ValueError(f"autoreset_mode must be one of {list(_MODES)} or an AutoresetMode, got {autoreset_mode!r}")
+        make_kwargs.setdefault("device", "cpu")
+        self._task = task
+        self._env = make(task, batch_size=[num_envs], **make_kwargs)
+        self.num_envs = num_envs
+        self.metadata = {**type(self).metadata, "autoreset_mode": autoreset_mode}
+        self.autoreset_mode = autoreset_mode
+        self.single_observation_space, self.single_action_space = _spaces(self._env)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self._entries = None
+        self._pending = None  # next_step: the elements whose next step is their reset
+
+    @property
+    def torchrl_env(self):
+        """The underlying batched TorchRL env (batch size ``num_envs``)."""
+        return self._env
+
+    def _infos(self, entries: dict, figures: dict | None = None) -> dict:
+        figures = task_figures(self._task, entries) if figures is None else figures
+        info = {}
+        for k, v in figures.items():
+            info[k] = _numpy(v)
+            info["_" + k] = np.ones(self.num_envs, dtype=bool)
         return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=_check_seed(seed))
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; known: reset_mask")
+        if mask is not None and self.autoreset_mode != AutoresetMode.DISABLED:
+            raise ValueError("reset_mask is for autoreset_mode='disabled' (the other modes reset finished elements "
+                             f"themselves); this env's mode is {self.autoreset_mode.name.lower()!r}")
         if seed is not None:
-            self._env.set_seed(seed)
-        elif self._td is None:
+            self._env.set_seed(int(seed))
+        elif self._entries is None:
             self._env.set_seed(int(self.np_random.integers(0, 2**62)))
-        self._td = self._env.reset()
-        return self._obs(self._td), self._info(self._td)
+        with torch.no_grad():
+            if mask is None or self._entries is None:
+                self._entries = self._env.reset_entries()
+            else:
+                m = torch.as_tensor(np.asarray(mask), device=self._env.device)
+                if m.dtype != torch.bool or tuple(m.shape) != (self.num_envs,):
+                    raise ValueError(f"reset_mask must be a boolean array of shape ({self.num_envs},), "
+                                     f"got {m.dtype} {tuple(m.shape)}")
+                fresh = self._env.reset_entries(m)
+                self._entries = {**self._entries, **{k: masked_where(m, fresh[k], self._entries[k]) for k in fresh}}
+        self._pending = None
+        return _numpy(self._entries["observation"], np.float32), self._infos(self._entries)
 
-    def step(self, action):
-        if self._td is None:
+    def step(self, actions):
+        if self._entries is None:
             raise RuntimeError("call reset() before step()")
-        a = np.asarray(action, dtype=np.float32)
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"action has shape {a.shape}, expected {self.action_space.shape}")
-        self._td["action"] = torch.as_tensor(a).unsqueeze(0).to(self._env.dtype_)
-        out = self._env.step(self._td)
-        nxt = out["next"]
-        reward = float(nxt["reward"][0, 0])
-        terminated, truncated = bool(nxt["terminated"][0, 0]), bool(nxt["truncated"][0, 0])
-        self._td = step_mdp(out)
-        return self._obs(nxt), reward, terminated, truncated, self._info(nxt)
+        a = _as_action(self._env, actions, (self.num_envs, self.single_action_space.shape[0]))
+        env, mode = self._env, self.autoreset_mode
+        with torch.no_grad():
+            if mode == AutoresetMode.DISABLED:
+                out = nxt = env.step_entries(self._entries, a)
+            else:
+                out, nxt = env.step_and_reset_entries(self._entries, a)
+            terminated, truncated = out["terminated"][:, 0], out["truncated"][:, 0]
+            reward = out["reward"][:, 0]
+            if mode == AutoresetMode.SAME_STEP:
+                info = self._infos(nxt)
+                done = out["done"][:, 0]
+                if bool(done.any()):
+                    done_np = _numpy(done)
+                    final = _numpy(out["observation"], np.float32)
+                    final_obs = np.full(self.num_envs, None, dtype=object)
+                    for i in np.flatnonzero(done_np):
+                        final_obs[i] = final[i]
+                    final_info = self._infos(out)
+                    for k in [k for k in final_info if k.startswith("_")]:
+                        final_info[k] = done_np
+                    info.update(final_obs=final_obs, _final_obs=done_np, final_info=final_info, _final_info=done_np)
+                obs = nxt["observation"]
+            elif mode == AutoresetMode.NEXT_STEP:
+                pending, prev = self._pending, self._entries
+                if pending is not None:  # their step is discarded: they start the fresh episode made last step
+                    nxt = {k: masked_where(pending, prev[k], v) if k in prev else v for k, v in nxt.items()}
+                    out = {k: masked_where(pending, prev[k], out[k]) for k in (*env.observation_spec.keys(),)}
+                    reward = torch.where(pending, torch.zeros_like(reward), reward)
+                    terminated, truncated = terminated & ~pending, truncated & ~pending
+                done = terminated | truncated
+                self._pending = done if bool(done.any()) else None
+                info = self._infos(out)
+                obs = out["observation"]
+            else:
+                info = self._infos(out)
+                obs = out["observation"]
+        self._entries = nxt
+        return (_numpy(obs, np.float32), _numpy(reward, np.float64), _numpy(terminated), _numpy(truncated), info)
+
+    def close(self, **kwargs):
+        self._entries = None
 
 
 GYM_IDS = {
@@ -109,4 +318,5 @@ GYM_IDS = {
 
 for _id, _kwargs in GYM_IDS.items():
     if _id not in gym.registry:
-        gym.register(id=_id, entry_point=TorchsubGymEnv, kwargs=_kwargs, max_episode_steps=None)
+        gym.register(id=_id, entry_point=TorchsubGymEnv, vector_entry_point=TorchsubVectorEnv, kwargs=_kwargs,
+                     max_episode_steps=None)

@@ -61,3 +61,171 @@ def test_gym_make_needs_no_import_of_ours():
             "obs, info = env.reset(seed=0); print(obs.shape)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == "(8,)", out.stderr
+
+
+# ---------------------------------------------------------------- vector env
+from gymnasium.vector import AutoresetMode  # noqa: E402
+
+from envs.gym import TorchsubVectorEnv  # noqa: E402
+
+WAYPOINT = "torchsub/Waypoint-BlueROV2-4DOF-v0"
+
+
+def _vec(mode="next_step", n=6, **kw):
+    kw.setdefault("preset", "report_code")
+    return gym.make_vec(WAYPOINT, num_envs=n, vectorization_mode="vector_entry_point", autoreset_mode=mode, **kw)
+
+
+@pytest.mark.parametrize("env_id", sorted(tsgym.GYM_IDS))
+def test_make_vec_builds_one_batched_env(env_id):
+    vec = gym.make_vec(env_id, num_envs=3)  # the id's vector_entry_point, no copies
+    assert isinstance(vec, TorchsubVectorEnv) and tuple(vec.torchrl_env.batch_size) == (3,)
+    assert isinstance(vec.metadata["autoreset_mode"], AutoresetMode)
+    single = gym.make(env_id)
+    assert vec.single_observation_space == single.observation_space
+    assert vec.single_action_space == single.action_space
+    obs, info = vec.reset(seed=0)
+    assert obs in vec.observation_space and obs.dtype == np.float32 and obs.flags["C_CONTIGUOUS"]
+    _, info_single = single.reset(seed=0)
+    assert set(info) == set(info_single) | {"_" + k for k in info_single}
+    obs, reward, terminated, truncated, info = vec.step(vec.action_space.sample())
+    assert obs.shape == (3, single.observation_space.shape[0]) and reward.shape == (3,) and reward.dtype == np.float64
+    assert terminated.dtype == bool and truncated.dtype == bool
+    assert all(v.shape == (3,) for v in info.values())
+
+
+def test_auto_reset_modes_follow_gymnasium():
+    # three envs on one seed meet the same episodes; max_steps 3 ends every episode at step 3
+    n, steps = 6, 7
+    runs = {}
+    for mode in ("next_step", "same_step", "disabled"):
+        vec = _vec(mode, n, max_steps=3)
+        out = [vec.reset(seed=4)]
+        rng = np.random.default_rng(0)
+        for _ in range(steps):
+            out.append(vec.step(rng.uniform(-0.2, 0.2, (n, 4)).astype(np.float32)))
+        runs[mode] = out
+    same, nxt, off = runs["same_step"], runs["next_step"], runs["disabled"]
+    for t in (1, 2):  # before any episode ends: identical
+        np.testing.assert_array_equal(same[t][0], nxt[t][0])
+        np.testing.assert_array_equal(same[t][0], off[t][0])
+    # step 3: every episode ends (truncated)
+    for run in (same, nxt, off):
+        assert run[3][3].all() and not run[3][2].any()
+    # same_step: the step that ends returns the fresh episode, the last observation in final_obs
+    info = same[3][4]
+    assert info["_final_obs"].all() and info["_final_info"].all()
+    np.testing.assert_array_equal(np.stack(info["final_obs"]), off[3][0])
+    np.testing.assert_array_equal(info["final_info"]["distance"], off[3][4]["distance"])
+    # next_step: the ending step returns the last observation; the next step the fresh episode, reward 0
+    np.testing.assert_array_equal(nxt[3][0], off[3][0])
+    np.testing.assert_array_equal(nxt[4][0], same[3][0])
+    assert (nxt[4][1] == 0).all() and not nxt[4][2].any() and not nxt[4][3].any()
+    np.testing.assert_array_equal(nxt[4][4]["distance"], same[3][4]["distance"])
+    assert not nxt[5][3].any() and not same[5][3].any()
+    # disabled: no reset; the finished episodes keep reporting their time limit
+    assert off[4][3].all()
+
+
+def test_disabled_mode_resets_the_masked_elements_only():
+    vec = _vec("disabled", 4)
+    vec.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        obs, *_ = vec.step(rng.uniform(-1, 1, (4, 4)).astype(np.float32))
+    mask = np.array([True, False, True, False])
+    fresh, info = vec.reset(options={"reset_mask": mask})
+    np.testing.assert_array_equal(fresh[~mask], obs[~mask])
+    assert not np.allclose(fresh[mask], obs[mask])
+    with pytest.raises(ValueError, match="reset_mask"):
+        vec.reset(options={"reset_mask": np.ones(3, dtype=bool)})
+    with pytest.raises(ValueError, match="unknown reset option"):
+        vec.reset(options={"nope": 1})
+    with pytest.raises(ValueError, match="reset_mask is for autoreset_mode='disabled'"):
+        _vec("next_step", 4).reset(options={"reset_mask": mask})
+
+
+def test_vector_env_seeds_and_returns_fresh_arrays():
+    def run(seed):
+        vec = _vec(n=4)
+        out = [vec.reset(seed=seed)[0]]
+        rng = np.random.default_rng(0)
+        for _ in range(60):  # through resets
+            out.append(vec.step(rng.uniform(-1, 1, (4, 4)).astype(np.float32))[0])
+        return out
+
+    a, b, c = run(2), run(2), run(3)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not np.array_equal(a[0], c[0])
+    assert not any(np.shares_memory(x, y) for x, y in zip(a, a[1:]))  # no step's array is rewritten later
+    with pytest.raises(ValueError, match="one seed seeds the whole batch"):
+        _vec(n=4).reset(seed=[0, 1, 2, 3])
+
+
+def test_vector_env_bad_input():
+    for bad in (0, -2, 2.5, True, "4"):
+        with pytest.raises(ValueError, match="num_envs"):
+            TorchsubVectorEnv(bad)
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        TorchsubVectorEnv(2, autoreset_mode="sometimes")
+    vec = _vec(n=3)
+    with pytest.raises(RuntimeError, match="reset"):
+        vec.step(np.zeros((3, 4), np.float32))
+    vec.reset(seed=0)
+    for shape in ((3, 3), (2, 4), (4,), (3, 4, 1)):
+        with pytest.raises(ValueError, match=r"expected \(3, 4\)"):
+            vec.step(np.zeros(shape, np.float32))
+    with pytest.raises(ValueError, match="numeric"):
+        vec.step([["a"] * 4] * 3)
+    with pytest.raises(TypeError, match="render_mode"):
+        gym.make_vec(WAYPOINT, num_envs=2, render_mode="rgb_array")
+    with pytest.raises(ValueError, match="unknown preset"):
+        gym.make_vec(WAYPOINT, num_envs=2, preset="nope")
+
+
+def test_nan_actions_are_neutralised_as_in_the_torch_env():
+    a, b = _vec(n=3), _vec(n=3)
+    a.reset(seed=5), b.reset(seed=5)
+    act = np.full((3, 4), 0.7, np.float32)
+    nan = act.copy()
+    nan[1, 2] = np.nan
+    zero = act.copy()
+    zero[1, 2] = 0.0
+    np.testing.assert_array_equal(a.step(nan)[0], b.step(zero)[0])
+
+
+@pytest.mark.parametrize("mode", ["next_step", "same_step"])
+def test_gymnasium_vector_wrappers_work_over_it(mode):
+    from gymnasium.wrappers.vector import NormalizeObservation, RecordEpisodeStatistics
+
+    vec = RecordEpisodeStatistics(_vec(mode, 4, max_steps=5))
+    if mode == "next_step":  # Gymnasium's stateful observation wrappers accept next_step only
+        vec = NormalizeObservation(vec)
+    vec.reset(seed=0)
+    returns, episodes = np.zeros(4), []
+    for _ in range(12):
+        _, r, te, tr, info = vec.step(np.zeros((4, 4), np.float32))
+        returns += r
+        if "episode" in info:
+            done = info["_episode"]
+            np.testing.assert_allclose(info["episode"]["r"][done], returns[done], rtol=1e-5)
+            assert (info["episode"]["l"][done] == 5).all()
+            episodes.append(int(done.sum()))
+            returns[done] = 0.0
+    assert sum(episodes) >= 8
+
+
+def test_single_env_compiled_matches_eager():
+    def run(compile_env):
+        env = gym.make(WAYPOINT, preset="report_code", compile=compile_env)
+        obs, _ = env.reset(seed=3)
+        out = [obs]
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            obs, r, te, tr, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+            out.append(np.append(obs, [r, info["distance"]]))
+            if te or tr:
+                out.append(env.reset()[0])
+        return np.concatenate(out)
+
+    np.testing.assert_allclose(run(True), run(False), rtol=1e-4, atol=1e-5)

@@ -296,3 +296,23 @@ def test_fused_auto_reset_matches_torchrl_generic_path(compile_env):
         torch.testing.assert_close(a["goal"][kept], out_a["next", "goal"][kept])
         truncations += int(out_a["next", "truncated"].sum())
     assert truncations > 0  # max_steps 5: time limits ended episodes, and were reset like the others
+
+
+def test_eager_and_compiled_auto_reset_meet_the_same_episodes():
+    # eagerly the reset is computed only at steps where an element finishes, from the same draws the
+    # compiled graph makes every step: both envs run the same episodes through their resets
+    kw = dict(batch_size=[32], seed=5, preset="report_code", max_steps=4)
+    eager, compiled = envs.make("waypoint", **kw), envs.make("waypoint", compile=True, **kw)
+    a, b = eager.reset(), compiled.reset()
+    g = torch.Generator().manual_seed(1)
+    resets = 0
+    for _ in range(10):
+        action = torch.rand(32, 4, generator=g) * 2 - 1
+        out_a, a = eager.step_and_maybe_reset(a.set("action", action))
+        out_b, b = compiled.step_and_maybe_reset(b.set("action", action.clone()))
+        for key in ("observation", "reward", "done", "state", "goal"):
+            torch.testing.assert_close(out_a["next", key], out_b["next", key], msg=key)
+            if key != "reward":  # the next step's input: fresh episodes where done
+                torch.testing.assert_close(a[key], b[key], msg=key)
+        resets += int(out_a["next", "done"].sum())
+    assert resets >= 32

@@ -71,7 +71,7 @@ from torchrl.envs import EnvBase
 from ..checks import check_range
 from ..vehicles.base import VehicleModel, batch_inner, sanitize_action
 
-__all__ = ["TaskEnv", "RANDOMISED", "done_spec"]
+__all__ = ["TaskEnv", "RANDOMISED", "done_spec", "masked_where"]
 
 #: physical parameters scaled by the domain randomisation, per model
 RANDOMISED = {"bluerov2_6dof": ("mass", "linear_damping", "quadratic_damping", "thrust_scale"),
@@ -84,6 +84,11 @@ def done_spec(batch_size, device) -> Composite:
     """``done``, ``terminated``, ``truncated``: boolean ``[*B, 1]`` each."""
     return Composite({k: Categorical(2, shape=(*batch_size, 1), dtype=torch.bool, device=device) for k in _DONE_KEYS},
                      shape=batch_size, device=device)
+
+
+def masked_where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a`` where ``mask`` (``[*B]``) holds, else ``b`` (``[*B, ...]``; the mask broadcast over the trailing dims)."""
+    return torch.where(mask.reshape(*mask.shape, *([1] * (b.dim() - mask.dim()))), a, b)
 
 
 def _fresh_seed() -> int:
@@ -354,9 +359,7 @@ class TaskEnv(EnvBase):
 
     def _merge_pure(self, prev: dict, draws: dict, params: dict, mask: torch.Tensor) -> dict:
         fresh = self._reset_pure(draws, params)  # flags packed as floats (see _pack)
-        return {k: torch.where(mask.reshape(*mask.shape, *([1] * (v.dim() - mask.dim()))), fresh[k],
-                               v.to(fresh[k].dtype))
-                for k, v in prev.items()}
+        return {k: masked_where(mask, fresh[k], v.to(fresh[k].dtype)) for k, v in prev.items()}
 
     def _fused_pure(self, carry: dict, action, draws: dict, reset_draws: dict, params: dict, flags: tuple):
         """One step and the fresh episodes of the elements it finished: ``(next entries, next step's input entries)``."""
@@ -377,6 +380,81 @@ class TaskEnv(EnvBase):
                 out[k] = out[k] != 0
         return out
 
+    # ------------------------------------------------------------ plain tensors
+    # The steps below work on plain dicts of tensors (no TensorDict): TorchRL's ``_step``/``_reset``/
+    # ``_step_and_maybe_reset`` wrap them, and the Gymnasium and SB3 envs (envs.gym, envs.sb3) call them
+    # directly, which is what makes a single-vehicle step cheap.
+    def step_entries(self, entries: dict, action: torch.Tensor) -> dict:
+        """One step of every element, on plain tensors.
+
+        Args:
+            entries: at least the carried entries (``state``, ``step_count`` and the task's), tensors of the
+                env's batch as :meth:`reset_entries` or a previous step returned them.
+            action: ``[*B, action_dim]`` in ``[-1, 1]`` (NaN neutralised, out of range saturated).
+
+        Returns every next entry: ``observation``, ``reward``, ``done``/``terminated``/``truncated``,
+        ``success``, the task's figures and the carried entries (one that the step left unchanged is the
+        input tensor itself, not a copy).
+        """
+        self._check_action(action)
+        carry = {k: entries[k] for k in self._carry_keys}
+        out = self._unpack(self._step_fn(carry, batch_inner(action), self._draw_step(), self._param_dict,
+                                         self.model.step_flags(self._param_dict)))
+        if self.host_hooks:
+            out = self._after_step(carry, out)
+        return out
+
+    def reset_entries(self, mask: torch.Tensor | None = None) -> dict:
+        """Fresh episodes on plain tensors, one per element.
+
+        ``mask`` (boolean ``[*B]``, None for all) names the elements being reset: only theirs have their
+        parameters redrawn and their host-side state (filters, tracks) reset. The entries returned are fresh
+        for every element; keep them where ``mask`` holds (:meth:`step_and_reset_entries` does).
+        """
+        self._on_reset(mask)
+        out = self._unpack(self._reset_fn(self._draw_reset(), self._param_dict))
+        if self.host_hooks:
+            out = self._after_reset(out, mask)
+        return out
+
+    def step_and_reset_entries(self, entries: dict, action: torch.Tensor) -> tuple[dict, dict]:
+        """One step, then the finished elements reset: ``(next entries, next step's input)``.
+
+        The first dict is :meth:`step_entries`' result. The second is the same with every observed
+        entry and the done flags replaced by a fresh episode's where ``done`` (computed out of place:
+        the first is never rewritten). Without host-side work this is one graph (:meth:`compile`),
+        which draws the episode numbers for the whole batch every step, also when no element finishes.
+        """
+        if self.host_hooks or self._reset_on_host:
+            out = self.step_entries(entries, action)
+            mask = out["done"].squeeze(-1)
+            if not bool(mask.any()):
+                return out, out
+            prev = {k: out[k] for k in self._reset_keys}
+            if self.host_hooks:
+                fresh = self.reset_entries(mask)
+                merged = {k: masked_where(mask, fresh[k], v) for k, v in prev.items()}
+            else:  # parameters (or tracks) redrawn on the host, then one merge graph
+                self._on_reset(mask)
+                merged = self._unpack(self._merge_fn(prev, self._draw_reset(), self._param_dict, mask))
+            return out, {**out, **merged}
+        if not self.compiled:
+            # Eagerly, a reset costs its operations whether or not an element finishes: compute it only when
+            # one does, from the same draws as the fused graph (so eager and compiled runs meet the same episodes).
+            out = self.step_entries(entries, action)
+            draws = self._draw_reset()
+            mask = out["done"].squeeze(-1)
+            if not bool(mask.any()):
+                return out, out
+            merged = self._merge_fn({k: out[k] for k in self._reset_keys}, draws, self._param_dict, mask)
+            return out, {**out, **self._unpack(merged)}
+        self._check_action(action)
+        carry = {k: entries[k] for k in self._carry_keys}
+        out, merged = self._fused_fn(carry, batch_inner(action), self._draw_step(), self._draw_reset(), self._param_dict,
+                                     self.model.step_flags(self._param_dict))
+        out = self._unpack(out)
+        return out, {**out, **self._unpack(merged)}
+
     # ------------------------------------------------------------ TorchRL
     def _check_action(self, action: torch.Tensor) -> None:
         self.model.check_action(action, self.batch_size)
@@ -385,18 +463,12 @@ class TaskEnv(EnvBase):
         # every value is a tensor of this env's batch and device, made just above: skip TensorDict's validation
         return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
 
-    def _step(self, tensordict: TensorDictBase, copy_passthrough: bool = True) -> TensorDictBase:
-        action = tensordict.get("action")
-        self._check_action(action)
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         carry = {k: tensordict.get(k) for k in self._carry_keys}
-        out = self._unpack(self._step_fn(carry, batch_inner(action), self._draw_step(), self._param_dict,
-                                         self.model.step_flags(self._param_dict)))
-        if self.host_hooks:
-            out = self._after_step(carry, out)
-        if copy_passthrough:  # a passed-through entry is copied: TorchRL's partial reset writes in place later
-            for k, v in out.items():
-                if v is carry.get(k):
-                    out[k] = v.clone()
+        out = self.step_entries(carry, tensordict.get("action"))
+        for k, v in out.items():  # a passed-through entry is copied: TorchRL's partial reset writes in place later
+            if v is carry.get(k):
+                out[k] = v.clone()
         return self._new_td(out)
 
     def _reset_mask(self, tensordict: TensorDictBase | None) -> torch.Tensor | None:
@@ -404,12 +476,7 @@ class TaskEnv(EnvBase):
         return None if mask is None else mask.reshape(self.batch_size)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = self._reset_mask(tensordict)
-        self._on_reset(mask)
-        out = self._unpack(self._reset_fn(self._draw_reset(), self._param_dict))
-        if self.host_hooks:
-            out = self._after_reset(out, mask)
-        return self._new_td(out)
+        return self._new_td(self.reset_entries(self._reset_mask(tensordict)))
 
     def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         """TorchRL's step-then-partial-reset in one pass: the finished elements' entries replaced out of place.
@@ -417,39 +484,19 @@ class TaskEnv(EnvBase):
         The same contract as :meth:`torchrl.envs.EnvBase.step_and_maybe_reset`
         (``tensordict`` gains ``"next"``; the second tensordict is the next
         step's input, reset where done), without its generic checks: this env's
-        ``_step`` already returns complete, correctly shaped entries. Inputs
-        TorchRL treats specially (partial steps ``"_step"``, a preset
-        ``"next"``) and tasks with host hooks take TorchRL's own path.
+        steps already return complete, correctly shaped entries
+        (:meth:`step_and_reset_entries`). Inputs TorchRL treats specially
+        (partial steps ``"_step"``, a preset ``"next"``) take TorchRL's own path.
         """
-        if self.host_hooks or "_step" in tensordict.keys() or "next" in tensordict.keys():
+        if "_step" in tensordict.keys() or "next" in tensordict.keys():
             return super()._step_and_maybe_reset(tensordict)
         if tensordict.device != self.device:
             tensordict = tensordict.to(self.device)
         self._assert_tensordict_shape(tensordict)
-        if self._reset_on_host:
-            # parameters (or tracks) are redrawn on the host for the finished elements: step, then merge
-            # the merge below replaces entries out of place: passed-through entries need no copy
-            tensordict._set_str("next", self._step(tensordict, copy_passthrough=False), validated=True, inplace=False)
-            tensordict_ = self._step_mdp(tensordict)
-            done = tensordict_.get("done")
-            if done.any():
-                mask = done.reshape(self.batch_size)
-                self._on_reset(mask)
-                prev = {k: tensordict_.get(k) for k in self._reset_keys}
-                merged = self._unpack(self._merge_fn(prev, self._draw_reset(), self._param_dict, mask))
-                for k, v in merged.items():
-                    tensordict_._set_str(k, v, validated=True, inplace=False)
-            return tensordict, tensordict_
-        # Everything on the device in one graph: the episode draws are made for the whole batch every step
-        # (also when no element finishes), so this path's episode stream differs from TorchRL's generic
-        # one (which draws only at steps with a reset); each is reproducible from the seed.
-        action = tensordict.get("action")
-        self._check_action(action)
-        carry = {k: tensordict.get(k) for k in self._carry_keys}
-        out, merged = self._fused_fn(carry, batch_inner(action), self._draw_step(), self._draw_reset(), self._param_dict,
-                                     self.model.step_flags(self._param_dict))
-        tensordict._set_str("next", self._new_td(self._unpack(out)), validated=True, inplace=False)
+        out, nxt = self.step_and_reset_entries({k: tensordict.get(k) for k in self._carry_keys}, tensordict.get("action"))
+        tensordict._set_str("next", self._new_td(out), validated=True, inplace=False)
         tensordict_ = self._step_mdp(tensordict)
-        for k, v in self._unpack(merged).items():
-            tensordict_._set_str(k, v, validated=True, inplace=False)
+        if nxt is not out:
+            for k in self._reset_keys:
+                tensordict_._set_str(k, nxt[k], validated=True, inplace=False)
         return tensordict, tensordict_

@@ -13,7 +13,8 @@ Observation ``[B, 4 + k]`` (SI units, radians)
     forward), ``off_θ = ssa(θ_goal − θ)`` wrapped to [−π, π), then the model's
     motion features (4-DOF: ``vx, vy, vz, ω``; 6-DOF: ``u, v, w, p, q, r`` and
     gravity in the body frame). Unnormalised: normalise with a TorchRL
-    transform (``ObservationNorm``/``VecNorm``).
+    transform (``ObservationNorm``/``VecNorm``). Beside it, ``distance``
+    ``[B, 1]`` (m, true position to the goal position) as a figure.
 
 Action ``[B, action_dim]`` in [−1, 1]
     The model's axes (4-DOF: surge, sway, heave, yaw; 6-DOF: ArduSub pilot
@@ -255,6 +256,9 @@ class WaypointEnv(TaskEnv):
         u = self._unbounded
         return dict(goal=u(4), d0=u(), d_min=u())
 
+    def _output_specs(self) -> dict:
+        return dict(distance=self._unbounded(1))  # m, to the goal position (a figure for Gymnasium's info)
+
     def _seed_host_streams(self, seed: int) -> None:
         if getattr(self, "navigation_filter", None) is not None:  # simulated sensor noise follows the env seed
             import numpy as np
@@ -309,7 +313,8 @@ class WaypointEnv(TaskEnv):
         state = self.model.initial_state(position, scale(u_yaw, *p.start_yaw))
         obs, _ = self._observe(state, goal)
         d = self._distance(state, goal)
-        return {"state": state, "goal": goal, "d0": d, "d_min": d.clone(), "observation": obs}
+        return {"state": state, "goal": goal, "d0": d, "d_min": d.clone(), "observation": obs,
+                "distance": d.unsqueeze(-1).clone()}
 
     def _after_reset(self, out, mask):
         mask = None if mask is None else mask.reshape(-1).cpu().numpy()
@@ -340,7 +345,7 @@ class WaypointEnv(TaskEnv):
         obs = torch.where(nonfinite.unsqueeze(-1), torch.zeros_like(obs), obs)
         return {"state": state, "goal": goal, "d0": d0, "d_min": torch.minimum(d_min, d), "observation": obs,
                 "success": success.unsqueeze(-1), "success_position": at_position.unsqueeze(-1), "reward": reward,
-                "terminated": (success | failed).unsqueeze(-1)}
+                "terminated": (success | failed).unsqueeze(-1), "distance": d.unsqueeze(-1)}
 
     def _after_step(self, carry, out):
         m = self.model
