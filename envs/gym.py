@@ -24,8 +24,8 @@ Registered ids (v0 = first release; a behaviour change gets a new version):
 Single env (:class:`TorchsubGymEnv`): a TorchRL env of batch size 1 stepped
 through its plain-tensor path (:meth:`envs.tasks.base.TaskEnv.step_entries`,
 no TensorDict per step). ``compile=True`` compiles that step
-(:meth:`envs.tasks.base.TaskEnv.compile`; seconds on the first step for the
-4-DOF model, about a minute for the 6-DOF one) and is the fastest way to
+(:meth:`envs.tasks.base.TaskEnv.compile`; on the first step ~5 s for the
+4-DOF model, ~25–35 s for the 6-DOF one) and is the fastest way to
 step one vehicle.
 
 Vector env (:class:`TorchsubVectorEnv`, Gymnasium's ``vector_entry_point`` of
@@ -48,10 +48,14 @@ env of ``N`` vehicles, not ``N`` copies. Its auto-reset follows Gymnasium
 * ``"disabled"``: no auto-reset; ``reset(options={"reset_mask": mask})``
   resets the elements where ``mask`` holds (refused in the other modes).
 
-In ``"next_step"`` the discarded step of a finished element still runs the
-task's host-side per-step work: with the waypoint task's ``estimate=True``
-its navigation filter has taken that step (a 0.1 s prediction from the fresh
-start); use ``"same_step"`` there for an exact filter.
+In ``"next_step"`` the discarded step of a finished element is never reset
+again (parameters, tracks and filters are redrawn once per episode), but it
+still runs the task's host-side per-step work: with the waypoint task's
+``estimate=True`` its navigation filter has taken that step (a 0.1 s
+prediction from the fresh start); use ``"same_step"`` there for an exact filter.
+
+A ``seed=`` given to ``gym.make``/``gym.make_vec`` seeds the episodes; the
+first ``reset()`` without a seed then keeps it.
 
 Seeds: one integer seeds the whole batch (the torch env's two generators,
 :mod:`envs.tasks.base`); a list of per-element seeds is refused, because
@@ -98,7 +102,7 @@ def task_figures(task: str, entries: dict) -> dict[str, torch.Tensor]:
 
 def _spaces(env) -> tuple[spaces.Box, spaces.Box]:
     return (spaces.Box(-np.inf, np.inf, shape=(env.observation_dim,), dtype=np.float32),
-            spaces.Box(-1.0, 1.0, shape=(env.model.action_dim,), dtype=np.float32))
+            spaces.Box(-1.0, 1.0, shape=(env.action_dim,), dtype=np.float32))
 
 
 def _as_action(env, action, shape: tuple[int, ...]) -> torch.Tensor:
@@ -107,19 +111,28 @@ def _as_action(env, action, shape: tuple[int, ...]) -> torch.Tensor:
         a = action.detach()
     else:
         try:
-            a = torch.from_numpy(np.asarray(action, dtype=np.float32))
+            a = torch.from_numpy(np.ascontiguousarray(action, dtype=np.float32))  # any strides, read-only too
         except (TypeError, ValueError) as exc:
             raise ValueError(f"action must be a numeric array of shape {shape}: {exc}") from None
     if tuple(a.shape) != shape:
-        raise ValueError(f"action has shape {tuple(a.shape)}, expected {shape} (axes {', '.join(env.model.action_names)})")
+        names = getattr(env.model, "action_names", None)
+        raise ValueError(f"action has shape {tuple(a.shape)}, expected {shape}" + (f" (axes {', '.join(names)})" if names else ""))
     return a.to(device=env.device, dtype=env.dtype_)
 
 
-def _check_seed(seed):
+def _check_seed(seed) -> int | None:
     if seed is None or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)):
-        return seed
+        return None if seed is None else int(seed)  # Gymnasium's reset takes Python integers only
     raise ValueError(f"seed must be an integer or None (one seed seeds the whole batch: its elements share the "
                      f"env's generators), got {seed!r}")
+
+
+def _check_options(options, known: tuple[str, ...] = ()) -> dict:
+    options = dict(options or {})
+    unknown = set(options) - set(known)
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: {list(known) or 'none'}")
+    return options
 
 
 def _check_render_mode(render_mode) -> None:
@@ -144,6 +157,8 @@ class TorchsubGymEnv(gym.Env):
         make_kwargs.setdefault("device", "cpu")
         self._task = task
         self._env = make(task, batch_size=[1], **make_kwargs)
+        # a seed given here seeds the episodes; else the first reset() without one draws a seed
+        self._seeded = make_kwargs.get("seed") is not None
         self.observation_space, self.action_space = _spaces(self._env)
         self._entries = None
 
@@ -160,11 +175,10 @@ class TorchsubGymEnv(gym.Env):
                 for k, v in task_figures(self._task, entries).items()}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=_check_seed(seed))
-        if seed is not None:
-            self._env.set_seed(int(seed))
-        elif self._entries is None:
-            self._env.set_seed(int(self.np_random.integers(0, 2**62)))
+        seed = _check_seed(seed)
+        _check_options(options)
+        super().reset(seed=seed)
+        _seed_torch_env(self, seed)
         with torch.no_grad():
             self._entries = self._env.reset_entries()
         return self._obs(self._entries), self._info(self._entries)
@@ -178,6 +192,15 @@ class TorchsubGymEnv(gym.Env):
         self._entries = out
         return (self._obs(out), float(out["reward"][0, 0]), bool(out["terminated"][0, 0]), bool(out["truncated"][0, 0]),
                 self._info(out))
+
+
+def _seed_torch_env(env, seed: int | None) -> None:
+    """``reset(seed=...)`` semantics of both envs: a seed reseeds the torch env; the first reset without one
+    draws a seed from Gymnasium's ``np_random`` unless the env was built with ``seed=``."""
+    if seed is not None:
+        env._env.set_seed(seed)
+    elif env._entries is None and not env._seeded:
+        env._env.set_seed(int(env.np_random.integers(0, 2**62)))
 
 
 _MODES = {m.name.lower(): m for m in AutoresetMode}  # "next_step", "same_step", "disabled"
@@ -213,6 +236,7 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
         make_kwargs.setdefault("device", "cpu")
         self._task = task
         self._env = make(task, batch_size=[num_envs], **make_kwargs)
+        self._seeded = make_kwargs.get("seed") is not None
         self.num_envs = num_envs
         self.metadata = {**type(self).metadata, "autoreset_mode": autoreset_mode}
         self.autoreset_mode = autoreset_mode
@@ -227,39 +251,35 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
         """The underlying batched TorchRL env (batch size ``num_envs``)."""
         return self._env
 
-    def _infos(self, entries: dict, figures: dict | None = None) -> dict:
-        figures = task_figures(self._task, entries) if figures is None else figures
+    def _infos(self, entries: dict, mask: np.ndarray | None = None) -> dict:
         info = {}
-        for k, v in figures.items():
+        for k, v in task_figures(self._task, entries).items():
             info[k] = _numpy(v)
-            info["_" + k] = np.ones(self.num_envs, dtype=bool)
+            info["_" + k] = np.ones(self.num_envs, dtype=bool) if mask is None else mask.copy()
         return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=_check_seed(seed))
-        options = dict(options or {})
-        mask = options.pop("reset_mask", None)
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; known: reset_mask")
+        seed = _check_seed(seed)
+        mask = _check_options(options, ("reset_mask",)).get("reset_mask")
         if mask is not None and self.autoreset_mode != AutoresetMode.DISABLED:
             raise ValueError("reset_mask is for autoreset_mode='disabled' (the other modes reset finished elements "
                              f"themselves); this env's mode is {self.autoreset_mode.name.lower()!r}")
-        if seed is not None:
-            self._env.set_seed(int(seed))
-        elif self._entries is None:
-            self._env.set_seed(int(self.np_random.integers(0, 2**62)))
+        super().reset(seed=seed)
+        _seed_torch_env(self, seed)
         with torch.no_grad():
             if mask is None or self._entries is None:
                 self._entries = self._env.reset_entries()
             else:
-                m = torch.as_tensor(np.asarray(mask), device=self._env.device)
-                if m.dtype != torch.bool or tuple(m.shape) != (self.num_envs,):
+                mask = np.asarray(mask)
+                if mask.dtype != bool or mask.shape != (self.num_envs,):
                     raise ValueError(f"reset_mask must be a boolean array of shape ({self.num_envs},), "
-                                     f"got {m.dtype} {tuple(m.shape)}")
+                                     f"got {mask.dtype} {mask.shape}")
+                m = torch.as_tensor(mask, device=self._env.device)
                 fresh = self._env.reset_entries(m)
                 self._entries = {**self._entries, **{k: masked_where(m, fresh[k], self._entries[k]) for k in fresh}}
         self._pending = None
-        return _numpy(self._entries["observation"], np.float32), self._infos(self._entries)
+        # after a masked reset, Gymnasium's masks say which elements the info is about (the reset ones)
+        return _numpy(self._entries["observation"], np.float32), self._infos(self._entries, mask)
 
     def step(self, actions):
         if self._entries is None:
@@ -269,8 +289,8 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
         with torch.no_grad():
             if mode == AutoresetMode.DISABLED:
                 out = nxt = env.step_entries(self._entries, a)
-            else:
-                out, nxt = env.step_and_reset_entries(self._entries, a)
+            else:  # next_step: the elements whose step is their reset are not reset again
+                out, nxt = env.step_and_reset_entries(self._entries, a, keep=self._pending)
             terminated, truncated = out["terminated"][:, 0], out["truncated"][:, 0]
             reward = out["reward"][:, 0]
             if mode == AutoresetMode.SAME_STEP:
@@ -282,10 +302,9 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
                     final_obs = np.full(self.num_envs, None, dtype=object)
                     for i in np.flatnonzero(done_np):
                         final_obs[i] = final[i]
-                    final_info = self._infos(out)
-                    for k in [k for k in final_info if k.startswith("_")]:
-                        final_info[k] = done_np
-                    info.update(final_obs=final_obs, _final_obs=done_np, final_info=final_info, _final_info=done_np)
+                    final_info = self._infos(out, done_np)
+                    info.update(final_obs=final_obs, _final_obs=done_np.copy(), final_info=final_info,
+                                _final_info=done_np.copy())
                 obs = nxt["observation"]
             elif mode == AutoresetMode.NEXT_STEP:
                 pending, prev = self._pending, self._entries
@@ -304,7 +323,7 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
         self._entries = nxt
         return (_numpy(obs, np.float32), _numpy(reward, np.float64), _numpy(terminated), _numpy(truncated), info)
 
-    def close(self, **kwargs):
+    def close_extras(self, **kwargs):
         self._entries = None
 
 

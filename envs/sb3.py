@@ -9,8 +9,7 @@ An SB3 user's script changes in one line, the import of ``make_vec_env``::
     env = make_vec_env("torchsub/Waypoint-BlueROV2-4DOF-v0", n_envs=16, seed=0)
     model = PPO("MlpPolicy", env).learn(1_000_000)
 
-:func:`make_vec_env` takes SB3's arguments (``env_id``, ``n_envs``, ``seed``,
-``env_kwargs``, ``monitor_dir``, ``monitor_kwargs``) and returns
+:func:`make_vec_env` takes SB3's arguments, in SB3's order, and returns
 :class:`TorchsubVecEnv` wrapped in SB3's ``VecMonitor``, as SB3's own wraps
 every copy in ``Monitor`` (episode returns and lengths in ``infos``).
 ``VecNormalize``, ``VecFrameStack`` and SB3's other ``VecEnv`` wrappers work
@@ -29,7 +28,8 @@ Semantics (SB3's ``VecEnv`` contract, https://stable-baselines3.readthedocs.io/e
   the step);
 * ``seed(s)`` then ``reset()`` seeds the whole batch with ``s`` (the
   elements share the env's generators; SB3's per-element ``s + i`` is
-  therefore not used);
+  therefore not used); reset options (``set_options``) are refused, and
+  ``reset_infos`` are empty dicts;
 * the sub-envs are not separate objects: ``get_attr``/``set_attr`` reach the
   one :class:`~envs.gym.TorchsubVectorEnv` (same value for every index),
   ``env_method`` calls its batched TorchRL env's method once (for all
@@ -70,7 +70,8 @@ class TorchsubVecEnv(VecEnv):
             make_kwargs = {**spec.kwargs, **make_kwargs}
         else:
             make_kwargs = {"task": env_id, **make_kwargs}
-        make_kwargs.pop("autoreset_mode", None)
+        if make_kwargs.pop("autoreset_mode", "same_step") not in ("same_step",):
+            raise ValueError("SB3's VecEnv resets finished elements in the same step: autoreset_mode cannot be changed")
         self.venv = TorchsubVectorEnv(num_envs, autoreset_mode="same_step", **make_kwargs)
         self.env_id = env_id
         self._actions = None
@@ -82,6 +83,8 @@ class TorchsubVecEnv(VecEnv):
         return self.venv.torchrl_env
 
     def reset(self):
+        if any(self._options):
+            raise ValueError(f"reset options are not supported by these envs, got {self._options[0]!r}")
         obs, info = self.venv.reset(seed=self._seeds[0])
         self._reset_seeds()
         self._reset_options()
@@ -137,25 +140,36 @@ class TorchsubVecEnv(VecEnv):
         return [None] * self.num_envs
 
 
-def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None, env_kwargs: dict | None = None,
-                 monitor_dir: str | None = None, monitor_kwargs: dict | None = None, **unused) -> VecMonitor:
+def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None, start_index: int = 0,
+                 monitor_dir: str | None = None, wrapper_class=None, env_kwargs: dict | None = None,
+                 vec_env_cls=None, vec_env_kwargs: dict | None = None, monitor_kwargs: dict | None = None,
+                 wrapper_kwargs: dict | None = None) -> VecMonitor:
     """SB3's ``make_vec_env`` for the torchsub ids: one batched env of ``n_envs`` vehicles, in ``VecMonitor``.
 
-    ``env_kwargs`` go to :func:`envs.make`; ``monitor_dir``/``monitor_kwargs`` to ``VecMonitor``
-    (``filename``, ``info_keywords``). SB3's process-related arguments (``vec_env_cls``,
-    ``vec_env_kwargs``, ``start_index``, ``wrapper_class``) have no meaning for one batched env and are
-    refused by name.
+    The same parameters, in SB3's order. ``env_kwargs`` go to :func:`envs.make`; the batch is seeded
+    with ``seed + start_index`` (its elements share the env's generators). ``monitor_dir`` and
+    ``monitor_kwargs``' ``info_keywords`` go to ``VecMonitor`` (which always allows early resets, so
+    ``allow_early_resets`` has nothing to change). The per-copy and process arguments
+    (``wrapper_class``, ``vec_env_cls``, ``vec_env_kwargs``, ``wrapper_kwargs``) have no meaning for one
+    batched env and are refused by name.
     """
-    if unused:
-        raise ValueError(f"make_vec_env: {sorted(unused)} do not apply to one batched env "
+    per_copy = {"wrapper_class": wrapper_class, "vec_env_cls": vec_env_cls, "vec_env_kwargs": vec_env_kwargs,
+                "wrapper_kwargs": wrapper_kwargs}
+    given = sorted(k for k, v in per_copy.items() if v)
+    if given:
+        raise ValueError(f"make_vec_env: {given} do not apply to one batched env "
                          "(there are no sub-processes or per-element wrappers)")
+    monitor_kwargs = dict(monitor_kwargs or {})
+    monitor_kwargs.pop("allow_early_resets", None)
+    unknown = set(monitor_kwargs) - {"info_keywords"}
+    if unknown:
+        raise ValueError(f"make_vec_env: monitor_kwargs {sorted(unknown)} are not VecMonitor's (info_keywords)")
     venv = TorchsubVecEnv(env_id, n_envs, **(env_kwargs or {}))
     if seed is not None:
-        venv.seed(seed)
-    monitor_kwargs = dict(monitor_kwargs or {})
+        venv.seed(seed + start_index)
     if monitor_dir is not None:
         import os
 
         os.makedirs(monitor_dir, exist_ok=True)
-        monitor_kwargs.setdefault("filename", os.path.join(monitor_dir, "monitor.csv"))
+        monitor_kwargs["filename"] = os.path.join(monitor_dir, "monitor.csv")
     return VecMonitor(venv, **monitor_kwargs)

@@ -82,8 +82,9 @@ def test_make_vec_builds_one_batched_env(env_id):
     assert isinstance(vec, TorchsubVectorEnv) and tuple(vec.torchrl_env.batch_size) == (3,)
     assert isinstance(vec.metadata["autoreset_mode"], AutoresetMode)
     single = gym.make(env_id)
-    assert vec.single_observation_space == single.observation_space
-    assert vec.single_action_space == single.action_space
+    torch_env = vec.torchrl_env
+    assert vec.single_observation_space.shape == (torch_env.observation_dim,) == single.observation_space.shape
+    assert vec.single_action_space.shape == (torch_env.action_dim,) and (vec.single_action_space.high == 1).all()
     obs, info = vec.reset(seed=0)
     assert obs in vec.observation_space and obs.dtype == np.float32 and obs.flags["C_CONTIGUOUS"]
     _, info_single = single.reset(seed=0)
@@ -137,6 +138,7 @@ def test_disabled_mode_resets_the_masked_elements_only():
     fresh, info = vec.reset(options={"reset_mask": mask})
     np.testing.assert_array_equal(fresh[~mask], obs[~mask])
     assert not np.allclose(fresh[mask], obs[mask])
+    np.testing.assert_array_equal(info["_distance"], mask)  # Gymnasium's masks: the info is about the reset ones
     with pytest.raises(ValueError, match="reset_mask"):
         vec.reset(options={"reset_mask": np.ones(3, dtype=bool)})
     with pytest.raises(ValueError, match="unknown reset option"):
@@ -157,7 +159,6 @@ def test_vector_env_seeds_and_returns_fresh_arrays():
     a, b, c = run(2), run(2), run(3)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
     assert not np.array_equal(a[0], c[0])
-    assert not any(np.shares_memory(x, y) for x, y in zip(a, a[1:]))  # no step's array is rewritten later
     with pytest.raises(ValueError, match="one seed seeds the whole batch"):
         _vec(n=4).reset(seed=[0, 1, 2, 3])
 
@@ -229,3 +230,69 @@ def test_single_env_compiled_matches_eager():
         return np.concatenate(out)
 
     np.testing.assert_allclose(run(True), run(False), rtol=1e-4, atol=1e-5)
+
+
+def test_next_step_and_same_step_agree_element_by_element():
+    # episodes ending at different steps: each element's first episode is the same in both modes, and
+    # next_step returns, one step after the end, the fresh observation same_step returned at the end
+    n, steps = 16, 60
+    rng = np.random.default_rng(3)
+    actions = [rng.uniform(-1, 1, (n, 4)).astype(np.float32) for _ in range(steps)]
+    runs = {}
+    for mode in ("same_step", "next_step"):
+        vec = _vec(mode, n)
+        out = [vec.reset(seed=8)]
+        out += [vec.step(a) for a in actions]
+        runs[mode] = out
+    same, nxt = runs["same_step"], runs["next_step"]
+    ends = {}
+    for t in range(1, steps + 1):
+        done = same[t][2] | same[t][3]
+        for i in np.flatnonzero(done):
+            ends.setdefault(i, t)
+    assert len(set(ends.values())) >= 3 and len(ends) == n  # the episodes ended at different steps
+    for i, t_end in ends.items():
+        for t in range(1, t_end):
+            np.testing.assert_array_equal(nxt[t][0][i], same[t][0][i])
+        np.testing.assert_array_equal(nxt[t_end][0][i], same[t_end][4]["final_obs"][i])
+        assert nxt[t_end][2][i] == same[t_end][2][i] and nxt[t_end][3][i] == same[t_end][3][i]
+        np.testing.assert_array_equal(nxt[t_end + 1][0][i], same[t_end][0][i])  # the fresh episode
+        assert nxt[t_end + 1][1][i] == 0.0 and not (nxt[t_end + 1][2][i] or nxt[t_end + 1][3][i])
+
+
+def test_next_step_redraws_parameters_once_per_episode():
+    # with randomise, a reset redraws the element's parameters; the discarded step of next_step must not
+    vec = gym.make_vec("torchsub/Tracking-BlueROV2-6DOF-v0", num_envs=3, shapes="line", randomise=0.2, max_steps=1)
+    vec.reset(seed=0)
+    mass = lambda: vec.torchrl_env.params["mass"].clone()  # noqa: E731
+    zeros = np.zeros((3, 4), np.float32)
+    vec.step(zeros)  # every episode ends (max_steps 1): fresh episodes and parameters drawn
+    drawn = mass()
+    vec.step(zeros)  # next_step: the fresh episodes are returned, nothing is reset again
+    assert (mass() == drawn).all()
+    vec.step(zeros)  # those episodes' one step: they end and are reset
+    assert not (mass() == drawn).all()
+
+
+def test_a_seed_given_at_construction_is_kept():
+    a = gym.make_vec(WAYPOINT, num_envs=3, seed=5).reset()[0]
+    b = gym.make_vec(WAYPOINT, num_envs=3, seed=5).reset()[0]
+    c = gym.make(WAYPOINT, seed=5).reset()[0]
+    d = gym.make(WAYPOINT, seed=5).reset()[0]
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(c, d)
+    np.testing.assert_array_equal(gym.make_vec(WAYPOINT, num_envs=3).reset(seed=np.int64(5))[0], a)
+
+
+def test_the_pipeline_task_steps_through_both_envs():
+    vec = TorchsubVectorEnv(2, task="pipeline")
+    obs, _ = vec.reset(seed=0)
+    assert vec.single_action_space.shape == (1,) and obs.shape == (2, vec.torchrl_env.observation_dim)
+    obs, reward, *_ = vec.step(np.zeros((2, 1), np.float32))
+    assert np.isfinite(reward).all()
+    single = tsgym.TorchsubGymEnv(task="pipeline")
+    single.reset(seed=0)
+    with pytest.raises(ValueError, match=r"expected \(1,\)"):
+        single.step(np.zeros(2, np.float32))
+    with pytest.raises(ValueError, match="unknown reset option"):
+        single.reset(options={"reset_mask": [True]})

@@ -41,6 +41,14 @@ def test_adapter_follows_sb3_vec_env_contract():
     assert not np.array_equal(obs, last)  # the returned observation is the fresh episode's
 
 
+def test_adapter_seeds_like_sb3():
+    first = make_vec_env(WAYPOINT, n_envs=3, seed=2, start_index=1).reset()
+    venv = TorchsubVecEnv(WAYPOINT, 3)
+    venv.seed(np.int64(3))  # seed + start_index seeds the batch
+    np.testing.assert_array_equal(venv.reset(), first)
+    assert not np.array_equal(make_vec_env(WAYPOINT, n_envs=3, seed=2).reset(), first)
+
+
 def test_adapter_attribute_access_and_refusals():
     venv = TorchsubVecEnv(WAYPOINT, 3)
     assert venv.get_attr("num_envs") == [3, 3, 3] and venv.env_is_wrapped(gym.Wrapper) == [False] * 3
@@ -54,6 +62,14 @@ def test_adapter_attribute_access_and_refusals():
         TorchsubVecEnv("CartPole-v1", 2)
     with pytest.raises(RuntimeError, match="step_async"):
         venv.step_wait()
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        TorchsubVecEnv(WAYPOINT, 2, autoreset_mode="next_step")
+    with pytest.raises(ValueError, match="monitor_kwargs"):
+        make_vec_env(WAYPOINT, n_envs=2, monitor_kwargs={"reset_keywords": ("x",)})
+    venv.set_options({"x": 1})
+    with pytest.raises(ValueError, match="reset options"):
+        venv.reset()
+    venv.set_options(None)
     venv.reset()
     with pytest.raises(ValueError, match="expected"):
         venv.step(np.zeros((3, 5), np.float32))

@@ -417,17 +417,24 @@ class TaskEnv(EnvBase):
             out = self._after_reset(out, mask)
         return out
 
-    def step_and_reset_entries(self, entries: dict, action: torch.Tensor) -> tuple[dict, dict]:
+    def step_and_reset_entries(self, entries: dict, action: torch.Tensor,
+                               keep: torch.Tensor | None = None) -> tuple[dict, dict]:
         """One step, then the finished elements reset: ``(next entries, next step's input)``.
 
         The first dict is :meth:`step_entries`' result. The second is the same with every observed
         entry and the done flags replaced by a fresh episode's where ``done`` (computed out of place:
         the first is never rewritten). Without host-side work this is one graph (:meth:`compile`),
-        which draws the episode numbers for the whole batch every step, also when no element finishes.
+        which draws the episode numbers for the whole batch every step, also when no element finishes
+        (so this stream differs from TorchRL's generic partial reset, which draws only at steps with a
+        reset; each is reproducible from the seed). ``keep`` (boolean ``[*B]``): elements whose step the
+        caller discards (Gymnasium's next-step auto-reset); they get no host-side reset (parameters,
+        tracks, filters), and their entries in the second dict are not to be used.
         """
         if self.host_hooks or self._reset_on_host:
             out = self.step_entries(entries, action)
             mask = out["done"].squeeze(-1)
+            if keep is not None:
+                mask = mask & ~keep
             if not bool(mask.any()):
                 return out, out
             prev = {k: out[k] for k in self._reset_keys}
@@ -444,6 +451,8 @@ class TaskEnv(EnvBase):
             out = self.step_entries(entries, action)
             draws = self._draw_reset()
             mask = out["done"].squeeze(-1)
+            if keep is not None:
+                mask = mask & ~keep
             if not bool(mask.any()):
                 return out, out
             merged = self._merge_fn({k: out[k] for k in self._reset_keys}, draws, self._param_dict, mask)
