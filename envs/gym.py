@@ -310,7 +310,7 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
                 pending, prev = self._pending, self._entries
                 if pending is not None:  # their step is discarded: they start the fresh episode made last step
                     nxt = {k: masked_where(pending, prev[k], v) if k in prev else v for k, v in nxt.items()}
-                    out = {k: masked_where(pending, prev[k], out[k]) for k in (*env.observation_spec.keys(),)}
+                    out = {k: masked_where(pending, prev[k], out[k]) for k in env.observation_spec.keys()}
                     reward = torch.where(pending, torch.zeros_like(reward), reward)
                     terminated, truncated = terminated & ~pending, truncated & ~pending
                 done = terminated | truncated

@@ -56,6 +56,7 @@ class OnPolicy:
             self.loss = A2CLoss(self.actor, self.critic, entropy_coeff=a.entropy_coeff, critic_coeff=a.critic_coeff)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=a.lr)
         self.collect_policy = self.actor
+        self._keys = None  # the loss's input keys, read off the first batch (_loss_keys)
 
     def _step(self, batch: TensorDictBase) -> dict:
         out = self.loss(batch)
@@ -88,7 +89,7 @@ class OnPolicy:
         return _mean_logs(logs)
 
     def _loss_keys(self, data: TensorDictBase) -> list:
-        keys = getattr(self, "_keys", None)
+        keys = self._keys
         if keys is None:  # the loss's inputs once GAE has written advantage and value target ("next" not needed)
             present = set(data.keys(True, True))
             wanted = [k for k in self.loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]

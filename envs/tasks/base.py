@@ -430,39 +430,32 @@ class TaskEnv(EnvBase):
         caller discards (Gymnasium's next-step auto-reset); they get no host-side reset (parameters,
         tracks, filters), and their entries in the second dict are not to be used.
         """
-        if self.host_hooks or self._reset_on_host:
-            out = self.step_entries(entries, action)
-            mask = out["done"].squeeze(-1)
-            if keep is not None:
-                mask = mask & ~keep
-            if not bool(mask.any()):
-                return out, out
-            prev = {k: out[k] for k in self._reset_keys}
-            if self.host_hooks:
-                fresh = self.reset_entries(mask)
-                merged = {k: masked_where(mask, fresh[k], v) for k, v in prev.items()}
-            else:  # parameters (or tracks) redrawn on the host, then one merge graph
-                self._on_reset(mask)
-                merged = self._unpack(self._merge_fn(prev, self._draw_reset(), self._param_dict, mask))
-            return out, {**out, **merged}
-        if not self.compiled:
-            # Eagerly, a reset costs its operations whether or not an element finishes: compute it only when
-            # one does, from the same draws as the fused graph (so eager and compiled runs meet the same episodes).
-            out = self.step_entries(entries, action)
-            draws = self._draw_reset()
-            mask = out["done"].squeeze(-1)
-            if keep is not None:
-                mask = mask & ~keep
-            if not bool(mask.any()):
-                return out, out
-            merged = self._merge_fn({k: out[k] for k in self._reset_keys}, draws, self._param_dict, mask)
+        host = self.host_hooks or self._reset_on_host
+        if self.compiled and not host:
+            self._check_action(action)
+            carry = {k: entries[k] for k in self._carry_keys}
+            out, merged = self._fused_fn(carry, batch_inner(action), self._draw_step(), self._draw_reset(),
+                                         self._param_dict, self.model.step_flags(self._param_dict))
+            out = self._unpack(out)
             return out, {**out, **self._unpack(merged)}
-        self._check_action(action)
-        carry = {k: entries[k] for k in self._carry_keys}
-        out, merged = self._fused_fn(carry, batch_inner(action), self._draw_step(), self._draw_reset(), self._param_dict,
-                                     self.model.step_flags(self._param_dict))
-        out = self._unpack(out)
-        return out, {**out, **self._unpack(merged)}
+        # Step, then a reset only where an element finished. Without host work the episode numbers are drawn
+        # every step, as the fused graph draws them, so eager and compiled runs meet the same episodes.
+        out = self.step_entries(entries, action)
+        draws = None if host else self._draw_reset()
+        mask = out["done"].squeeze(-1)
+        if keep is not None:
+            mask = mask & ~keep
+        if not bool(mask.any()):
+            return out, out
+        prev = {k: out[k] for k in self._reset_keys}
+        if self.host_hooks:
+            fresh = self.reset_entries(mask)
+            merged = {k: masked_where(mask, fresh[k], v) for k, v in prev.items()}
+        else:  # parameters (or tracks) redrawn on the host first, then one merge graph
+            self._on_reset(mask)
+            merged = self._unpack(self._merge_fn(prev, self._draw_reset() if draws is None else draws,
+                                                 self._param_dict, mask))
+        return out, {**out, **merged}
 
     # ------------------------------------------------------------ TorchRL
     def _check_action(self, action: torch.Tensor) -> None:
