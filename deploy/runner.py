@@ -100,8 +100,9 @@ class RunnerConfig:
     """pymavlink connection URL"""
     rate_hz: float | None = None
     """control rate; default the policy's (its training control period)"""
-    mode: str = "MANUAL"
-    """ArduSub mode to set (MANUAL: pilot axes straight to the mixer, as trained)"""
+    mode: str | None = None
+    """ArduSub mode to set; default the policy's (the flight mode it trained through: MANUAL unless its manifest names
+    STABILIZE or ALT_HOLD); another mode than the policy's is refused"""
     pilot_input: str = "rc_override"
     """rc_override (RC PWM 1500+400*axis: full authority) or manual_control (scaled by ArduSub's joystick gain)"""
     clock: str = "vehicle"
@@ -151,7 +152,7 @@ class RunnerConfig:
         if self.telemetry_timeout_s < 2.0 / self.telemetry_hz:
             raise DeployError(f"telemetry_timeout_s {self.telemetry_timeout_s} is shorter than two telemetry periods at "
                               f"{self.telemetry_hz} Hz: every gap would read as stale (raise it or the rate)")
-        if self.mode.upper() not in MODES:
+        if self.mode is not None and self.mode.upper() not in MODES:
             raise DeployError(f"unknown mode {self.mode!r}; ArduSub modes: {sorted(MODES)}")
         return self
 
@@ -234,7 +235,13 @@ class Runner:
         self.pilot_axes = [PILOT_AXIS[a] for a in axes]
         # neutral on the four basic axes plus the policy's own (roll/pitch only when it commands them)
         self.neutral = {**{a: 0.0 for a in ("forward", "lateral", "throttle", "yaw")}, **{a: 0.0 for a in self.pilot_axes}}
-        if {"roll", "pitch"} & set(self.pilot_axes) and self.cfg.mode.upper() != "MANUAL":
+        # the flight mode the policy trained through (envs.vehicles.autopilot): the runner sets it, and no other
+        self.mode_name = getattr(self.model, "mode", "manual").upper()
+        if self.cfg.mode is not None and self.cfg.mode.upper() != self.mode_name:
+            raise DeployError(f"the policy was trained through ArduSub's {self.mode_name} (its manifest); flying it in "
+                              f"{self.cfg.mode.upper()} would put other controllers between it and the thrusters "
+                              f"(drop --mode, or train with --mode {self.cfg.mode.lower()})")
+        if {"roll", "pitch"} & set(self.pilot_axes) and self.mode_name != "MANUAL":
             raise DeployError("a policy with roll/pitch axes needs MANUAL mode (in STABILIZE those sticks are attitude targets)")
         self._observe = observe
         self.offset_frame = man.get("offset_frame", "body")
@@ -461,12 +468,27 @@ class Runner:
         if gcs is not None and int(gcs) != GCS_SYSID:
             raise DeployError(f"the vehicle takes pilot input only from GCS sysid {int(gcs)}, the runner is {GCS_SYSID}: "
                               f"set MAV_GCS_SYSID (SYSID_MYGCS before 4.7) to {GCS_SYSID}")
-        mode = MODES[self.cfg.mode.upper()]
-        self._command(L.MAV_CMD_DO_SET_MODE, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, what=f"mode {self.cfg.mode.upper()}")
-        self._wait(f"heartbeat in mode {self.cfg.mode.upper()}", lambda: self.tel.get("mode") == mode, timeout=5.0)
         self._wait("ATTITUDE and LOCAL_POSITION_NED telemetry (LOCAL_POSITION_NED needs the vehicle's position "
                    "estimate: an EKF origin and a position source such as USBL/UGPS)",
                    lambda: "t_position" in self.tel and "t_attitude" in self.tel)
+        # the mode after the position estimate: ArduSub refuses ALT_HOLD (MAV_RESULT_FAILED) until its EKF has a
+        # height (measured on SITL: refused a few seconds after boot); one retry per second until connect_timeout_s
+        mode = MODES[self.mode_name]
+        deadline = time.monotonic() + self.cfg.connect_timeout_s
+        while True:
+            try:
+                self._command(L.MAV_CMD_DO_SET_MODE, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, what=f"mode {self.mode_name}")
+                break
+            except DeployError:
+                if time.monotonic() > deadline:
+                    raise
+                t_retry = time.monotonic() + 1.0
+                while time.monotonic() < t_retry:  # keep the link alive meanwhile (heartbeat, telemetry)
+                    if time.monotonic() - self._last_hb_sent >= 1.0:
+                        self._send_heartbeat()
+                    self._recv_all()
+                    time.sleep(0.01)
+        self._wait(f"heartbeat in mode {self.mode_name}", lambda: self.tel.get("mode") == mode, timeout=5.0)
         if self.cfg.arm:
             self._command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
             self._wait("an armed heartbeat", lambda: self.tel.get("armed") is True, timeout=5.0)

@@ -34,6 +34,15 @@ Facts this relies on (ArduSub 4.7 SITL, measured here; docs/ardusub.md):
   within 1 cm, while ``SCALED_PRESSURE`` itself followed depth. The GPS of
   SITL is the physics position plus its own noise, so the EKF still does
   the fusing; a real BlueROV2 uses its Bar30 and this does not apply.
+* The EKF's origin is where the vehicle is when the simulated GPS first
+  fixes, i.e. the bridge's held start pose, not the sea surface: ArduSub's
+  depth-hold surface logic (``SURFACE_DEPTH``, the depth at which it counts
+  as surfaced and limits upward throttle to ``SURFACE_MAX_THR``) then
+  believed a vehicle started 3 m deep was at the surface (measured in its
+  log: an ALT_HOLD climb had its throttle capped at 0.60 and fell 12 cm
+  behind its depth target). So
+  ``SURFACE_DEPTH`` is moved by the start depth (``−10 + 100·z₀`` cm),
+  which puts ArduSub's surface where the bridge's is.
 * Once its physics is gone it loops on "resending servos" and ignores
   SIGTERM: it is stopped first (SIGTERM, then SIGKILL by its own pid after
   1 s), the bridge after it.
@@ -127,8 +136,10 @@ class ArduSubSitl:
         self.frame, self.instance, self.speedup = frame, instance, float(speedup)
         self.binary = find_binary(binary)
         self.defaults = self._defaults(defaults)
-        self.params = {**EXTRA_PARAMS, "FRAME_CONFIG": FRAME_CONFIG[frame], **(params or {})}
         self.start_position_ned = tuple(float(v) for v in start_position_ned)
+        # ArduSub's surface relative to the EKF origin at the start pose (module docstring): −10 cm below the surface
+        surface = {"SURFACE_DEPTH": round(-10.0 + 100.0 * self.start_position_ned[2], 1)}
+        self.params = {**EXTRA_PARAMS, **surface, "FRAME_CONFIG": FRAME_CONFIG[frame], **(params or {})}
         self.physics, self.bridge_options = physics, dict(bridge_options or {})
         self.boot_timeout_s = boot_timeout_s
         self.mavlink_port, self.physics_port = 5760 + 10 * instance, 9002 + 10 * instance

@@ -11,9 +11,11 @@ What it does, for a 6-DOF waypoint policy (its manifest names the frame):
    bridge (true state recorded at 50 Hz of SITL time); the
    :class:`deploy.runner.Runner` flies the chain on the autopilot's
    ``LOCAL_POSITION_NED`` (its EKF), holding each goal ``hold_s`` before the
-   next, giving up a leg after ``goal_timeout_s``.
+   next, giving up a leg after ``goal_timeout_s``, in the flight mode the
+   policy trained through (MANUAL, or STABILIZE/ALT_HOLD: the manifest's).
 3. **Sim.** Every leg again in one batch: the 6-DOF model (pilot axes, the
-   training ``dt``) starts from the bridge's true state at the leg's first
+   training ``dt``, its flight mode; the autopilot layer's memory restarts at
+   each leg, where the firmware's carries on) starts from the bridge's true state at the leg's first
    decision and flies the same policy with the runner's own observation
    function and success test (hold included).
 4. **Compare**, per leg and overall: success, time to goal, the RMS distance
@@ -43,7 +45,7 @@ import torch
 
 from . import DeployError
 
-__all__ = ["validation_goals", "sitl_validate", "plot_validation", "STEP_AXES"]
+__all__ = ["validation_goals", "sitl_validate", "plot_validation", "STEP_AXES", "SitlPilot"]
 
 STEP_AXES = ("forward", "lateral", "throttle", "yaw")
 _RESPONSE = {"forward": ("u", 0), "lateral": ("v", 1), "throttle": ("w", 2), "yaw": ("r", 5)}  # body ν index
@@ -120,6 +122,51 @@ def _sim_legs(policy, manifest, starts: torch.Tensor, goals: torch.Tensor, steps
     return torch.stack(pos, 1), arrival, tilt
 
 
+class SitlPilot:
+    """A scripted pilot on SITL's MAVLink port: heartbeat and stick input every 50 ms, timed on SITL's own clock.
+
+    ``pilot_input``: ``rc_override`` (full authority) or ``manual_control`` (at ArduSub's joystick gain).
+    :attr:`heard` keeps the vehicle's last heartbeat's ``mode`` and ``armed``.
+    """
+
+    def __init__(self, sitl, pilot_input: str = "rc_override"):
+        from pymavlink import mavutil
+
+        self.sitl, self.pilot_input = sitl, pilot_input
+        self.m = mavutil.mavlink_connection(sitl.url, source_system=255, source_component=191, dialect="ardupilotmega")
+        self.m.robust_parsing = True
+        self.heard: dict = {}
+        self._armed_flag = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+    def pump(self, secs: float, axes: dict | None = None) -> None:
+        """Send heartbeats (and ``axes``, if given) for ``secs`` of SITL time; a stopped SITL clock is an error."""
+        from .ardusub import encode_manual_control, encode_rc_override
+
+        sitl, m = self.sitl, self.m
+        end = sitl.bridge.time_s + secs  # SITL's own clock (lockstep: it may run slower than the wall)
+        nxt, last, t_last = 0.0, sitl.bridge.time_s, time.monotonic()
+        while sitl.bridge.time_s < end:
+            if sitl.bridge.time_s != last:
+                last, t_last = sitl.bridge.time_s, time.monotonic()
+            elif time.monotonic() - t_last > 5.0 or not sitl.alive():
+                raise DeployError(f"SITL's clock stopped: {sitl.log_tail()}")
+            if time.monotonic() >= nxt:
+                m.mav.heartbeat_send(6, 8, 0, 0, 0)
+                if axes is not None:
+                    if self.pilot_input == "rc_override":
+                        m.mav.rc_channels_override_send(1, 1, *encode_rc_override(axes))
+                    else:
+                        f = encode_manual_control(axes)
+                        m.mav.manual_control_send(1, f["x"], f["y"], f["z"], f["r"], 0, 0, f["enabled_extensions"], f["s"], f["t"])
+                nxt = time.monotonic() + 0.05
+            msg = m.recv_match(blocking=True, timeout=0.01)
+            if msg is not None and msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == 1:
+                self.heard.update(mode=msg.custom_mode, armed=bool(msg.base_mode & self._armed_flag))
+
+    def close(self) -> None:
+        self.m.close()
+
+
 def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: float = 2.0, pause: float = 2.0) -> list[dict]:
     """2 s pilot-axis steps on SITL, each against the model stepped from the same true state (module docstring)."""
     from pymavlink import mavutil
@@ -127,31 +174,9 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
     import envs
     from envs.gnc import quat_rotate_inverse
 
-    from .ardusub import encode_manual_control, encode_rc_override
-
     L = mavutil.mavlink
-    m = mavutil.mavlink_connection(sitl.url, source_system=255, source_component=191, dialect="ardupilotmega")
-    m.robust_parsing = True
-
-    def pump(secs, axes=None):
-        end = sitl.bridge.time_s + secs  # SITL's own clock (lockstep: it may run slower than the wall)
-        nxt = 0.0
-        last, t_last = sitl.bridge.time_s, time.monotonic()
-        while sitl.bridge.time_s < end:
-            if sitl.bridge.time_s != last:
-                last, t_last = sitl.bridge.time_s, time.monotonic()
-            elif time.monotonic() - t_last > 5.0 or not sitl.alive():
-                raise DeployError(f"SITL's clock stopped during the step tests: {sitl.log_tail()}")
-            if time.monotonic() >= nxt:
-                m.mav.heartbeat_send(6, 8, 0, 0, 0)
-                if axes is not None:
-                    if runner_cfg.pilot_input == "rc_override":
-                        m.mav.rc_channels_override_send(1, 1, *encode_rc_override(axes))
-                    else:
-                        f = encode_manual_control(axes)
-                        m.mav.manual_control_send(1, f["x"], f["y"], f["z"], f["r"], 0, 0, f["enabled_extensions"], f["s"], f["t"])
-                nxt = time.monotonic() + 0.05
-            m.recv_match(blocking=True, timeout=0.01)
+    pilot = SitlPilot(sitl, runner_cfg.pilot_input)
+    m, pump = pilot.m, pilot.pump
 
     neutral = {"forward": 0.0, "lateral": 0.0, "throttle": 0.0, "yaw": 0.0}
     m.mav.command_long_send(1, 1, L.MAV_CMD_DO_SET_MODE, 0, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 19, 0, 0, 0, 0, 0)

@@ -117,6 +117,9 @@ def make(
     if cls is None:
         raise ValueError(f"unknown model {model!r}; known: {list_models()}")
     model_keys = _model_options(cls)
+    if "mode" in overrides and "mode" not in model_keys:
+        raise ValueError(f"mode= is ArduSub's flight mode of the 6-DOF BlueROV2 (model='bluerov2_6dof'); "
+                         f"model {cls.name!r} has no autopilot layer")
     # ``compile`` is TorchRL's constructor keyword of every env (envs.tasks.base.TaskEnv.compile)
     task_keys = set(inspect.signature(TASKS[task].__init__).parameters) - {"self", "model", "batch_size", "device"} | {"compile"}
     unknown = set(overrides) - model_keys - task_keys

@@ -51,6 +51,8 @@ class EnvConfig:
     """4-DOF only: draw the identified per-step disturbance (default True)"""
     estimate: bool = False
     """waypoint task: observe a filterpy navigation filter's estimate (simulated IMU/depth/USBL) instead of the true state"""
+    max_obs_lag: int = 0
+    """waypoint task: observation latency randomisation, each episode a lag of 0..N decisions (0: off)"""
     track: Optional[str] = None
     """pipeline task only: track name(s), comma-separated, cycled over the batch (default 'analysis')"""
     shapes: Optional[str] = None
@@ -61,6 +63,8 @@ class EnvConfig:
     """hydrobatics task only: low and high peak rate of the 360° reference (rad/s; default 2 3.5)"""
     action_mode: Optional[Literal["pilot", "thrusters"]] = None
     """6-DOF only: 'pilot' (ArduSub's pilot axes through its mixer, default) or 'thrusters' (one output per thruster)"""
+    mode: Optional[Literal["manual", "stabilize", "alt_hold"]] = None
+    """6-DOF only: ArduSub flight mode the policy flies through (default manual: sticks straight to the mixer)"""
     current_max: float = 0.0
     """tracking and hydrobatics tasks, 6-DOF: random horizontal current per element, up to this (m/s)"""
     randomise: float = 0.0
@@ -79,8 +83,9 @@ class EnvConfig:
             if self.task == "hydrobatics" and self.frame not in (None, "vectored_6dof"):
                 raise ValueError("the hydrobatics task flies the Heavy frame (--frame vectored_6dof)")
             frame = "vectored_6dof" if self.task == "hydrobatics" else (self.frame or "vectored")
-            return {"frame": frame, **({"action_mode": self.action_mode} if self.action_mode else {})}
-        for flag, value in (("--frame", self.frame), ("--action-mode", self.action_mode)):
+            return {"frame": frame, **({"action_mode": self.action_mode} if self.action_mode else {}),
+                    **({"mode": self.mode} if self.mode not in (None, "manual") else {})}
+        for flag, value in (("--frame", self.frame), ("--action-mode", self.action_mode), ("--mode", self.mode)):
             if value is not None:
                 raise ValueError(f"{flag} applies to bluerov2_6dof only, not {self.model}")
         return {"disturbance": True if self.disturbance is None else self.disturbance}

@@ -60,6 +60,20 @@ def episode_metrics(rollout: TensorDictBase) -> dict:
     }
 
 
+def attitude_metrics(rollout: TensorDictBase, model) -> dict:
+    """Largest |roll| and |pitch| (deg) over every step of every episode (up to each one's end); {} without roll/pitch."""
+    state = rollout.get(("next", "state"), None)
+    if state is None or model.roll_pitch(state[:1, :1]) is None:
+        return {}
+    done = rollout["next", "done"].squeeze(-1)
+    B, T = done.shape
+    first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
+    alive = torch.arange(T, device=done.device).expand(B, T) <= first.unsqueeze(-1)
+    roll, pitch = model.roll_pitch(state)
+    return {"max_abs_roll_deg": round(float(torch.rad2deg(roll.abs() * alive).max()), 2),
+            "max_abs_pitch_deg": round(float(torch.rad2deg(pitch.abs() * alive).max()), 2)}
+
+
 def evaluate(env, policy) -> dict:
     """Run one episode per batch element and return :func:`episode_metrics` plus wall time."""
     start = time.perf_counter()
@@ -211,6 +225,7 @@ def evaluate_policy(env, env_cfg, policy, label: str, *, episodes: int, seed: in
     def metrics(e, pol):
         rollout = run_episodes(e, pol)
         out = episode_metrics(rollout)
+        out.update(attitude_metrics(rollout, getattr(e, "base_env", e).model))
         if entry.metrics is not None:
             out.update({k: v for k, v in entry.metrics(rollout, getattr(e, "base_env", e)).items() if k not in out})
         return out

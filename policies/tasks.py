@@ -60,7 +60,8 @@ class TaskEntry:
 
 
 def _waypoint_options(cfg) -> dict:
-    return {"preset": cfg.preset, "reward": cfg.reward, **({"estimate": True} if cfg.estimate else {})}
+    return {"preset": cfg.preset, "reward": cfg.reward, **({"estimate": True} if cfg.estimate else {}),
+            **({"max_obs_lag": cfg.max_obs_lag} if cfg.max_obs_lag else {})}
 
 
 def _tracking_metrics(rollout, env) -> dict:
@@ -71,7 +72,7 @@ def _tracking_metrics(rollout, env) -> dict:
 
 TASKS: dict[str, TaskEntry] = {
     "waypoint": TaskEntry(
-        name="waypoint", options=("preset", "reward", "estimate"), env_options=_waypoint_options,
+        name="waypoint", options=("preset", "reward", "estimate", "max_obs_lag"), env_options=_waypoint_options,
         baselines=("report_pid",), metrics=None, plot=reports.plot_waypoint_run,
         eval_options=("preset", "estimate"), export_refusal=None,
         # measured by benchmarks/ppo_sweep.py on the 4-DOF model: 98 % training success in 6-9 s (seeds 0-2)

@@ -159,6 +159,17 @@ def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
         Runner(out, [GOAL], RunnerConfig(clock="gps"))
     with pytest.raises(DeployError, match="unknown mode"):
         Runner(out, [GOAL], RunnerConfig(mode="HOVER"))
+    # a policy trained through ALT_HOLD flies in ALT_HOLD (the runner sets it) and in no other mode
+    assisted = {"model": "bluerov2_6dof", "model_options": {"frame": "vectored_6dof", "mode": "alt_hold"},
+                "action": {**manifest["action"], "axes": ["forward", "lateral", "throttle", "yaw"]}}
+    path = tmp_path / "alt_hold.pt"
+    torch.jit.save(pol, str(path), _extra_files={"manifest.json": json.dumps({**manifest, **assisted})})
+    with pytest.raises(DeployError, match="trained through ArduSub's ALT_HOLD"):
+        Runner(path, [GOAL], RunnerConfig(mode="MANUAL"))
+    with pytest.raises(DeployError, match="observations"):  # past the mode check: ALT_HOLD itself is accepted
+        Runner(path, [GOAL], RunnerConfig(mode="alt_hold"))
+    with pytest.raises(DeployError, match="observations"):
+        Runner(path, [GOAL], RunnerConfig())
 
 
 # ------------------------------------------------------------------ protocol units

@@ -243,6 +243,25 @@ def _pid_alive(pid: int) -> bool:
 
 
 
+# ------------------------------------------------------------------ the assisted modes against the firmware
+@needs_sitl
+def test_assisted_modes_layer_matches_ardusub_stabilize_and_alt_hold(tmp_path):
+    """The same stick steps in STABILIZE and ALT_HOLD on SITL and through envs.vehicles.autopilot (Heavy frame):
+    every response a step drives within 10 % RMS of its size on SITL (deploy.modes)."""
+    from deploy.modes import RESPONSES, plot_modes, sitl_modes
+
+    result = sitl_modes("vectored_6dof", rates=(40.0,), progress=False)
+    for mode, res in result["modes"].items():
+        worst = res["worst_rel"]["40"]
+        assert set(worst) == set(RESPONSES)
+        for name, rel in worst.items():
+            assert rel is not None and rel <= 0.10, (mode, name, rel)
+        assert res["max_abs_roll_deg"]["sitl"] < 10 and res["max_abs_pitch_deg"]["sitl"] < 10  # held level
+    yaw = [s for s in result["modes"]["stabilize"]["segments"] if s["axis"] == "yaw"]
+    assert yaw and min(s["rates"]["40"]["yaw_rate"]["size"] for s in yaw) > 1.0  # the steps really turned it
+    assert plot_modes(result, tmp_path / "m.png").stat().st_size > 20_000
+
+
 # ------------------------------------------------------------------ flights on the real firmware
 @pytest.fixture(scope="module")
 def policies(tmp_path_factory):

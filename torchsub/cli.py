@@ -371,6 +371,47 @@ def sitl_validate_cmd(
     print(json.dumps(brief, indent=2))
 
 
+def sitl_modes_cmd(
+    frame: Literal["vectored", "vectored_6dof"] = "vectored_6dof",
+    rates: tuple[float, ...] = (40.0, 400.0),
+    start_depth: float = 3.0,
+    settle: float = 25.0,
+    sitl: Optional[Path] = None,
+    instance: int = 0,
+    plot: Optional[Path] = None,
+    json_out: Optional[Path] = None,
+) -> None:
+    """Fly the same stick steps in ArduSub STABILIZE and ALT_HOLD on SITL and through the batched autopilot layer; print JSON.
+
+    Starts ArduSub SITL (--model JSON) and the physics bridge itself, in a temp dir; run it inside a network
+    namespace (netns-run) where SITL's TCP ports must not listen on other interfaces.
+
+    Args:
+        frame: ArduSub frame (FRAME_CONFIG 1 vectored, 2 vectored_6dof).
+        rates: controller rates of the batched layer to compare (Hz); the first is plotted.
+        start_depth: the bridge's start depth (m, down +).
+        settle: SITL seconds to wait for the EKF before arming.
+        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL).
+        instance: SITL instance (-I).
+        plot: the side-by-side plot (default sitl-modes-<frame>.png).
+        json_out: also write the full result (traces included) here.
+    """
+    import torch
+
+    from deploy.modes import plot_modes, sitl_modes
+
+    torch.set_num_threads(1)
+    result = sitl_modes(frame, rates=rates, start_depth=start_depth, settle_s=settle,
+                        sitl_options={"binary": sitl, "instance": instance})
+    png = plot_modes(result, plot or Path(f"sitl-modes-{frame}.png"))
+    if json_out is not None:
+        json_out.write_text(json.dumps(result))
+    brief = {"frame": frame, "plot": str(png), "wall_time_s": result["wall_time_s"],
+             "modes": {m: {k: v for k, v in r.items() if k != "trace"} for m, r in result["modes"].items()}}
+    # (the full result, with the recorded flight, goes to --json-out)
+    print(json.dumps(brief, indent=2))
+
+
 def test_vehicle_cmd(
     host: str = "127.0.0.1",
     port: int = 14550,
@@ -511,6 +552,7 @@ def main(argv: list[str] | None = None) -> None:
         "deploy": deploy_cmd,
         "sitl-bridge": sitl_bridge_cmd,
         "sitl-validate": sitl_validate_cmd,
+        "sitl-modes": sitl_modes_cmd,
         "test-vehicle": test_vehicle_cmd,
         "paper": paper_cmd,
         "perception-bench": perception_bench_cmd,

@@ -60,6 +60,7 @@ reproducible). :meth:`TaskEnv.rng_state` captures both and the parameters.
 
 from __future__ import annotations
 
+import math
 import os
 from typing import ClassVar
 
@@ -71,7 +72,33 @@ from torchrl.envs import EnvBase
 from ..checks import check_range
 from ..vehicles.base import VehicleModel, batch_inner, sanitize_action
 
-__all__ = ["TaskEnv", "RANDOMISED", "done_spec", "masked_where"]
+__all__ = ["TaskEnv", "RANDOMISED", "done_spec", "masked_where", "DEFAULT_MAX_TILT", "resolve_max_tilt"]
+
+#: the attitude limit of the tasks in ArduSub's assisted modes (rad): |roll| and |pitch| above it end the episode
+#: as a failure. 20°: a pilot's working envelope (a BlueROV2 flown in STABILIZE or depth hold stays near level).
+DEFAULT_MAX_TILT = math.radians(20.0)
+
+
+def resolve_max_tilt(model: VehicleModel, max_tilt: float | None) -> float | None:
+    """The attitude limit (rad) a task applies, or None.
+
+    ``None`` (the tasks' default): :data:`DEFAULT_MAX_TILT` when the model flies an assisted mode
+    (``mode="stabilize"``/``"alt_hold"``), off in MANUAL (the report's vehicle had no limit, and the
+    MANUAL figures of the README were made without one). ``math.inf``: off. A limit on a model without
+    roll and pitch (the 4-DOF ones) is refused.
+    """
+    has_tilt = model.roll_pitch(model.initial_state(torch.zeros(1, 3), torch.zeros(1))) is not None
+    if max_tilt is None:
+        return DEFAULT_MAX_TILT if has_tilt and getattr(model, "assisted", False) else None
+    if isinstance(max_tilt, bool) or not isinstance(max_tilt, (int, float)) or math.isnan(max_tilt) or max_tilt <= 0:
+        raise ValueError(f"max_tilt must be a positive angle in rad (math.inf: off), got {max_tilt!r}")
+    if math.isinf(max_tilt):
+        return None
+    if not has_tilt:
+        raise ValueError(f"max_tilt: model {model.name} has no roll or pitch to limit")
+    if max_tilt > math.pi:
+        raise ValueError(f"max_tilt must be at most pi rad, got {max_tilt!r}")
+    return float(max_tilt)
 
 #: physical parameters scaled by the domain randomisation, per model
 RANDOMISED = {"bluerov2_6dof": ("mass", "linear_damping", "quadratic_damping", "thrust_scale"),
@@ -155,6 +182,16 @@ class TaskEnv(EnvBase):
         self.base_params = params  # what randomisation scales; never written
         self.params = params.clone()
         self.rng = self.noise_rng = None
+
+    #: the attitude limit (rad) this task applies, or None (:func:`resolve_max_tilt`); a task sets it
+    max_tilt: float | None = None
+
+    def _over_tilt(self, state: torch.Tensor) -> torch.Tensor | None:
+        """``[*B]`` True where |roll| or |pitch| exceeds :attr:`max_tilt` (None without a limit)."""
+        if self.max_tilt is None:
+            return None
+        roll, pitch = self.model.roll_pitch(state)
+        return (roll.abs() > self.max_tilt) | (pitch.abs() > self.max_tilt)
 
     def _ready(self, seed: int | None) -> None:
         """Build the specs and seed the streams; a task calls this at the end of its ``__init__``."""

@@ -103,6 +103,9 @@ class HydrobaticsEnv(TaskEnv):
         if getattr(model, "name", None) != "bluerov2_6dof" or getattr(model, "frame", None) != "vectored_6dof":
             raise ValueError("hydrobatics needs the 6-DOF model on the Heavy frame (model='bluerov2_6dof', "
                              "frame='vectored_6dof'): the standard frame cannot command pitch")
+        if getattr(model, "assisted", False):
+            raise ValueError(f"hydrobatics flies MANUAL (mode='manual'): ArduSub's {model.mode.upper()} holds the "
+                             "vehicle level, which is the opposite of a barrel roll")
         names = [manoeuvres] if isinstance(manoeuvres, str) else list(manoeuvres)
         if not names or any(n not in MANOEUVRES for n in names):
             raise ValueError(f"manoeuvres must be names from {sorted(MANOEUVRES)}, got {manoeuvres!r}")

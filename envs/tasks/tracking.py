@@ -30,7 +30,8 @@ Reward (per decision)
 Termination / truncation
     ``terminated``: completion (the last point reached within 0.3 m),
     ``success`` True; or failure (cross-track error above
-    ``fail_distance``). ``truncated``: ``max_steps`` (default: the longest
+    ``fail_distance``, or |roll| or |pitch| above ``max_tilt``: 20° by
+    default in ArduSub's assisted modes, off in MANUAL). ``truncated``: ``max_steps`` (default: the longest
     path at 0.1 m/s, in decisions).
 
 Sensor noise (``sensor_noise``: a multiple of the nominal model, default 0: off)
@@ -64,7 +65,7 @@ from ..gnc import ssa
 from ..trajectories import SHAPES, trajectory
 from ..vehicles.base import VehicleModel
 from ..registry import register_task
-from .base import TaskEnv
+from .base import TaskEnv, resolve_max_tilt
 
 __all__ = ["TrackingEnv", "SENSOR_SIGMA"]
 
@@ -91,7 +92,7 @@ class TrackingEnv(TaskEnv):
         max_steps: truncation (decisions); default from the longest path.
         progress_weight, time_penalty: reward weights (module docstring).
         sensor_noise: multiple of :data:`SENSOR_SIGMA` seen by the observation (0: off).
-        dtype, seed, compile: as :class:`~envs.tasks.waypoint.WaypointEnv`.
+        max_tilt, dtype, seed, compile: as :class:`~envs.tasks.waypoint.WaypointEnv`.
     """
 
     def __init__(self, model: VehicleModel, batch_size: Sequence[int] = (1,), device=None, *,
@@ -99,7 +100,7 @@ class TrackingEnv(TaskEnv):
                  lookahead: Sequence[int] = (1, 2, 4, 6, 8), fail_distance: float = 1.5, current_max: float = 0.0,
                  randomise: float = 0.0, init_speed: float = 0.05, max_steps: int | None = None,
                  progress_weight: float = 20.0, time_penalty: float = 0.05, sensor_noise: float = 0.0,
-                 dtype: torch.dtype = torch.float32, seed: int | None = None):
+                 dtype: torch.dtype = torch.float32, seed: int | None = None, max_tilt: float | None = None):
         names = [shapes] if isinstance(shapes, str) else list(shapes)
         if not names or any(n not in SHAPES for n in names):
             raise ValueError(f"shapes must be names from {sorted(SHAPES)}, got {shapes!r}")
@@ -114,6 +115,7 @@ class TrackingEnv(TaskEnv):
             raise ValueError(f"lookahead must be positive point offsets, got {lookahead!r}")
         if max_steps is not None:
             check_range("max_steps", max_steps, 1, 10_000_000, integer=True)
+        self.max_tilt = resolve_max_tilt(model, max_tilt)
         super().__init__(model, batch_size, device, dtype=dtype, randomise=randomise, current_max=current_max)
         batch_size = self.batch_size
         self.spacing, self.fail_distance = float(spacing), float(fail_distance)
@@ -225,6 +227,9 @@ class TrackingEnv(TaskEnv):
         obs, heading_err = self._observe(state, progress, draws)
         complete = (progress.squeeze(-1) >= self.ref_len - 1) & (e < 0.3)
         failed = ~torch.isfinite(e) | (e > self.fail_distance)
+        tilted = self._over_tilt(state)
+        if tilted is not None:
+            failed = failed | tilted
         failed = failed & ~complete
         e = torch.nan_to_num(e, nan=self.fail_distance)
         reward = (self.progress_weight * (progress - progress_old).squeeze(-1).to(e.dtype) * self.spacing - 2.0 * e * e

@@ -32,7 +32,10 @@ Start state and goals (``preset``)
 
 Termination / truncation (kept apart)
     ``terminated``: success; leaving the world (|x|, |y| > 15 m or
-    |z| > 10 m); moving away (distance > d₀ + 0.5 m). ``truncated``: 50 steps.
+    |z| > 10 m); moving away (distance > d₀ + 0.5 m); |roll| or |pitch|
+    above ``max_tilt`` (6-DOF: 20° by default in ArduSub's assisted modes,
+    off in MANUAL; :func:`~envs.tasks.base.resolve_max_tilt`).
+    ``truncated``: 50 steps.
     ``success`` is also reported on its own, with ``success_position``
     (position condition only, as the report's code tested). A non-finite
     state (diverged physics; not seen with sanitised actions) terminates as a
@@ -56,6 +59,15 @@ Arguments
     See :class:`WaypointEnv`. Physical parameters are ``env.params`` (one set
     per batch element, :mod:`envs.tasks.base`); pass ``params=`` to change
     them, or edit ``env.params`` in place.
+
+Observation latency (``max_obs_lag``, decisions; default 0: off)
+    Each episode draws a lag U{0, …, ``max_obs_lag``} per element and the
+    policy sees the observation that many decisions old (the first one
+    repeated until there are enough): latency randomisation, so that a
+    policy survives the estimator and link delays of a real autopilot
+    (measured: ArduSub SITL's EKF depth lags the truth by ~0.2 s, and a
+    policy trained without lag, which holds 100 % of goals in the sim with
+    none, holds 1 % with 0.2 s; README "Assisted modes").
 
 Filtered navigation (``estimate=True``)
     The observation is built from a navigation filter's estimate instead of
@@ -82,7 +94,7 @@ from ..checks import check_choice, check_range
 from ..gnc import norm, row_sum, ssa
 from ..vehicles.base import VehicleModel, stack_last
 from ..registry import register_task
-from .base import TaskEnv
+from .base import TaskEnv, resolve_max_tilt
 
 __all__ = ["WaypointEnv", "WaypointPreset", "PRESETS", "REWARDS", "observe"]
 
@@ -191,6 +203,9 @@ class WaypointEnv(TaskEnv):
         dtype: float32 (default) or float64.
         seed: seed of the env's generators (None: from the OS).
         estimate: observe through the navigation filter (module docstring).
+        max_tilt: attitude limit (rad): |roll| or |pitch| above it fails the episode; None: the mode's default
+            (20° in STABILIZE/ALT_HOLD, off in MANUAL), ``math.inf``: off.
+        max_obs_lag: observation latency randomisation, in decisions (module docstring; 0: off).
         compile: (TorchRL's constructor keyword) the step's pure parts through ``torch.compile``
             (:meth:`~envs.tasks.base.TaskEnv.compile`).
     """
@@ -217,6 +232,8 @@ class WaypointEnv(TaskEnv):
         dtype: torch.dtype = torch.float32,
         seed: int | None = None,
         estimate: bool = False,
+        max_tilt: float | None = None,
+        max_obs_lag: int = 0,
     ):
         self.preset = PRESETS[check_choice("preset", preset, PRESETS)]
         self.preset_name = preset
@@ -231,6 +248,10 @@ class WaypointEnv(TaskEnv):
             "success_distance", self.preset.success_distance if success_distance is None else success_distance, 1e-9, 1e4))
         self.success_heading = float(check_range(
             "success_heading", self.preset.success_heading if success_heading is None else success_heading, 1e-9, 1e4))
+        self.max_tilt = resolve_max_tilt(model, max_tilt)
+        self.max_obs_lag = int(check_range("max_obs_lag", max_obs_lag, 0, 50, integer=True))
+        if self.max_obs_lag and estimate:
+            raise ValueError("max_obs_lag and estimate=True do not combine (the filter has its own delays)")
         super().__init__(model, batch_size, device, dtype=dtype, params=params)
         self.max_steps = int(max_steps)
         self.navigation_filter = None
@@ -254,7 +275,9 @@ class WaypointEnv(TaskEnv):
 
     def _carry_specs(self) -> dict:
         u = self._unbounded
-        return dict(goal=u(4), d0=u(), d_min=u())
+        lag = dict(obs_history=u(self.max_obs_lag + 1, self.observation_dim),
+                   obs_lag=u(1, dtype=torch.int64)) if self.max_obs_lag else {}
+        return dict(goal=u(4), d0=u(), d_min=u(), **lag)
 
     def _output_specs(self) -> dict:
         return dict(distance=self._unbounded(1))  # m, to the goal position (a figure for Gymnasium's info)
@@ -294,7 +317,11 @@ class WaypointEnv(TaskEnv):
         # one draw call for the whole reset (rows: start yaw, goal distance, goal yaw, and the goal direction's
         # z and azimuth: z ~ U(-1, 1), φ ~ U(0, 2π) is uniform on the sphere, Archimedes' hat-box theorem)
         u = torch.rand((5, *self.batch_size), generator=self.rng, device=self.device, dtype=self.dtype_)
-        return {"u": u}
+        draws = {"u": u}
+        if self.max_obs_lag:
+            draws["lag"] = torch.randint(0, self.max_obs_lag + 1, (*self.batch_size, 1), generator=self.rng,
+                                         device=self.device)
+        return draws
 
     def _initial(self, draws, params):
         p = self.preset
@@ -313,8 +340,12 @@ class WaypointEnv(TaskEnv):
         state = self.model.initial_state(position, scale(u_yaw, *p.start_yaw))
         obs, _ = self._observe(state, goal)
         d = self._distance(state, goal)
-        return {"state": state, "goal": goal, "d0": d, "d_min": d.clone(), "observation": obs,
-                "distance": d.unsqueeze(-1).clone()}
+        out = {"state": state, "goal": goal, "d0": d, "d_min": d.clone(), "observation": obs,
+               "distance": d.unsqueeze(-1).clone()}
+        if self.max_obs_lag:  # the history starts full of the first observation
+            out["obs_history"] = obs.unsqueeze(-2).expand(*obs.shape[:-1], self.max_obs_lag + 1, obs.shape[-1]).clone()
+            out["obs_lag"] = draws["lag"]
+        return out
 
     def _after_reset(self, out, mask):
         mask = None if mask is None else mask.reshape(-1).cpu().numpy()
@@ -336,16 +367,26 @@ class WaypointEnv(TaskEnv):
         moved_away = d > d0 + self.move_away_margin
         total = row_sum(obs)
         nonfinite = (total - total) != 0  # NaN/inf anywhere in the state reaches the observation (inf - inf is NaN)
-        failed = (out_of_bounds | moved_away | nonfinite) & ~success
+        failed = out_of_bounds | moved_away | nonfinite
+        tilted = self._over_tilt(state)
+        if tilted is not None:
+            failed = failed | tilted
+        failed = failed & ~success
         dtype = state.dtype
         reward = REWARDS[self.reward_name](d, d_prev, d_min, heading_err, success.to(dtype), failed.to(dtype),
                                            self.time_penalty) - self.time_penalty
         # a diverged element: finite placeholders, the failure reward, terminated
         reward = torch.where(nonfinite, torch.full_like(reward, -1000.0), reward).unsqueeze(-1)
         obs = torch.where(nonfinite.unsqueeze(-1), torch.zeros_like(obs), obs)
-        return {"state": state, "goal": goal, "d0": d0, "d_min": torch.minimum(d_min, d), "observation": obs,
-                "success": success.unsqueeze(-1), "success_position": at_position.unsqueeze(-1), "reward": reward,
-                "terminated": (success | failed).unsqueeze(-1), "distance": d.unsqueeze(-1)}
+        out = {"state": state, "goal": goal, "d0": d0, "d_min": torch.minimum(d_min, d), "observation": obs,
+               "success": success.unsqueeze(-1), "success_position": at_position.unsqueeze(-1), "reward": reward,
+               "terminated": (success | failed).unsqueeze(-1), "distance": d.unsqueeze(-1)}
+        if self.max_obs_lag:  # newest first; the policy sees the one obs_lag decisions old
+            history = torch.cat((obs.unsqueeze(-2), carry["obs_history"][..., :-1, :]), -2)
+            lag = carry["obs_lag"]
+            out["obs_history"], out["obs_lag"] = history, lag
+            out["observation"] = history.gather(-2, lag.unsqueeze(-1).expand(*lag.shape[:-1], 1, obs.shape[-1])).squeeze(-2)
+        return out
 
     def _after_step(self, carry, out):
         m = self.model

@@ -92,6 +92,10 @@ class VehicleModel(abc.ABC):
         state = self.state_from_navigation(position_ned, zero, euler, zero)
         return torch.cat((self.position(state), yaw.unsqueeze(-1)), -1)
 
+    def roll_pitch(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Roll and pitch ``[...]`` each (rad, ZYX Euler), or None for a model that has neither (the 4-DOF ones)."""
+        return None
+
     @abc.abstractmethod
     def navigation(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
         """``{"position_ned", "velocity_ned", "euler", "body_rates"}`` (each ``[..., 3]``) of a state."""

@@ -24,6 +24,18 @@ frame about the centre of gravity (CG)::
   ArduSub's mixer (``action_mode="pilot"``) or given directly
   (``action_mode="thrusters"``), see :mod:`envs.vehicles.thrusters`.
 
+Flight mode (``mode=``): ``"manual"`` (default) sends the pilot axes
+straight to the mixer, as ArduSub's MANUAL mode does. ``"stabilize"`` and
+``"alt_hold"`` put ArduSub's attitude (and depth) controllers between the
+sticks and the mixer (:mod:`envs.vehicles.autopilot`): the action is then
+the four sticks forward, lateral, throttle, yaw on both frames (roll and
+pitch held level), the controller ticks at ``autopilot_hz`` (default 40 Hz)
+inside each control period with one semi-implicit Euler step of the
+physics per tick (velocities, then the pose with the new velocities; the
+firmware's 400 Hz with RK4 matched SITL no better, README "Assisted
+modes"), and its memory (:data:`~envs.vehicles.autopilot.STATE_NAMES`) is
+carried after the 13 physical states (``state_dim`` 13 + 27).
+
 Integration: classical RK4, ``substeps`` steps per control period ``dt``
 (default 0.1 s / 2 = 0.05 s, an internal rate of 20 Hz; the fastest
 closed-loop time constants of this vehicle are ~0.1 s at full spin), thrust
@@ -41,8 +53,9 @@ import torch
 from tensordict import TensorDict
 
 from ..gnc import cross, euler_to_quat, quat_kinematics, quat_rotate, quat_rotate_inverse, quat_to_euler
+from . import autopilot as ap
 from .base import VehicleModel, stack_last
-from .thrusters import FRAMES, THRUST_CURVES, mix
+from .thrusters import FRAMES, ROW_AXES, THRUST_CURVES, Frame, mix, mix_rows
 
 __all__ = ["BlueROV2_6DOF", "PARAMETER_SETS", "GRAVITY"]
 
@@ -109,7 +122,9 @@ class BlueROV2_6DOF(VehicleModel):
         thrust_curve: ``"von_benzon_2022"`` or ``"ardusub_sitl"``.
         current: ocean current in NED (m/s), the default for every element;
             per-element values live in the params under ``"current"``.
-        dt: control period (s). substeps: RK4 steps per period.
+        dt: control period (s). substeps: RK4 steps per period (``mode="manual"``).
+        mode: ``"manual"``, ``"stabilize"`` or ``"alt_hold"`` (module docstring).
+        autopilot_hz: the assisted modes' controller rate (Hz; a whole number of ticks per ``dt``).
     """
 
     frame: str = "vectored"
@@ -119,10 +134,11 @@ class BlueROV2_6DOF(VehicleModel):
     current: tuple[float, float, float] = (0.0, 0.0, 0.0)
     dt: float = 0.1
     substeps: int = 2
+    mode: str = "manual"
+    autopilot_hz: float = 40.0
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     name: ClassVar[str] = "bluerov2_6dof"
-    state_dim: ClassVar[int] = 13
     motion_feature_names: ClassVar[tuple[str, ...]] = ("u", "v", "w", "p", "q", "r", "gx", "gy", "gz")
 
     def __post_init__(self):
@@ -140,6 +156,17 @@ class BlueROV2_6DOF(VehicleModel):
             raise ValueError(f"bluerov2_6dof: substeps must be an int in [1, 100], got {self.substeps!r}")
         if len(self.current) != 3 or not all(math.isfinite(c) and abs(c) <= 5.0 for c in self.current):
             raise ValueError(f"bluerov2_6dof: current must be 3 finite NED components within ±5 m/s, got {self.current!r}")
+        if self.mode not in ap.MODES:
+            raise ValueError(f"bluerov2_6dof: unknown mode {self.mode!r}; ArduSub modes modelled: {list(ap.MODES)}")
+        if self.assisted:
+            if self.action_mode != "pilot":
+                raise ValueError(f"bluerov2_6dof: mode {self.mode!r} flies the pilot's sticks through ArduSub's "
+                                 f"controllers; action_mode={self.action_mode!r} bypasses them (use action_mode='pilot')")
+            ap.AutopilotConfig(self.mode, self.autopilot_hz)  # checks the rate
+            ticks = self.dt * self.autopilot_hz
+            if abs(ticks - round(ticks)) > 1e-6 or round(ticks) < 1:
+                raise ValueError(f"bluerov2_6dof: autopilot_hz {self.autopilot_hz} must give a whole number of "
+                                 f"controller ticks per control period dt={self.dt} s")
 
     # ------------------------------------------------------------------ shapes
     @property
@@ -147,7 +174,18 @@ class BlueROV2_6DOF(VehicleModel):
         return FRAMES[self.frame]
 
     @property
+    def assisted(self) -> bool:
+        """True in STABILIZE and ALT_HOLD (ArduSub's controllers in the loop)."""
+        return self.mode != "manual"
+
+    @property
+    def state_dim(self) -> int:  # type: ignore[override]
+        return 13 + (ap.N_STATE if self.assisted else 0)
+
+    @property
     def action_names(self) -> tuple[str, ...]:  # type: ignore[override]
+        if self.assisted:
+            return ("forward", "lateral", "throttle", "yaw")
         if self.action_mode == "thrusters":
             return tuple(f"thruster{i + 1}" for i in range(self.frame_spec.n_thrusters))
         return self.frame_spec.axes
@@ -190,7 +228,11 @@ class BlueROV2_6DOF(VehicleModel):
         zero = torch.zeros_like(yaw)
         half = 0.5 * yaw  # level: q = [cos ψ/2, 0, 0, sin ψ/2] (euler_to_quat at zero roll and pitch)
         nu = (zero,) * 6 if velocity is None else velocity.unbind(-1)
-        return stack_last((*position.unbind(-1), torch.cos(half), zero, zero, torch.sin(half), *nu))
+        rows = (*position.unbind(-1), torch.cos(half), zero, zero, torch.sin(half), *nu)
+        if self.assisted:  # level, so the body heave speed is the depth rate
+            mem = ap.initial_memory(torch.stack((zero, zero, yaw), 0), position[..., 2], nu[2])
+            rows = (*rows, *mem.unbind(0))
+        return stack_last(rows)
 
     def position(self, state):
         return state[..., 0:3]
@@ -199,13 +241,22 @@ class BlueROV2_6DOF(VehicleModel):
         """``[..., 3]`` roll, pitch, yaw (rad)."""
         return quat_to_euler(state[..., 3:7])
 
+    def roll_pitch(self, state):
+        w, x, y, z = state[..., 3:7].unbind(-1)
+        return (torch.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                torch.asin((2 * (w * y - z * x)).clamp(-1.0, 1.0)))
+
     def yaw(self, state):
         w, x, y, z = state[..., 3:7].unbind(-1)
         return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
     def state_from_navigation(self, position_ned, velocity_ned, euler, body_rates):
         q = euler_to_quat(euler)
-        return torch.cat((position_ned, q, quat_rotate_inverse(q, velocity_ned), body_rates), -1)
+        state = torch.cat((position_ned, q, quat_rotate_inverse(q, velocity_ned), body_rates), -1)
+        if self.assisted:  # the controllers as at mode entry: targets at the current attitude and depth
+            mem = ap.initial_memory(euler.movedim(-1, 0), position_ned[..., 2], velocity_ned[..., 2])
+            state = torch.cat((state, mem.movedim(0, -1)), -1)
+        return state
 
     def navigation(self, state):
         q = state[..., 3:7]
@@ -306,6 +357,48 @@ class BlueROV2_6DOF(VehicleModel):
             "has_current": has_current,
         }
 
+    def _autopilot_constants(self, device, dtype):
+        key = ("autopilot", device, dtype)
+        if key not in self._cache:
+            f = self.frame_spec
+            rows = Frame(f.name, ROW_AXES, f.factors, f.positions, f.fv_coupling, f.group_normalise)
+            cfg = ap.AutopilotConfig(self.mode, self.autopilot_hz)
+            self._cache[key] = (rows, rows.axis_matrix().T.contiguous().to(device=device, dtype=dtype), cfg,
+                                ap.constants(cfg, device, dtype))
+        return self._cache[key]
+
+    def _assisted_kernel(self, state, action, params, has_current: bool):
+        """One control period in STABILIZE / ALT_HOLD: per controller tick, the autopilot, the mixer, one physics step."""
+        allocation, _ = self._constants(action.device, action.dtype)
+        frame, motor_matrix, cfg, gains = self._autopilot_constants(action.device, action.dtype)
+        pre = self._precompute(params, has_current)
+        x = state.movedim(-1, 0).contiguous()
+        phys, mem = x[:13], x[13:]
+        sticks = action.movedim(-1, 0)
+        scale = params["thrust_scale"].unsqueeze(0)
+        curve = THRUST_CURVES[self.thrust_curve]
+        n = int(round(self.dt * self.autopilot_hz))
+        h = self.dt / n
+        f = self._derivative_t
+        for _ in range(n):
+            qw, qx, qy, qz = phys[3:7].unbind(0)
+            euler = torch.stack((torch.atan2(2 * (qw * qx + qy * qz), 1 - 2 * (qx * qx + qy * qy)),
+                                 torch.asin((2 * (qw * qy - qz * qx)).clamp(-1.0, 1.0)),
+                                 torch.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))), 0)
+            u, v, w = phys[7:10].unbind(0)  # the depth rate: the third row of R(q) times the body velocity
+            vz = 2 * (qx * qz - qw * qy) * u + 2 * (qy * qz + qw * qx) * v + (1 - 2 * (qx * qx + qy * qy)) * w
+            axes, mem = ap.tick(cfg, gains, mem, sticks, euler, phys[10:13], phys[2], vz)
+            tau = (allocation @ curve(mix_rows(axes, frame, motor_matrix))) * scale  # [6, B]
+            # semi-implicit Euler: the velocities first, then the pose with the new velocities (one force
+            # evaluation per tick; at 40 Hz as close to SITL as RK4 at 400 Hz, README "Assisted modes")
+            nu = torch.add(phys[7:13], f(phys, tau, pre)[7:13], alpha=h)
+            q = phys[3:7]
+            phys = torch.cat((torch.add(phys[0:3], quat_rotate(q, nu[0:3], dim=0), alpha=h),
+                              torch.add(q, quat_kinematics(q, nu[3:6], dim=0), alpha=h), nu), 0)
+            q = phys[3:7]
+            q.mul_(q.square().sum(0, keepdim=True).rsqrt())
+        return torch.cat((phys, mem), 0).movedim(0, -1)
+
     def _kernel(self, state, action, params, has_current: bool):
         """One control period: thrust (zero-order hold), then ``substeps`` RK4 steps."""
         tau = self.generalized_force(action, params).movedim(-1, 0).contiguous()
@@ -327,11 +420,15 @@ class BlueROV2_6DOF(VehicleModel):
         # Still water skips the current terms (3 cross products per RK4 stage);
         # deciding it costs one host sync per control period.
         current = params["current"]
-        self._constants(current.device, current.dtype)  # fill the cache eagerly, outside any compiled region
+        self._constants(current.device, current.dtype)  # fill the caches eagerly, outside any compiled region
+        if self.assisted:
+            self._autopilot_constants(current.device, current.dtype)
         return (bool(current.any()),)
 
     def step(self, state, action, params, noise=None):
         return self.advance(state, action, params, noise, self.step_flags(params))
 
     def advance(self, state, action, params, noise=None, flags=(False,)):
+        if self.assisted:
+            return self._assisted_kernel(state, action, params, *flags)
         return self._kernel(state, action, params, *flags)

@@ -42,7 +42,7 @@ from typing import Callable, ClassVar
 
 import torch
 
-__all__ = ["Frame", "FRAMES", "ThrustCurve", "THRUST_CURVES", "mix", "thrust"]
+__all__ = ["Frame", "FRAMES", "ThrustCurve", "THRUST_CURVES", "mix", "mix_rows", "ROW_AXES", "thrust"]
 
 
 @dataclass(frozen=True)
@@ -148,6 +148,36 @@ def mix(axes: torch.Tensor, frame: Frame, axis_matrix: torch.Tensor, fv_k: float
         rows = torch.where((fwd > 0).unsqueeze(-1), pos_rows, neg_rows)
         out = torch.addcmul(out, excess.unsqueeze(-1), rows)
     return out.clamp(-1.0, 1.0)
+
+
+#: the axis order of :func:`mix_rows`: the Heavy mixer's two groups as contiguous rows
+ROW_AXES = ("forward", "lateral", "yaw", "throttle", "roll", "pitch")
+
+
+def mix_rows(axes: torch.Tensor, frame: Frame, matrix: torch.Tensor, fv_k: float = 1.0) -> torch.Tensor:
+    """:func:`mix` component-first: ``axes [6, ...]`` in :data:`ROW_AXES` order -> motor outputs ``[n, ...]``.
+
+    ``matrix`` is ``[n, 6]``: each motor's factor per axis in :data:`ROW_AXES` order (transposed, so one
+    matmul per group gives rows). The same arithmetic as :func:`mix` (tests compare them); this layout is
+    what the assisted modes' controller ticks produce, and it saves the transposes of :func:`mix`.
+    """
+    flat = axes.reshape(6, -1)
+    if frame.group_normalise:
+        linear = matrix[:, 0:3] @ flat[0:3]  # yaw, forward, lateral group
+        rpt = matrix[:, 3:6] @ flat[3:6]  # roll, pitch, throttle group
+        linear = linear / linear.abs().amax(0, keepdim=True).clamp_min(1.0)
+        rpt = rpt / rpt.abs().amax(0, keepdim=True).clamp_min(1.0)
+        return (linear + rpt).clamp(-1.0, 1.0).reshape(-1, *axes.shape[1:])
+    out = matrix @ flat
+    if frame.fv_coupling is not None:  # as in mix: forward limited on the coupled motors by the throttle
+        fwd, thr = flat[0], flat[3]
+        limit = (1.0 - fv_k * thr.abs()).clamp_min(0.0)
+        excess = torch.maximum(torch.minimum(fwd, limit), -limit) - fwd
+        coupling = matrix.new_tensor(frame.fv_coupling).unsqueeze(-1)
+        fwd_col = matrix[:, 0:1]
+        rows = torch.where(fwd > 0, fwd_col * (coupling > 0), fwd_col * (coupling < 0))
+        out = torch.addcmul(out, excess, rows)
+    return out.clamp(-1.0, 1.0).reshape(-1, *axes.shape[1:])
 
 
 def _von_benzon_2022(v: torch.Tensor) -> torch.Tensor:
