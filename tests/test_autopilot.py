@@ -241,3 +241,22 @@ def test_the_sitl_comparison_of_a_flight_with_itself_is_zero():
             for name in seg["drives"]:
                 assert seg["rates"]["100"][name]["rel"] < 1e-3, (mode, seg["axis"], name, seg["rates"]["100"][name])
     assert result["modes"]["stabilize"]["worst_rel"]["100"]["yaw_rate"] < 1e-3
+
+
+def test_gymnasium_ids_take_the_mode_and_pass_the_checker():
+    import warnings
+
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    import envs.gym  # noqa: F401  (registers the ids)
+
+    env = gym.make("torchsub/Waypoint-BlueROV2Heavy-6DOF-v0", mode="alt_hold")
+    assert env.action_space.shape == (4,) and env.observation_space.shape == (13,)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env.unwrapped)
+    vec = gym.make_vec("torchsub/Waypoint-BlueROV2Heavy-6DOF-v0", num_envs=8, mode="stabilize")
+    obs, _ = vec.reset(seed=0)
+    obs, reward, terminated, truncated, _ = vec.step(vec.action_space.sample())
+    assert obs.shape == (8, 13) and reward.shape == (8,)
