@@ -53,6 +53,8 @@ class EnvConfig:
     """waypoint task: observe a filterpy navigation filter's estimate (simulated IMU/depth/USBL) instead of the true state"""
     max_obs_lag: int = 0
     """waypoint task: observation latency randomisation, each episode a lag of 0..N decisions (0: off)"""
+    max_tilt: Optional[float] = None
+    """waypoint and tracking tasks, 6-DOF: |roll|/|pitch| limit (rad) that fails an episode; default 20° in STABILIZE/ALT_HOLD, off in MANUAL; inf: off"""
     track: Optional[str] = None
     """pipeline task only: track name(s), comma-separated, cycled over the batch (default 'analysis')"""
     shapes: Optional[str] = None

@@ -61,7 +61,11 @@ class TaskEntry:
 
 def _waypoint_options(cfg) -> dict:
     return {"preset": cfg.preset, "reward": cfg.reward, **({"estimate": True} if cfg.estimate else {}),
-            **({"max_obs_lag": cfg.max_obs_lag} if cfg.max_obs_lag else {})}
+            **({"max_obs_lag": cfg.max_obs_lag} if cfg.max_obs_lag else {}), **_tilt(cfg)}
+
+
+def _tilt(cfg) -> dict:
+    return {} if cfg.max_tilt is None else {"max_tilt": cfg.max_tilt}
 
 
 def _tracking_metrics(rollout, env) -> dict:
@@ -72,7 +76,7 @@ def _tracking_metrics(rollout, env) -> dict:
 
 TASKS: dict[str, TaskEntry] = {
     "waypoint": TaskEntry(
-        name="waypoint", options=("preset", "reward", "estimate", "max_obs_lag"), env_options=_waypoint_options,
+        name="waypoint", options=("preset", "reward", "estimate", "max_obs_lag", "max_tilt"), env_options=_waypoint_options,
         baselines=("report_pid",), metrics=None, plot=reports.plot_waypoint_run,
         eval_options=("preset", "estimate"), export_refusal=None,
         # measured by benchmarks/ppo_sweep.py on the 4-DOF model: 98 % training success in 6-9 s (seeds 0-2)
@@ -83,9 +87,9 @@ TASKS: dict[str, TaskEntry] = {
                                           "ppo": {"gamma": 0.98, "steps_per_env": 16, "epochs": 2},
                                           "a2c": {"gamma": 0.98}}}),
     "tracking": TaskEntry(
-        name="tracking", options=("shapes", "sensor_noise", "current_max", "randomise"),
+        name="tracking", options=("shapes", "sensor_noise", "current_max", "randomise", "max_tilt"),
         env_options=lambda cfg: {"shapes": _names(cfg.shapes, "line"), "current_max": cfg.current_max,
-                                 "sensor_noise": cfg.sensor_noise, "randomise": cfg.randomise},
+                                 "sensor_noise": cfg.sensor_noise, "randomise": cfg.randomise, **_tilt(cfg)},
         baselines=("report_pid", "los"), metrics=_tracking_metrics, plot=reports.plot_tracking_run,
         eval_options=("shapes", "current_max", "sensor_noise"),
         export_refusal="tracking policies do not fly through the MAVLink runner yet (it flies waypoint policies)"),
