@@ -370,14 +370,23 @@ class Runner:
     def _wait(self, what: str, cond, timeout: float | None = None) -> None:
         deadline = time.monotonic() + (timeout or self.cfg.connect_timeout_s)
         while not cond():
-            if self._stop.is_set():
-                raise KeyboardInterrupt
             if time.monotonic() > deadline:
                 raise DeployError(f"timed out after {timeout or self.cfg.connect_timeout_s:.1f} s waiting for {what}")
-            if time.monotonic() - self._last_hb_sent >= 1.0:
-                self._send_heartbeat()
-            self._recv_all()
-            time.sleep(0.005)
+            self._keep_link()
+
+    def _pause(self, seconds: float) -> None:
+        """Wait ``seconds`` with the link kept alive (heartbeat, telemetry)."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self._keep_link()
+
+    def _keep_link(self) -> None:
+        if self._stop.is_set():
+            raise KeyboardInterrupt
+        if time.monotonic() - self._last_hb_sent >= 1.0:
+            self._send_heartbeat()
+        self._recv_all()
+        time.sleep(0.005)
 
     def _command(self, command: int, *params: float, what: str) -> None:
         self.acks.pop(command, None)
@@ -482,12 +491,7 @@ class Runner:
             except DeployError:
                 if time.monotonic() > deadline:
                     raise
-                t_retry = time.monotonic() + 1.0
-                while time.monotonic() < t_retry:  # keep the link alive meanwhile (heartbeat, telemetry)
-                    if time.monotonic() - self._last_hb_sent >= 1.0:
-                        self._send_heartbeat()
-                    self._recv_all()
-                    time.sleep(0.01)
+                self._pause(1.0)
         self._wait(f"heartbeat in mode {self.mode_name}", lambda: self.tel.get("mode") == mode, timeout=5.0)
         if self.cfg.arm:
             self._command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")

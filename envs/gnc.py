@@ -143,16 +143,16 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     )
 
 
-def quat_to_euler(q: torch.Tensor) -> torch.Tensor:
-    """zyx Euler angles ``[phi, theta, psi]`` (rad) from ``q: [..., 4]``.
+def quat_to_euler(q: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """zyx Euler angles ``[phi, theta, psi]`` (rad) from ``q: [..., 4]`` (components along ``dim``).
 
     Pitch is clamped to ``[-pi/2, pi/2]``; roll and yaw are in ``(-pi, pi]``.
     """
-    w, x, y, z = q.unbind(-1)
+    w, x, y, z = q.unbind(dim)
     phi = torch.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     theta = torch.asin(torch.clamp(2 * (w * y - z * x), -1.0, 1.0))
     psi = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return torch.stack((phi, theta, psi), -1)
+    return torch.stack((phi, theta, psi), dim)
 
 
 def euler_to_quat(euler: torch.Tensor) -> torch.Tensor:

@@ -63,7 +63,7 @@ def episode_metrics(rollout: TensorDictBase) -> dict:
 def attitude_metrics(rollout: TensorDictBase, model) -> dict:
     """Largest |roll| and |pitch| (deg) over every step of every episode (up to each one's end); {} without roll/pitch."""
     state = rollout.get(("next", "state"), None)
-    if state is None or model.roll_pitch(state[:1, :1]) is None:
+    if state is None or not model.has_roll_pitch:
         return {}
     done = rollout["next", "done"].squeeze(-1)
     B, T = done.shape

@@ -87,7 +87,7 @@ def resolve_max_tilt(model: VehicleModel, max_tilt: float | None) -> float | Non
     MANUAL figures of the README were made without one). ``math.inf``: off. A limit on a model without
     roll and pitch (the 4-DOF ones) is refused.
     """
-    has_tilt = model.roll_pitch(model.initial_state(torch.zeros(1, 3), torch.zeros(1))) is not None
+    has_tilt = model.has_roll_pitch
     if max_tilt is None:
         return DEFAULT_MAX_TILT if has_tilt and getattr(model, "assisted", False) else None
     if isinstance(max_tilt, bool) or not isinstance(max_tilt, (int, float)) or math.isnan(max_tilt) or max_tilt <= 0:

@@ -138,9 +138,6 @@ class AutopilotConfig:
         if unknown:
             raise ValueError(f"unknown autopilot parameter(s) {sorted(unknown)}; known: {sorted(ARDUSUB_DEFAULTS)}")
 
-    def __hash__(self):
-        return hash((self.mode, self.rate_hz, tuple(sorted(self.params.items()))))
-
 
 def sqrt_controller(error: torch.Tensor, p, accel, dt: float) -> torch.Tensor:
     """ArduPilot's ``sqrt_controller``: linear ``p·e`` near zero, ``√(2a(|e| − a/2p²))`` beyond.
@@ -180,6 +177,11 @@ def pilot_yaw_rate(stick: torch.Tensor, P: dict) -> torch.Tensor:
     return torch.copysign(over, stick) * (4500.0 * P["ACRO_YAW_P"] * math.pi / 18000.0)
 
 
+def _pilot_speeds(P: dict) -> tuple[float, float]:
+    """``(up, down)`` pilot speed limits (cm/s): ``PILOT_SPEED_DN`` 0 means the up speed (``Sub::get_pilot_speed_dn``)."""
+    return P["PILOT_SPEED_UP"], P["PILOT_SPEED_DN"] or P["PILOT_SPEED_UP"]
+
+
 def pilot_climb_rate(stick: torch.Tensor, P: dict) -> torch.Tensor:
     """Climb-rate target (m/s, + up) of a throttle stick ``a`` in [-1, 1] in ALT_HOLD (module docstring)."""
     dz = P["RC3_DZ"]
@@ -188,8 +190,7 @@ def pilot_climb_rate(stick: torch.Tensor, P: dict) -> torch.Tensor:
     mid = 1000.0 * (1500.0 - low) / (1900.0 - low)
     band = P["THR_DZ"] * P["JS_GAIN_DEFAULT"]
     bottom, top = mid - band, mid + band
-    up = P["PILOT_SPEED_UP"]
-    dn = P["PILOT_SPEED_DN"] or up
+    up, dn = _pilot_speeds(P)
     rate = torch.where(control_in < bottom, dn * (control_in - bottom) / bottom,
                        torch.where(control_in > top, up * (control_in - top) / (1000.0 - top),
                                    torch.zeros_like(control_in)))
@@ -329,7 +330,7 @@ def _depth(P: dict, dt: float, mem: torch.Tensor, thr_stick, z, vz) -> tuple[tor
     bidirectional throttle ``[B]`` and the new block.
     """
     zd, vd, ad, vf, ef, ai, thr_f, a_f, vz_prev = mem.unbind(0)
-    up_cm, dn_cm = P["PILOT_SPEED_UP"], P["PILOT_SPEED_DN"] or P["PILOT_SPEED_UP"]
+    up_cm, dn_cm = _pilot_speeds(P)
     accel_max = P["PILOT_ACCEL_Z"] / 100.0  # m/s²
     jerk = P["PSC_JERK_Z"]  # m/s³
     # desired velocity, down-positive, shaped (shape_vel_accel), then integrated (update_pos_vel_accel)

@@ -92,9 +92,12 @@ class VehicleModel(abc.ABC):
         state = self.state_from_navigation(position_ned, zero, euler, zero)
         return torch.cat((self.position(state), yaw.unsqueeze(-1)), -1)
 
-    def roll_pitch(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Roll and pitch ``[...]`` each (rad, ZYX Euler), or None for a model that has neither (the 4-DOF ones)."""
-        return None
+    #: whether :meth:`roll_pitch` exists (False for the 4-DOF models: no roll or pitch state)
+    has_roll_pitch: ClassVar[bool] = False
+
+    def roll_pitch(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Roll and pitch ``[...]`` each (rad, ZYX Euler), for models with :attr:`has_roll_pitch`."""
+        raise NotImplementedError(f"{self.name} has no roll or pitch")
 
     @abc.abstractmethod
     def navigation(self, state: torch.Tensor) -> dict[str, torch.Tensor]:

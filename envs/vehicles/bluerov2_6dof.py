@@ -241,10 +241,11 @@ class BlueROV2_6DOF(VehicleModel):
         """``[..., 3]`` roll, pitch, yaw (rad)."""
         return quat_to_euler(state[..., 3:7])
 
+    has_roll_pitch: ClassVar[bool] = True
+
     def roll_pitch(self, state):
-        w, x, y, z = state[..., 3:7].unbind(-1)
-        return (torch.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
-                torch.asin((2 * (w * y - z * x)).clamp(-1.0, 1.0)))
+        euler = quat_to_euler(state[..., 3:7])
+        return euler[..., 0], euler[..., 1]
 
     def yaw(self, state):
         w, x, y, z = state[..., 3:7].unbind(-1)
@@ -381,10 +382,8 @@ class BlueROV2_6DOF(VehicleModel):
         h = self.dt / n
         f = self._derivative_t
         for _ in range(n):
+            euler = quat_to_euler(phys[3:7], dim=0)
             qw, qx, qy, qz = phys[3:7].unbind(0)
-            euler = torch.stack((torch.atan2(2 * (qw * qx + qy * qz), 1 - 2 * (qx * qx + qy * qy)),
-                                 torch.asin((2 * (qw * qy - qz * qx)).clamp(-1.0, 1.0)),
-                                 torch.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))), 0)
             u, v, w = phys[7:10].unbind(0)  # the depth rate: the third row of R(q) times the body velocity
             vz = 2 * (qx * qz - qw * qy) * u + 2 * (qy * qz + qw * qx) * v + (1 - 2 * (qx * qx + qy * qy)) * w
             axes, mem = ap.tick(cfg, gains, mem, sticks, euler, phys[10:13], phys[2], vz)

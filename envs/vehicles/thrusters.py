@@ -121,6 +121,19 @@ FRAMES: dict[str, Frame] = {
 }
 
 
+def _group_sum(linear: torch.Tensor, rpt: torch.Tensor, dim: int) -> torch.Tensor:
+    """The Heavy mixer's two groups, each divided by its largest motor magnitude when that exceeds 1, added, clamped."""
+    linear = linear / linear.abs().amax(dim, keepdim=True).clamp_min(1.0)
+    rpt = rpt / rpt.abs().amax(dim, keepdim=True).clamp_min(1.0)
+    return (linear + rpt).clamp(-1.0, 1.0)
+
+
+def _fv_excess(fwd: torch.Tensor, thr: torch.Tensor, fv_k: float) -> torch.Tensor:
+    """Forward/vertical decoupling: how far ``fwd`` exceeds ±max(0, 1 − k|throttle|) (0 unless it does), signed."""
+    limit = (1.0 - fv_k * thr.abs()).clamp_min(0.0)
+    return torch.maximum(torch.minimum(fwd, limit), -limit) - fwd
+
+
 def mix(axes: torch.Tensor, frame: Frame, axis_matrix: torch.Tensor, fv_k: float = 1.0) -> torch.Tensor:
     """ArduSub's mixer: pilot axes ``[..., n_axes]`` -> motor outputs ``[..., n]`` in ``[-1, 1]``.
 
@@ -131,16 +144,13 @@ def mix(axes: torch.Tensor, frame: Frame, axis_matrix: torch.Tensor, fv_k: float
         # rows of axis_matrix in frame.axes order: forward, lateral, throttle, yaw, roll, pitch
         linear = axes[..., [0, 1, 3]] @ axis_matrix[[0, 1, 3]]  # yaw, forward, lateral group
         rpt = axes[..., [2, 4, 5]] @ axis_matrix[[2, 4, 5]]  # roll, pitch, throttle group
-        linear = linear / linear.abs().amax(-1, keepdim=True).clamp_min(1.0)
-        rpt = rpt / rpt.abs().amax(-1, keepdim=True).clamp_min(1.0)
-        return (linear + rpt).clamp(-1.0, 1.0)
+        return _group_sum(linear, rpt, -1)
     out = axes @ axis_matrix
     if frame.fv_coupling is not None:
         # Forward/vertical decoupling: on the motors whose coupling direction has
         # the sign of `forward`, forward is limited to ±max(0, 1 − k|throttle|).
-        fwd, thr = axes[..., 0], axes[..., 2]
-        limit = (1.0 - fv_k * thr.abs()).clamp_min(0.0)
-        excess = torch.maximum(torch.minimum(fwd, limit), -limit) - fwd  # [...], 0 unless |fwd| > limit
+        fwd = axes[..., 0]
+        excess = _fv_excess(fwd, axes[..., 2], fv_k)  # [...]
         coupling = axis_matrix.new_tensor(frame.fv_coupling)
         fwd_row = axis_matrix[0]
         pos_rows = fwd_row * (coupling > 0)  # motors limited when forward > 0
@@ -165,14 +175,11 @@ def mix_rows(axes: torch.Tensor, frame: Frame, matrix: torch.Tensor, fv_k: float
     if frame.group_normalise:
         linear = matrix[:, 0:3] @ flat[0:3]  # yaw, forward, lateral group
         rpt = matrix[:, 3:6] @ flat[3:6]  # roll, pitch, throttle group
-        linear = linear / linear.abs().amax(0, keepdim=True).clamp_min(1.0)
-        rpt = rpt / rpt.abs().amax(0, keepdim=True).clamp_min(1.0)
-        return (linear + rpt).clamp(-1.0, 1.0).reshape(-1, *axes.shape[1:])
+        return _group_sum(linear, rpt, 0).reshape(-1, *axes.shape[1:])
     out = matrix @ flat
     if frame.fv_coupling is not None:  # as in mix: forward limited on the coupled motors by the throttle
-        fwd, thr = flat[0], flat[3]
-        limit = (1.0 - fv_k * thr.abs()).clamp_min(0.0)
-        excess = torch.maximum(torch.minimum(fwd, limit), -limit) - fwd
+        fwd = flat[0]
+        excess = _fv_excess(fwd, flat[3], fv_k)
         coupling = matrix.new_tensor(frame.fv_coupling).unsqueeze(-1)
         fwd_col = matrix[:, 0:1]
         rows = torch.where(fwd > 0, fwd_col * (coupling > 0), fwd_col * (coupling < 0))
