@@ -218,8 +218,10 @@ def test_sarsa_greedy_scan_and_update():
 def test_small_budget_cacla_run_improves_the_return():
     """The first 150 episodes of a 500-episode trial of supervised CACLA (skew 22.5°), 2 repeats (about 26 s)."""
     learners = make_learners(["sup_cacla_skew_22.5"], 2, PaperConfig())
-    returns = run_learners(learners, 150, "analysis", seed=0, progress=False, schedule_episodes=500)
-    assert returns.shape == (2, 150)
+    run = run_learners(learners, 150, "analysis", seed=0, progress=False, schedule_episodes=500)
+    returns = run["return"]
+    assert returns.shape == (2, 150) and run["lost_steps"].shape == (2, 150)
+    assert ((returns < -90) == (run["lost_steps"] > 0)).all()  # a lost decision costs h = -100
     early, late = float(returns[:, 10:30].mean()), float(returns[:, -20:].mean())
     assert late > early + 250, (early, late)  # measured here: about -680 -> -175 (seed 0), -616 -> -198 (seed 1)
     assert (learners.cacla.values(state_features(torch.tensor([[0.0, 3.0, 0.0, 0.3]], dtype=torch.float64)).double()
@@ -235,10 +237,13 @@ def test_paper_command_writes_table_and_figures(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout)
     table = json.loads((out / "table1.json").read_text())
-    for key in ("supervised_cacla_skew_22.5", "heuristic_supervisor", "ppo"):
-        assert key in table and math.isfinite(table[key]["accumulated_reward_mean"])
-    for name in ("fig5", "fig6", "fig7", "validation"):
+    for track in ("paper_validation", "validation"):
+        for key in ("supervised_cacla_skew_22.5", "heuristic_supervisor", "ppo"):
+            assert key in table[track] and math.isfinite(table[track][key]["accumulated_reward_mean"])
+    for name in ("fig5", "fig6", "fig7", "validation", "paper_validation"):
         assert (out / f"{name}.png").stat().st_size > 10_000
+    assert set(summary["validation_tracks"]) == {"paper_validation", "validation"}
+    assert any(d.startswith("camera = ") for d in summary["deviations"]) and set(summary["holds"]) >= {"fig5", "fig6", "fig7"}
     curves = json.loads((out / "curves.json").read_text())["curves"]
     assert set(curves) >= {"sarsa", "cacla", "cacla_skew_11.25", "cacla_skew_22.5", "cacla_skew_45", "sup_cacla",
                            "sup_cacla_skew_22.5"}

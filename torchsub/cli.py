@@ -456,26 +456,55 @@ def test_vehicle_cmd(
 
 
 def paper_cmd(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, ppo_frames: int = 300_000,
-              quiet: bool = False) -> None:
-    """Run the paper's experiments (docs/spec.md §A5): Fig. 5-7 learning curves, Table 1 validation; print the summary JSON.
+              reading: tuple[str, ...] = (), ablate: tuple[str, ...] = (), grid: bool = False, quiet: bool = False) -> None:
+    """Run the paper's experiments (docs/spec.md §A5): Fig. 5-7 learning curves, Table 1 on both validation tracks; print the summary JSON.
+
+    The summary lists the reading run (every choice the paper leaves open, and its value) and which of the
+    paper's results hold under it. With ``--ablate``, runs the experiment under many readings in one batch
+    instead, and writes the readings-against-results table (ablation.md, ablation.json, ablation.png).
 
     Args:
-        out: output directory (table1.json, curves.json, fig5/6/7.png, validation.png, summary.json, ppo/).
+        out: output directory (table1.json, curves.json, fig5/6/7.png, paper_validation.png, validation.png, summary.json, ppo/).
         repeats: independent repeats of every learner (paper: 5); all run as one batch.
         episodes: training episodes per phase (paper: 500).
         seed: seed of the env and the exploration noise.
-        ppo_frames: PPO training frames for the comparison (0 skips PPO).
+        ppo_frames: PPO training frames for the comparison (0 skips PPO; never run with --ablate).
+        reading: NAME=value changes to the default reading (e.g. camera=1.9 search=last_seen); names: sigma, clip, eq12,
+            lost, k_cap, widths, radius, camera, search.
+        ablate: NAME=v1,v2,... per reading to vary (e.g. camera=1.0,1.9 radius=2,3), one at a time from the base reading.
+        grid: with --ablate, every combination of the values instead of one at a time.
         quiet: no progress bars.
     """
+    import dataclasses
+
     import torch
 
-    from policies.paper_experiment import run_paper
+    from policies.paper import DEFAULT_READING, parse_ablation
 
     torch.set_num_threads(1)
     if ppo_frames < 0:
         raise ValueError(f"--ppo-frames must be >= 0, got {ppo_frames}")
+    changes = {}
+    for spec in reading:
+        name, values = parse_ablation(spec, "--reading")
+        if len(values) != 1:
+            raise ValueError(f"--reading takes one value per name (NAME=value), got {spec!r}; use --ablate to vary it")
+        changes[name] = values[0]
+    base = dataclasses.replace(DEFAULT_READING, **changes)
+    if ablate:
+        from policies.paper_ablation import run_ablation
+
+        result = run_ablation(out, ablate, base=base, grid=grid, repeats=repeats, episodes=episodes, seed=seed,
+                              progress=not quiet)
+        print(result.pop("table"), file=sys.stderr)
+        print(json.dumps(result, indent=2))
+        return
+    if grid:
+        raise ValueError("--grid needs --ablate")
+    from policies.paper_experiment import run_paper
+
     print(json.dumps(run_paper(out, repeats=repeats, episodes=episodes, seed=seed, ppo_frames=ppo_frames,
-                               progress=not quiet), indent=2))
+                               progress=not quiet, reading=base), indent=2))
 
 
 def perception_bench_cmd(frames: int = 20, seconds: float = 600.0, seed: int = 0,

@@ -15,10 +15,16 @@ U(0.2, 0.35) m/s:
 * ``analysis``: three straight segments with two 90° **left** turns:
   (−1, 0) → (3.5, 0) → (3.5, −3) → (−10, −3).
 * ``mirror``: the same with right turns (east negated).
-* ``validation``: our design in the spirit of the paper's Fig. 4, never used
-  for training: seven segments over ~19 m × 20 m, 90° and 45° turns of both
-  signs: (−1, 0) → (6, 0) → (6, 6) → (12, 12) → (18, 12) → (18, 4) →
-  (12, −2) → (12, −8).
+* ``paper_validation``: the paper's validation experiment as its text reads
+  (Fig. 4 shows a ~20 m × 20 m path with several turns, and the learner was
+  trained on 90° turns of both signs), never used for training: six
+  segments over 19 m × 18 m with five 90° turns, left, right, right, left,
+  right: (−1, 0) → (6, 0) → (6, −6) → (12, −6) → (12, 6) → (18, 6) →
+  (18, 12).
+* ``validation``: our harder extension, never used for training: seven
+  segments over ~19 m × 20 m, 90° and **45°** turns of both signs
+  (−1, 0) → (6, 0) → (6, 6) → (12, 12) → (18, 12) → (18, 4) → (12, −2) →
+  (12, −8).
 * ``random``: a new random polyline per element at every reset (from the
   env's generator): 1 m behind the start, then a first straight of
   U(3, 5) m ahead and four segments of U(2, 5) m, each turning by
@@ -26,8 +32,10 @@ U(0.2, 0.35) m/s:
 A list of names gives element ``i`` the track ``names[i % len(names)]``.
 
 Camera (the visible rectangle, paper Fig. 2): in the vehicle frame,
-forward 0–3 m and lateral −1–1 m (the ranges of the RBF centres of
-``y1`` and ``x1``, ``x2``: docs/spec.md §A3). The visible pipe is the pipeline clipped
+forward 0–3 m and lateral −1–1 m by default (the ranges of the RBF centres of
+``y1`` and ``x1``, ``x2``: docs/spec.md §A3); ``camera_lateral`` sets the
+half-width (the rendered camera of ``perception/`` sees ±1.9 m at 2 m
+altitude). The visible pipe is the pipeline clipped
 to it; of its connected visible pieces the one furthest along the pipeline is
 used: its far end ``(x1, y1)`` and its near end ``(x2, y2)`` in camera
 coordinates, **x lateral (+ starboard), y forward** (m).
@@ -45,9 +53,16 @@ Reward (paper eq. 19, angles in radians), on the state after the decision::
 with ``e_dist = (x1 + x2)/2`` (m, the visible pipe's lateral offset from the
 image centre line) and ``e_angle = atan2(x1 − x2, y1 − y2)`` (rad, its angle
 from the image vertical). While the pipe is lost the safety behaviour flies
-(a circular search: surge and sway damped to zero, yaw rate 0.3 rad/s towards
-the side the pipe was last seen on) and every decision costs ``h`` (default
-−100, docs/spec.md §A2); the action is ignored. ``supervisor_action`` holds the
+and every decision costs ``h`` (default −100, docs/spec.md §A2); the action
+is ignored. The paper says only "a heuristic circular search algorithm";
+``search=`` picks the reading:
+
+* ``rotate`` (default): surge and sway damped to zero, yaw rate 0.3 rad/s
+  towards the side the pipe was last seen on (a search in place).
+* ``last_seen``: the PD controller flies back to the furthest pipe point
+  last in view (its world position is remembered), which it then circles
+  at 1–2 m, as the printed PD does around any fixed point, until the
+  camera finds the pipe. ``supervisor_action`` holds the
 heuristic supervisor's angle (rad): the direction of the visible pipe
 endpoint furthest from the vehicle (docs/spec.md §A4), clipped to ±90°.
 
@@ -74,18 +89,23 @@ import math
 from typing import Sequence
 
 import torch
-from ..checks import check_range
+from ..checks import check_choice, check_range
 from ..vehicles.auv_3dof import PaperAUV3DOF
 from ..registry import register_task
 from .base import TaskEnv
 
-__all__ = ["PipelineEnv", "TRACKS", "camera_view", "CAMERA", "pipeline_reward", "random_tracks"]
+__all__ = ["PipelineEnv", "TRACKS", "VALIDATION_TRACKS", "SEARCHES", "camera_view", "CAMERA", "pipeline_reward", "random_tracks"]
 
 TRACKS: dict[str, tuple[tuple[float, float], ...]] = {
     "analysis": ((-1.0, 0.0), (3.5, 0.0), (3.5, -3.0), (-10.0, -3.0)),
     "mirror": ((-1.0, 0.0), (3.5, 0.0), (3.5, 3.0), (-10.0, 3.0)),
+    "paper_validation": ((-1.0, 0.0), (6.0, 0.0), (6.0, -6.0), (12.0, -6.0), (12.0, 6.0), (18.0, 6.0), (18.0, 12.0)),
     "validation": ((-1.0, 0.0), (6.0, 0.0), (6.0, 6.0), (12.0, 12.0), (18.0, 12.0), (18.0, 4.0), (12.0, -2.0), (12.0, -8.0)),
 }
+#: the validation tracks (never trained on): the paper's reading first, then our harder extension
+VALIDATION_TRACKS = ("paper_validation", "validation")
+#: the safety behaviours while the pipe is lost (module docstring)
+SEARCHES = ("rotate", "last_seen")
 #: the visible rectangle in the vehicle frame (m): forward [0, 3], lateral [-1, 1]
 CAMERA = {"forward": (0.0, 3.0), "lateral": (-1.0, 1.0)}
 
@@ -109,6 +129,16 @@ def random_tracks(n: int, generator: torch.Generator, device=None, dtype=torch.f
     steps = torch.stack((torch.cos(heading), torch.sin(heading)), -1) * lengths.unsqueeze(-1)
     start = torch.tensor([-1.0, 0.0], device=device, dtype=dtype).expand(n, 1, 2)
     return torch.cat((start, start + steps.cumsum(1)), 1)
+
+
+def _per_vehicle(name: str, value, check) -> list:
+    """A scalar option or a non-empty list of them (one per vehicle, cycled), each checked."""
+    values = [value] if isinstance(value, (str, int, float)) else list(value)
+    if not values:
+        raise ValueError(f"{name} must be a value or a non-empty list of values")
+    for v in values:
+        check(v)
+    return values
 
 
 def _stack_tracks(names: Sequence[str], batch: int, device, dtype, generator=None) -> torch.Tensor:
@@ -186,7 +216,10 @@ class PipelineEnv(TaskEnv):
         track: a name in :data:`TRACKS` or a list of names (cycled over the batch).
         max_steps: decisions per episode (paper: 20).
         lost_penalty: ``h``, the reward per decision while the pipe is lost (paper: about −100).
-        rho, radius: vehicle options (:class:`~envs.vehicles.auv_3dof.PaperAUV3DOF`).
+        rho: vehicle option (:class:`~envs.vehicles.auv_3dof.PaperAUV3DOF`).
+        radius: waypoint circle radius (m); a list gives one per vehicle (cycled over the batch).
+        camera_lateral: half-width of the camera rectangle (m); a list gives one per vehicle.
+        search: the safety behaviour while lost, ``rotate`` or ``last_seen`` (module docstring); a list gives one per vehicle.
         inner_steps: PD/RK4 steps per 1 s decision (10: 0.1 s each).
         search_rate: yaw rate of the circular search (rad/s).
         start_noise: scale of the random start (1: as stated; 0: exactly on the pipe at 0.3 m/s).
@@ -197,8 +230,9 @@ class PipelineEnv(TaskEnv):
     compilable = False  # the camera view loops over vehicles on the host
 
     def __init__(self, batch_size: Sequence[int] = (1,), device=None, *, track: str | Sequence[str] = "analysis",
-                 max_steps: int = 20, lost_penalty: float = -100.0, rho: float = 1.025, radius: float = 2.5,
-                 inner_steps: int = 10, search_rate: float = 0.3, start_noise: float = 1.0,
+                 max_steps: int = 20, lost_penalty: float = -100.0, rho: float = 1.025,
+                 radius: float | Sequence[float] = 2.5, camera_lateral: float | Sequence[float] = 1.0,
+                 search: str | Sequence[str] = "rotate", inner_steps: int = 10, search_rate: float = 0.3, start_noise: float = 1.0,
                  perception: bool = False, water: str = "clear", altitude: float = 2.0,
                  dtype: torch.dtype = torch.float32, seed: int | None = None):
         check_range("max_steps", max_steps, 1, 100_000, integer=True)
@@ -206,8 +240,15 @@ class PipelineEnv(TaskEnv):
         check_range("inner_steps", inner_steps, 1, 1000, integer=True)
         check_range("search_rate", search_rate, 0.0, 5.0)
         check_range("start_noise", start_noise, 0.0, 10.0)
-        super().__init__(PaperAUV3DOF(rho=rho, dt=1.0 / inner_steps, radius=radius), batch_size, device, dtype=dtype)
+        radii = _per_vehicle("radius", radius, lambda v: check_range("radius", v, 0.1, 100.0))
+        lateral = _per_vehicle("camera_lateral", camera_lateral, lambda v: check_range("camera_lateral", v, 0.1, 20.0))
+        searches = _per_vehicle("search", search, lambda v: check_choice("search", v, SEARCHES))
+        super().__init__(PaperAUV3DOF(rho=rho, dt=1.0 / inner_steps, radius=float(radii[0])), batch_size, device, dtype=dtype)
         batch_size = self.batch_size
+        B = batch_size[0]
+        self.radius = torch.tensor([float(radii[i % len(radii)]) for i in range(B)], device=self.device, dtype=dtype)
+        self.camera_lateral = torch.tensor([float(lateral[i % len(lateral)]) for i in range(B)], device=self.device, dtype=dtype)
+        self.search_last_seen = torch.tensor([searches[i % len(searches)] == "last_seen" for i in range(B)], device=self.device)
         self.track_names = [track] if isinstance(track, str) else list(track)
         if not self.track_names:
             raise ValueError("track must be a name or a non-empty list of names")
@@ -241,7 +282,7 @@ class PipelineEnv(TaskEnv):
 
     def _carry_specs(self) -> dict:
         u = self._unbounded
-        return dict(a_prev=u(1), last_side=u(1), lost_steps=u(1, dtype=torch.int64))
+        return dict(a_prev=u(1), last_side=u(1), last_seen=u(2), lost_steps=u(1, dtype=torch.int64))
 
     def _output_specs(self) -> dict:
         u = self._unbounded
@@ -309,7 +350,8 @@ class PipelineEnv(TaskEnv):
 
     def view(self, state: torch.Tensor) -> dict:
         """Camera quantities of ``state [B, 6]``: observation, lost, e_dist, e_angle, supervisor angle."""
-        visible, far, near = camera_view(state[:, 0:3], self.tracks)
+        half = self.camera_lateral[:, None]
+        visible, far, near = camera_view(state[:, 0:3], self.tracks, lateral=(-half, half))
         e_terms, reward_lost = None, None
         if self.perception:  # the reward from the true view of the same camera; what the vehicle sees from the detector
             t_vis, t_far, t_near = self._true_camera_endpoints(state)
@@ -322,8 +364,12 @@ class PipelineEnv(TaskEnv):
         far_is_further = far.norm(dim=-1) >= near.norm(dim=-1)
         target = torch.where(far_is_further[:, None], far, near)
         sup = torch.atan2(target[:, 0], target[:, 1]).clamp(-math.pi / 2, math.pi / 2)
+        # the far endpoint in the world (north, east): where the search ``last_seen`` flies back to
+        c, s = torch.cos(state[:, 2]), torch.sin(state[:, 2])
+        far_world = state[:, 0:2] + torch.stack((c * y1 - s * x1, s * y1 + c * x1), -1)
         return {"observation": obs, "lost": ~visible, "e_dist": e_dist, "e_angle": e_angle, "supervisor_action": sup,
-                "lateral": 0.5 * (x1 + x2), "reward_lost": ~visible if reward_lost is None else reward_lost}
+                "lateral": 0.5 * (x1 + x2), "far_world": far_world,
+                "reward_lost": ~visible if reward_lost is None else reward_lost}
 
     @staticmethod
     def _geometry_terms(visible, far, near):
@@ -332,11 +378,13 @@ class PipelineEnv(TaskEnv):
         e_angle = torch.atan2(far[:, 0] - near[:, 0], (far[:, 1] - near[:, 1]).clamp_min(1e-6))
         return e_dist, e_angle
 
-    def _out(self, state, a_prev, last_side, lost_steps, step_count, view):
+    def _out(self, state, a_prev, last_side, last_seen, lost_steps, step_count, view):
         lost = view["lost"].unsqueeze(-1)
+        last_seen = torch.where(lost, last_seen, view["far_world"])
         obs = torch.where(lost, torch.cat((torch.zeros_like(view["observation"][:, :3]), view["observation"][:, 3:]), -1),
                           view["observation"])
-        return {"state": state, "a_prev": a_prev, "last_side": last_side, "lost_steps": lost_steps, "step_count": step_count,
+        return {"state": state, "a_prev": a_prev, "last_side": last_side, "last_seen": last_seen, "lost_steps": lost_steps,
+                "step_count": step_count,
                 "observation": obs, "lost": lost, "e_dist": view["e_dist"].unsqueeze(-1), "e_angle": view["e_angle"].unsqueeze(-1),
                 "supervisor_action": view["supervisor_action"].unsqueeze(-1)}
 
@@ -365,7 +413,7 @@ class PipelineEnv(TaskEnv):
         view = self.view(state)
         zeros = torch.zeros(B, 1, device=dev, dtype=dt)
         izeros = torch.zeros(B, 1, device=dev, dtype=torch.int64)
-        out = self._out(state, zeros, torch.sign(view["lateral"]).unsqueeze(-1), izeros, izeros.clone(), view)
+        out = self._out(state, zeros, torch.sign(view["lateral"]).unsqueeze(-1), state[:, 0:2], izeros, izeros.clone(), view)
         del out["step_count"]
         return out
 
@@ -375,14 +423,17 @@ class PipelineEnv(TaskEnv):
         was_lost = carry["lost"].squeeze(-1)
         side = carry["last_side"].squeeze(-1)
         m, p = self.model, params
-        waypoint = m.waypoint(state, a)
+        # while lost, ``last_seen`` rows fly the PD to the remembered pipe point instead of the action's waypoint
+        back = was_lost & self.search_last_seen
+        waypoint = torch.where(back[:, None], carry["last_seen"], m.waypoint(state, a, self.radius))
+        rotate = (was_lost & ~self.search_last_seen)[:, None]
         for _ in range(self.inner_steps):
             tau = m.pd_force(state, waypoint, p)
-            # circular search while lost: damp surge/sway, hold a yaw rate towards the last seen side
+            # circular search in place: damp surge/sway, hold a yaw rate towards the last seen side
             kd = p["kd"]
             search = torch.stack((-kd[:, 0] * state[:, 3], -kd[:, 1] * state[:, 4],
                                   kd[:, 2] * (self.search_rate * torch.where(side < 0, -1.0, 1.0) - state[:, 5])), -1)
-            tau = torch.where(was_lost[:, None], search, tau)
+            tau = torch.where(rotate, search, tau)
             state = m.step(state, tau, p, self._m_inv)
         view = self.view(state)
         lost = view["lost"]
@@ -397,7 +448,7 @@ class PipelineEnv(TaskEnv):
         terminated = at_end.unsqueeze(-1)
         truncated = (step_count >= self.max_steps) & ~terminated
         success = (terminated | truncated) & (lost_steps == 0)
-        out = self._out(state, a_exec.unsqueeze(-1), side.unsqueeze(-1), lost_steps, step_count, view)
+        out = self._out(state, a_exec.unsqueeze(-1), side.unsqueeze(-1), carry["last_seen"], lost_steps, step_count, view)
         out.update(reward=reward.unsqueeze(-1), success=success, success_position=success.clone(),
                    terminated=terminated, truncated=truncated)
         return out

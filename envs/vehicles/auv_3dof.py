@@ -170,7 +170,11 @@ class PaperAUV3DOF:
         k4 = f(state + h * k3, tau, params, m_inv)
         return state + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
 
-    def waypoint(self, state: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-        """The waypoint ``[..., 2]`` at ``angle`` (rad, from the heading, + starboard) on the radius-R circle."""
+    def waypoint(self, state: torch.Tensor, angle: torch.Tensor, radius: torch.Tensor | None = None) -> torch.Tensor:
+        """The waypoint ``[..., 2]`` at ``angle`` (rad, from the heading, + starboard) on the radius-R circle.
+
+        ``radius``: per-vehicle radii ``[...]`` (m) instead of the model's ``radius``.
+        """
         bearing = state[..., 2] + angle
-        return state[..., 0:2] + self.radius * torch.stack((torch.cos(bearing), torch.sin(bearing)), -1)
+        r = self.radius if radius is None else radius.unsqueeze(-1)
+        return state[..., 0:2] + r * torch.stack((torch.cos(bearing), torch.sin(bearing)), -1)
