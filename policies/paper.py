@@ -49,6 +49,8 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from envs.tasks.pipeline import SEARCHES
+
 from .rbf import PAPER_STATE_CENTRES, NormalisedRBF, default_widths, paper_action_centres_rad
 from .skewnormal import SkewNormal
 
@@ -162,7 +164,7 @@ READING_CHOICES = {
     "widths": (_choice("widths", WIDTHS), str, "RBF widths per state dimension"),
     "radius": (_number("radius", 0.5, 10.0), float, "waypoint circle radius (m)"),
     "camera": (_number("camera", 0.1, 10.0), float, "camera rectangle half-width (m)"),
-    "search": (_choice("search", ("rotate", "last_seen")), str, "safety behaviour while the pipe is lost"),
+    "search": (_choice("search", SEARCHES), str, "safety behaviour while the pipe is lost"),
 }
 
 
@@ -284,7 +286,7 @@ class CACLA(nn.Module):
 
         The critic learns where ``td["active"]``; the actor, γ(s) and k(s) where ``td["actor_active"]``
         (default: the same). ``td["action"]`` (the executed action) is eq. 12's ``a`` in rows reading
-        ``eq12="executed"``; elsewhere ``td["action_rl"]`` is.
+        ``eq12="executed"``; elsewhere ``td["action_rl"]`` is. The skew rule always uses the sampled RL action.
         """
         c = self.cfg
         f, nf = td["features"].double(), td["next_features"].double()
@@ -294,12 +296,11 @@ class CACLA(nn.Module):
         v_next = torch.where(td["terminal"], torch.zeros_like(v["value"]), (nf * self.critic).sum(-1))
         delta = torch.where(active, td["reward"].double() + c.gamma * v_next - v["value"], torch.zeros_like(v_next))
         a_rl = td["action_rl"].double()
-        if bool(self.eq12_executed.any()):
-            a_rl = torch.where(self.eq12_executed, td["action"].double(), a_rl)
+        a12 = torch.where(self.eq12_executed, td["action"].double(), a_rl) if bool(self.eq12_executed.any()) else a_rl
         k = td["k"].double()
         self.critic += c.alpha_v * delta[:, None] * f
         d_actor = torch.where(learn, delta, torch.zeros_like(delta))
-        err = k * (d_actor > 0) * (a_rl - v["mean"]) + (1 - k) * (td["supervisor_action"].double() - v["mean"])
+        err = k * (d_actor > 0) * (a12 - v["mean"]) + (1 - k) * (td["supervisor_action"].double() - v["mean"])
         self.actor += c.alpha_a * torch.where(learn, err, torch.zeros_like(err))[:, None] * f
         # γ(s) and k(s) move by exactly Δγ and Δk at the visited state: the weight step is
         # Δ·ψ(s)/‖ψ(s)‖² (a plain Δ·ψ(s) moves the net's output by only Δ·‖ψ(s)‖², 0.2–0.3 Δ here)

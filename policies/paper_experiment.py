@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 
 from .paper import CACLA, DEFAULT_READING, HALF_PI, SARSA, PaperConfig, Reading, deviations, sigma_schedule, state_features
 
-__all__ = ["VARIANTS", "run_learners", "validate", "run_paper", "FIGURES"]
+__all__ = ["VARIANTS", "lost_masks", "run_learners", "validate", "run_paper", "FIGURES"]
 
 #: name -> (algorithm, skew step Δγ in shape units, supervised)
 VARIANTS: dict[str, tuple[str, float, bool]] = {
@@ -132,6 +132,21 @@ def make_learners(variants: list[str], repeats: int, cfg: PaperConfig, readings=
                     [j for _, j in ordered])
 
 
+def lost_masks(bootstrap, ignore, alive, lost, next_lost, ended):
+    """``(terminal, active, actor_active)`` per row, each ``[L]`` bool, for :class:`~policies.paper.Reading` ``lost``.
+
+    ``bootstrap``/``ignore``: the rows reading so (the others read ``terminal``); ``lost``: the decision was
+    flown by the search; ``next_lost``: it ended with the pipe lost; ``ended``: at the track's end.
+    ``terminal`` ends the learnt trajectory at a lost pipe (no bootstrap) and learns nothing from the search;
+    ``bootstrap`` learns on through the search (its critic only: the search ignores the action); ``ignore``
+    learns nothing from a decision into a lost pipe, nor from the search.
+    """
+    terminal = torch.where(bootstrap | ignore, ended, next_lost | ended)
+    actor_active = alive & ~lost & ~(ignore & next_lost)
+    active = torch.where(bootstrap, alive, actor_active)
+    return terminal, active, actor_active
+
+
 def run_learners(learners: Learners, episodes: int, track: str, seed: int, cfg: PaperConfig = PaperConfig(),
                  progress: bool = True, desc: str = "", schedule_episodes: int | None = None) -> TensorDict:
     """Train every learner for ``episodes`` episodes on ``track``, each row under its reading.
@@ -174,11 +189,7 @@ def run_learners(learners: Learners, episodes: int, track: str, seed: int, cfg: 
             next_lost, ended = nxt["lost"].squeeze(-1), nxt["terminated"].squeeze(-1)
             lost_count[:, ep] += (alive & next_lost).long()
             nfeats = learners.features(nxt["observation"])
-            # Reading.lost: "terminal" ends the learnt trajectory at a lost pipe; "bootstrap" learns on through the
-            # search (critic only); "ignore" does not learn from decisions into a lost pipe
-            terminal = torch.where(bootstrap | ignore, ended, next_lost | ended)
-            actor_active = alive & ~lost & ~(ignore & next_lost)
-            active = torch.where(bootstrap, alive, actor_active)
+            terminal, active, actor_active = lost_masks(bootstrap, ignore, alive, lost, next_lost, ended)
             if learners.cacla is not None:
                 learners.cacla.update(TensorDict({
                     "features": feats[:Lc], "next_features": nfeats[:Lc], "reward": reward[:Lc], "terminal": terminal[:Lc],
@@ -354,8 +365,8 @@ def assess(entry: dict) -> dict:
     * ``fig7``: supervised CACLA with and without skew both converge in every repeat, and their mean
       returns over all episodes differ by less than twice the standard error of the difference (repeats).
     * ``table1``: per validation track, the greedy supervised CACLA (actor alone; mean of the repeats) is
-      at least the heuristic supervisor, over the whole track and over its first 20 decisions; also with the
-      actor still blended through k(s).
+      at least the heuristic supervisor, over the whole track (``holds``) and over its first 20 decisions
+      (``holds_20``); ``holds_blend_k``: over the whole track with the actor still blended through k(s).
     A repeat converges when at least :data:`CONVERGED_SHARE` of its last :data:`CONVERGED_WINDOW` episodes
     never lost the pipe.
     """
@@ -369,14 +380,14 @@ def assess(entry: dict) -> dict:
     skews = ["cacla_skew_11.25", "cacla_skew_22.5", "cacla_skew_45"]
     a, b = ret["sup_cacla"].mean(-1), ret["sup_cacla_skew_22.5"].mean(-1)
     n = a.numel()
-    se = float(((a.var(unbiased=True) if n > 1 else 0) / n + (b.var(unbiased=True) if n > 1 else 0) / n) ** 0.5) if n > 1 else float("nan")
+    se = float((a.var(unbiased=True) / n + b.var(unbiased=True) / n) ** 0.5) if n > 1 else None  # no spread from one repeat
     diff = float(b.mean() - a.mean())
     out = {
         "converged": {v: sum(c) for v, c in conv.items()}, "repeats": n, "early_mean_return": early,
         "fig5": (not any(conv["sarsa"])) and all(conv["cacla"]) and all(conv["sup_cacla"]),
         "fig6": all(all(conv[v]) for v in ["cacla", *skews]) and all(early[v] > early["cacla"] for v in skews),
-        "fig7": all(conv["sup_cacla"]) and all(conv["sup_cacla_skew_22.5"]) and n > 1 and abs(diff) < 2 * se,
-        "fig7_difference": round(diff, 2), "fig7_se": round(se, 2),
+        "fig7": all(conv["sup_cacla"]) and all(conv["sup_cacla_skew_22.5"]) and se is not None and abs(diff) <= 2 * se,
+        "fig7_difference": round(diff, 2), "fig7_se": None if se is None else round(se, 2),
         "table1": {},
     }
     if "horizon" in entry:  # lost decisions of the greedy actor on its training track: within 20 decisions, within HORIZON

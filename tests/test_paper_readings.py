@@ -76,31 +76,44 @@ def test_env_options_per_row_equal_separate_envs():
 
 
 def test_last_seen_search_flies_back_to_the_remembered_pipe_point():
-    env = PipelineEnv([2], track="analysis", start_noise=0.0, max_steps=60, search=["rotate", "last_seen"], dtype=torch.float64)
+    """Two vehicles lost 6 m east of the pipe, heading north: ``rotate`` turns in place, ``last_seen`` flies back."""
+    env = PipelineEnv([2], track="analysis", start_noise=0.0, search=["rotate", "last_seen"], dtype=torch.float64)
     td = env.reset()
-    lost_at = [None, None]
-    for t in range(60):
-        td["action"] = torch.full((2, 1), 1.0, dtype=torch.float64)  # hard starboard until the pipe is lost
-        nxt = env.step(td)["next"]
-        for i in range(2):
-            if lost_at[i] is None and bool(nxt["lost"][i]):
-                lost_at[i] = (t, nxt["last_seen"][i].clone(), nxt["state"][i, 0:2].clone())
-        td = nxt
-        if all(x is not None for x in lost_at):
-            break
-    assert all(x is not None for x in lost_at)
-    # the last_seen row then heads for the remembered point and finds the pipe again; its target does not move meanwhile
-    t0, point, pos = lost_at[1]
-    found = False
-    for _ in range(15):
-        td["action"] = torch.zeros(2, 1, dtype=torch.float64)
+    assert td["seen"].all() and torch.allclose(td["last_seen"][:, 1], torch.zeros(2, dtype=torch.float64), atol=1e-9)
+    point = torch.tensor([2.0, 0.0], dtype=torch.float64)
+    td["state"] = torch.tensor([[0.0, 6.0, 0.0, 0.3, 0.0, 0.0]] * 2, dtype=torch.float64)
+    td["lost"] = torch.ones(2, 1, dtype=torch.bool)
+    td["last_seen"] = point.expand(2, 2).clone()
+    for _ in range(10):
+        td["action"] = torch.zeros(2, 1, dtype=torch.float64)  # ignored while lost
         td = env.step(td)["next"]
-        if not bool(td["lost"][1]):
-            found = True
-            break
-        assert torch.equal(td["last_seen"][1], point)
-    assert found
-    assert float((td["state"][1, 0:2] - point).norm()) < float((pos - point).norm()) + 0.5
+        assert td["lost"].all() and torch.equal(td["last_seen"], point.expand(2, 2))  # the target holds while lost
+    d0 = math.hypot(2.0, 6.0)
+    assert float((td["state"][1, 0:2] - point).norm()) < d0 - 1.0  # last_seen heads back (measured: 6.32 -> 4.68 m)
+    assert float((td["state"][1, 0:2] - point).norm()) < float((td["state"][0, 0:2] - point).norm()) - 0.5  # rotate: 5.71 m
+    assert abs(float(td["state"][0, 2])) > 0.5  # rotate turns
+    # a vehicle that has never seen the pipe has no point to fly back to: it rotates
+    td["seen"] = torch.zeros(2, 1, dtype=torch.bool)
+    td["state"] = torch.tensor([[0.0, 6.0, math.pi / 2, 0.3, 0.0, 0.0]] * 2, dtype=torch.float64)
+    td["action"] = torch.zeros(2, 1, dtype=torch.float64)
+    nxt = env.step(td)["next"]
+    assert torch.allclose(nxt["state"][0], nxt["state"][1])
+
+
+def test_lost_masks_follow_the_reading():
+    from policies.paper_experiment import lost_masks
+
+    # rows: a decision into a lost pipe, a search decision, an in-view decision; under terminal, bootstrap, ignore
+    lost = torch.tensor([False, True, False])
+    next_lost = torch.tensor([True, True, False])
+    alive, ended = torch.ones(3, dtype=torch.bool), torch.zeros(3, dtype=torch.bool)
+    out = {}
+    for name in ("terminal", "bootstrap", "ignore"):
+        b, i = torch.full((3,), name == "bootstrap"), torch.full((3,), name == "ignore")
+        out[name] = [t.tolist() for t in lost_masks(b, i, alive, lost, next_lost, ended)]
+    assert out["terminal"] == [[True, True, False], [True, False, True], [True, False, True]]
+    assert out["bootstrap"] == [[False, False, False], [True, True, True], [True, False, True]]
+    assert out["ignore"] == [[False, False, False], [False, False, True], [False, False, True]]
 
 
 def _cacla(readings):
@@ -187,7 +200,7 @@ def test_assess_states_which_paper_results_hold():
     paper = {v: v == "sarsa" for v in names}
     a = assess(_entry(paper, {"cacla": -50.0, "cacla_skew_11.25": -20.0, "cacla_skew_22.5": -20.0, "cacla_skew_45": -20.0}))
     assert a["fig5"] and a["fig6"] and a["table1"]["paper_validation"]["holds"]
-    assert not a["fig7"] or a["fig7_difference"] == 0  # equal curves: no difference, but zero spread gives se = 0
+    assert a["fig7"] and a["fig7_difference"] == 0  # equal curves: no difference
     b = assess(_entry({**paper, "sarsa": False, "cacla": True}, sup=-40.0))
     assert not b["fig5"] and not b["fig6"] and not b["table1"]["paper_validation"]["holds"]
     assert b["converged"]["cacla"] == 0 and b["converged"]["sarsa"] == 3
@@ -223,6 +236,8 @@ def test_validate_reports_the_first_lost_decision_and_the_first_20():
 
     hard = validate(lambda td: torch.full((2,), math.pi / 2, dtype=torch.float64), "paper_validation", max_steps=30, batch=2)
     assert all(1 <= f <= 30 for f in hard["first_lost"]) and all(n >= 1 for n in hard["lost_steps"])
-    assert hard["lost_steps_20"][0] <= hard["lost_steps"][0]
+    # circling to starboard, it first loses the pipe after decision 20: nothing lost in the first 20
+    assert hard["first_lost"] == [24, 24] and hard["lost_steps_20"] == [0, 0] and hard["lost_steps"][0] >= 1
+    assert hard["accumulated_reward_20"][0] > hard["accumulated_reward"][0] + 90  # the whole run includes the h = -100
     heur = validate(lambda td: td["supervisor_action"].squeeze(-1), "analysis", max_steps=20, env_options={"camera_lateral": 1.9})
     assert heur["first_lost"] == [-1] and heur["accumulated_reward_20"] == heur["accumulated_reward"]

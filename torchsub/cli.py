@@ -487,6 +487,8 @@ def paper_cmd(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, p
     changes = {}
     for spec in reading:
         name, values = parse_ablation(spec, "--reading")
+        if name in changes:
+            raise ValueError(f"--reading names {name!r} twice")
         if len(values) != 1:
             raise ValueError(f"--reading takes one value per name (NAME=value), got {spec!r}; use --ablate to vary it")
         changes[name] = values[0]

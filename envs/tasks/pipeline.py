@@ -62,7 +62,8 @@ is ignored. The paper says only "a heuristic circular search algorithm";
 * ``last_seen``: the PD controller flies back to the furthest pipe point
   last in view (its world position is remembered), which it then circles
   at 1–2 m, as the printed PD does around any fixed point, until the
-  camera finds the pipe. ``supervisor_action`` holds the
+  camera finds the pipe. A vehicle that has not seen the pipe since its
+  reset has no such point and searches as ``rotate`` does. ``supervisor_action`` holds the
 heuristic supervisor's angle (rad): the direction of the visible pipe
 endpoint furthest from the vehicle (docs/spec.md §A4), clipped to ±90°.
 
@@ -259,6 +260,9 @@ class PipelineEnv(TaskEnv):
         self.max_steps, self.lost_penalty = int(max_steps), float(lost_penalty)
         self.inner_steps, self.search_rate, self.start_noise = int(inner_steps), float(search_rate), float(start_noise)
         self.perception = bool(perception)
+        if self.perception and any(float(v) != 1.0 for v in lateral):
+            raise ValueError("camera_lateral sets the geometric camera rectangle; with perception=True the rendered camera's own "
+                             "view is used (perception.camera.PinholeCamera), so leave camera_lateral at its default")
         if self.perception:
             from perception.camera import PinholeCamera
             from perception.render import WATER
@@ -282,7 +286,7 @@ class PipelineEnv(TaskEnv):
 
     def _carry_specs(self) -> dict:
         u = self._unbounded
-        return dict(a_prev=u(1), last_side=u(1), last_seen=u(2), lost_steps=u(1, dtype=torch.int64))
+        return dict(a_prev=u(1), last_side=u(1), last_seen=u(2), seen=self._flag(), lost_steps=u(1, dtype=torch.int64))
 
     def _output_specs(self) -> dict:
         u = self._unbounded
@@ -378,12 +382,13 @@ class PipelineEnv(TaskEnv):
         e_angle = torch.atan2(far[:, 0] - near[:, 0], (far[:, 1] - near[:, 1]).clamp_min(1e-6))
         return e_dist, e_angle
 
-    def _out(self, state, a_prev, last_side, last_seen, lost_steps, step_count, view):
+    def _out(self, state, a_prev, last_side, last_seen, seen, lost_steps, step_count, view):
         lost = view["lost"].unsqueeze(-1)
         last_seen = torch.where(lost, last_seen, view["far_world"])
+        seen = seen | ~lost
         obs = torch.where(lost, torch.cat((torch.zeros_like(view["observation"][:, :3]), view["observation"][:, 3:]), -1),
                           view["observation"])
-        return {"state": state, "a_prev": a_prev, "last_side": last_side, "last_seen": last_seen, "lost_steps": lost_steps,
+        return {"state": state, "a_prev": a_prev, "last_side": last_side, "last_seen": last_seen, "seen": seen, "lost_steps": lost_steps,
                 "step_count": step_count,
                 "observation": obs, "lost": lost, "e_dist": view["e_dist"].unsqueeze(-1), "e_angle": view["e_angle"].unsqueeze(-1),
                 "supervisor_action": view["supervisor_action"].unsqueeze(-1)}
@@ -413,7 +418,8 @@ class PipelineEnv(TaskEnv):
         view = self.view(state)
         zeros = torch.zeros(B, 1, device=dev, dtype=dt)
         izeros = torch.zeros(B, 1, device=dev, dtype=torch.int64)
-        out = self._out(state, zeros, torch.sign(view["lateral"]).unsqueeze(-1), state[:, 0:2], izeros, izeros.clone(), view)
+        out = self._out(state, zeros, torch.sign(view["lateral"]).unsqueeze(-1), state[:, 0:2],
+                        torch.zeros(B, 1, device=dev, dtype=torch.bool), izeros, izeros.clone(), view)
         del out["step_count"]
         return out
 
@@ -424,9 +430,9 @@ class PipelineEnv(TaskEnv):
         side = carry["last_side"].squeeze(-1)
         m, p = self.model, params
         # while lost, ``last_seen`` rows fly the PD to the remembered pipe point instead of the action's waypoint
-        back = was_lost & self.search_last_seen
+        back = was_lost & self.search_last_seen & carry["seen"].squeeze(-1)
         waypoint = torch.where(back[:, None], carry["last_seen"], m.waypoint(state, a, self.radius))
-        rotate = (was_lost & ~self.search_last_seen)[:, None]
+        rotate = (was_lost & ~back)[:, None]
         for _ in range(self.inner_steps):
             tau = m.pd_force(state, waypoint, p)
             # circular search in place: damp surge/sway, hold a yaw rate towards the last seen side
@@ -448,7 +454,8 @@ class PipelineEnv(TaskEnv):
         terminated = at_end.unsqueeze(-1)
         truncated = (step_count >= self.max_steps) & ~terminated
         success = (terminated | truncated) & (lost_steps == 0)
-        out = self._out(state, a_exec.unsqueeze(-1), side.unsqueeze(-1), carry["last_seen"], lost_steps, step_count, view)
+        out = self._out(state, a_exec.unsqueeze(-1), side.unsqueeze(-1), carry["last_seen"], carry["seen"], lost_steps, step_count,
+                        view)
         out.update(reward=reward.unsqueeze(-1), success=success, success_position=success.clone(),
                    terminated=terminated, truncated=truncated)
         return out
