@@ -54,6 +54,10 @@ def _yes(x: bool) -> str:
     return "yes" if x else "no"
 
 
+def _se(se) -> str:
+    return "–" if se is None else f"{se:.1f}"  # None: one repeat, no spread
+
+
 def table_markdown(rows: list[dict]) -> str:
     """The readings-against-results table (one row per reading) as Markdown.
 
@@ -76,7 +80,7 @@ def table_markdown(rows: list[dict]) -> str:
         ahead = all(early[v] > early["cacla"] for v in ("cacla_skew_11.25", "cacla_skew_22.5", "cacla_skew_45"))
         skews = "/".join(str(c[v]) for v in ("cacla_skew_11.25", "cacla_skew_22.5", "cacla_skew_45"))
         lines.append(f"| {r['label']} | {_yes(a['fig5'])} | {_yes(a['fig6'])} ({_yes(ahead)}) | "
-                     f"{_yes(a['fig7'])} ({a['fig7_difference']:+.1f} ± {a['fig7_se']:.1f}) | "
+                     f"{_yes(a['fig7'])} ({a['fig7_difference']:+.1f} ± {_se(a['fig7_se'])}) | "
                      f"{t1(a['table1']['paper_validation'])} | {t1(a['table1']['validation'])} | "
                      f"{c['sarsa']}, {c['cacla']}, {skews}, {c['sup_cacla']}, {c['sup_cacla_skew_22.5']} of {a['repeats']} | "
                      f"{a['horizon']['repeats_losing_after_20'] if 'horizon' in a else '–'} |")
