@@ -10,7 +10,7 @@ batch learns and flies under its own reading), and tabulates which of the paper'
 
 Readings are one factor at a time from a base reading (default :data:`~policies.paper.DEFAULT_READING`),
 or with ``grid=True`` every combination of the values given. Writes ``DIR/ablation.json`` (every curve and
-validation run), ``DIR/ablation.md`` (the table) and ``DIR/ablation.png`` (Table 1 per reading).
+validation run), ``DIR/ablation.md`` (the table) and ``DIR/ablation.png`` (Table 1 per reading, whole track and first 20 decisions).
 """
 
 from __future__ import annotations
@@ -88,7 +88,8 @@ def table_markdown(rows: list[dict]) -> str:
 
 
 def plot_ablation(rows: list[dict], out: Path, track: str = "paper_validation") -> Path:
-    """Table 1 per reading on ``track``: greedy supervised CACLA (actor alone, blended) against the heuristic."""
+    """Table 1 per reading on ``track``, over the whole track and over its first 20 decisions: greedy supervised
+    CACLA (actor alone, and blended through k) against the heuristic supervisor."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,17 +99,24 @@ def plot_ablation(rows: list[dict], out: Path, track: str = "paper_validation") 
     labels = [r["label"] for r in rows]
     t = [r["assessment"]["table1"][track] for r in rows]
     y = np.arange(len(rows))
-    fig, ax = plt.subplots(figsize=(8, 0.45 * len(rows) + 1.5))
-    for k, (key, name) in enumerate((("supervised_cacla", "supervised CACLA (actor)"), ("blend_k", "supervised CACLA (blend k)"),
-                                     ("heuristic", "heuristic supervisor"))):
-        ax.barh(y + (k - 1) * 0.27, [-v[key] for v in t], height=0.27, label=name)
-    ax.set_xscale("log")
-    ax.set_yticks(y, labels, fontsize=8)
-    ax.invert_yaxis()
-    ax.set_xlabel(f"- accumulated reward on {track!r} (log; shorter is better; paper: 23.2 vs 27.9)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3, axis="x")
-    fig.tight_layout()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 0.45 * len(rows) + 1.8), sharey=True)
+    for ax, suffix, title in ((axes[0], "", "whole track (to its end or 200 decisions)"),
+                              (axes[1], "_20", "first 20 decisions (one training episode)")):
+        for k, (key, name) in enumerate((("supervised_cacla", "supervised CACLA (actor)"), ("blend_k", "supervised CACLA (blend k)"),
+                                         ("heuristic", "heuristic supervisor"))):
+            ax.barh(y + (k - 1) * 0.27, [v[key + suffix] for v in t], height=0.27, label=name)
+        ax.set_xscale("symlog", linthresh=10.0)
+        ax.axvline(-23.2349, color="k", lw=0.8, ls="--")
+        ax.axvline(-27.8590, color="k", lw=0.8, ls=":")
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel(f"accumulated reward on {track!r} (symlog; higher is better)", fontsize=8)
+        ax.grid(alpha=0.3, axis="x")
+    axes[0].set_yticks(y, labels, fontsize=8)
+    axes[0].invert_yaxis()
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=3, fontsize=8,
+               title="dashed / dotted lines: the paper's -23.23 (supervised CACLA) / -27.86 (heuristic)", title_fontsize=8)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
