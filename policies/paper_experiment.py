@@ -39,6 +39,7 @@ import json
 import os
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import torch
@@ -82,32 +83,47 @@ class Learners:
         """Row indices of ``variant`` under reading number ``reading``."""
         return [i for i, (n, r) in enumerate(zip(self.names, self.reading_index)) if n == variant and r == reading]
 
+    @cached_property
+    def _width_rows(self) -> dict[str, torch.Tensor]:
+        """RBF width reading -> the rows that read it (built once: :meth:`features` runs every decision)."""
+        kinds = sorted({r.widths for r in self.readings})
+        return {k: torch.tensor([i for i, r in enumerate(self.readings) if r.widths == k]) for k in kinds}
+
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """ψ(s) ``[L, 1764]`` for observations ``[L, 4]``, each row with its reading's RBF widths."""
-        kinds = {r.widths for r in self.readings}
-        if len(kinds) == 1:
-            return state_features(obs, kinds.pop())
+        groups = self._width_rows
+        if len(groups) == 1:
+            return state_features(obs, next(iter(groups)))
         out = torch.empty(obs.shape[0], 1764, dtype=obs.dtype)
-        for k in kinds:
-            idx = torch.tensor([i for i, r in enumerate(self.readings) if r.widths == k])
+        for k, idx in groups.items():
             out[idx] = state_features(obs[idx], k)
         return out
 
     def env_options(self) -> dict:
         """Per-row :class:`~envs.tasks.pipeline.PipelineEnv` options of the readings."""
-        opts = [r.env_options() for r in self.readings]
-        return {k: [o[k] for o in opts] for k in opts[0]}
+        return env_options(self.readings)
 
     def take(self, rows: list[int]) -> "Learners":
-        """A copy of some CACLA rows (their weights, trust, skew and readings) as a new batch of learners."""
-        if self.cacla is None or any(i >= self.n_cacla for i in rows):
-            raise ValueError("take() copies CACLA rows only")
-        c = self.cacla
-        new = CACLA(c.skew_step[rows], c.supervised[rows], c.critic.shape[1], c.cfg, [self.readings[i] for i in rows])
-        for name in ("critic", "actor", "skew", "trust"):
-            getattr(new, name).copy_(getattr(c, name)[rows])
-        return Learners([self.names[i] for i in rows], new, None, len(rows), [self.readings[i] for i in rows],
-                        [self.reading_index[i] for i in rows])
+        """A copy of some rows, all CACLA or all SARSA (their weights and readings), as a new batch of learners."""
+        readings, index = [self.readings[i] for i in rows], [self.reading_index[i] for i in rows]
+        names = [self.names[i] for i in rows]
+        if self.cacla is not None and all(i < self.n_cacla for i in rows):
+            c = self.cacla
+            new = CACLA(c.skew_step[rows], c.supervised[rows], c.critic.shape[1], c.cfg, readings)
+            for name in ("critic", "actor", "skew", "trust"):
+                getattr(new, name).copy_(getattr(c, name)[rows])
+            return Learners(names, new, None, len(rows), readings, index)
+        if self.sarsa is not None and all(i >= self.n_cacla for i in rows):
+            new = SARSA(len(rows), self.sarsa.weights.shape[1], self.sarsa.cfg, readings)
+            new.weights.copy_(self.sarsa.weights[[i - self.n_cacla for i in rows]])
+            return Learners(names, None, new, 0, readings, index)
+        raise ValueError("take() copies rows of one kind: all CACLA or all SARSA")
+
+
+def env_options(readings) -> dict:
+    """Per-row :class:`~envs.tasks.pipeline.PipelineEnv` options (name -> list) of one reading per row."""
+    opts = [r.env_options() for r in readings]
+    return {k: [o[k] for o in opts] for k in opts[0]}
 
 
 def make_learners(variants: list[str], repeats: int, cfg: PaperConfig, readings=(Reading(),)) -> Learners:
@@ -243,11 +259,11 @@ def validate(policy, track: str = "validation", max_steps: int = 200, seed: int 
         nxt = env.step(td)["next"]
         r = nxt["reward"].squeeze(-1)
         total += torch.where(alive, r, torch.zeros_like(r))
-        if t == 19:
-            total_20, lost_20 = total.clone(), lost_steps + (alive & nxt["lost"].squeeze(-1)).long()
         lost_now = alive & nxt["lost"].squeeze(-1)
         first_lost = torch.where(lost_now & (first_lost < 0), torch.full_like(first_lost, t + 1), first_lost)
         lost_steps += lost_now.long()
+        if t == 19:
+            total_20, lost_20 = total.clone(), lost_steps.clone()
         steps += alive.long()
         reached |= alive & nxt["terminated"].squeeze(-1)  # termination is the track's end
         # finished elements keep stepping with the batch: their path is frozen at their last pose
@@ -306,20 +322,13 @@ def run_readings(readings, repeats: int = 5, episodes: int = 500, seed: int = 0,
         v = sup.cacla.values(sup.features(td["observation"]))
         return v["k"] * v["mean"].clamp(-HALF_PI, HALF_PI) + (1 - v["k"]) * td["supervisor_action"].squeeze(-1)
 
-    heuristic_env = {k: [r.env_options()[k] for r in readings] for k in readings[0].env_options()}
     controllers = {"supervised_cacla_skew_22.5": (greedy(sup), sup.env_options(), sup.reading_index),
                    "supervised_cacla_skew_22.5_blend_k": (blended, sup.env_options(), sup.reading_index),
-                   "heuristic_supervisor": (lambda td: td["supervisor_action"].squeeze(-1), heuristic_env, list(range(len(readings))))}
+                   "heuristic_supervisor": (lambda td: td["supervisor_action"].squeeze(-1), env_options(readings),
+                                            list(range(len(readings))))}
     if left_only:  # the other analysis learners, greedy, on the same unseen tracks (not in the paper's table)
         for v in ("cacla", "cacla_skew_22.5", "sarsa"):
-            rows = [i for j in range(len(readings)) for i in learners.rows(v, j)]
-            if v == "sarsa":
-                k0 = learners.n_cacla
-                sub = Learners([learners.names[i] for i in rows], None, SARSA(len(rows), 1764, cfg, [learners.readings[i] for i in rows]),
-                               0, [learners.readings[i] for i in rows], [learners.reading_index[i] for i in rows])
-                sub.sarsa.weights.copy_(learners.sarsa.weights[[i - k0 for i in rows]])
-            else:
-                sub = learners.take(rows)
+            sub = learners.take([i for j in range(len(readings)) for i in learners.rows(v, j)])
             controllers[f"{v}_left_only"] = (greedy(sub), sub.env_options(), sub.reading_index)
     t_val = time.perf_counter()
     per_reading = [{"reading": vars(r), "label": r.label(), "curves": {}, "lost": {}, "validation": {}} for r in readings]
