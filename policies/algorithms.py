@@ -24,6 +24,7 @@ from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.envs.transforms import MultiStepTransform
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import A2CLoss, ClipPPOLoss, DDPGLoss, SACLoss, SoftUpdate, TD3Loss
 from torchrl.objectives.value import GAE
@@ -31,7 +32,7 @@ from torchrl.objectives.value import GAE
 from .configs import TrainConfig
 from .models import make_deterministic_actor, make_qvalue, make_stochastic_actor, make_value
 
-__all__ = ["make_algorithm", "OnPolicy", "OffPolicy"]
+__all__ = ["make_algorithm", "OnPolicy", "OffPolicy", "NStep"]
 
 
 def _mean_logs(logs: list[dict]) -> dict:
@@ -105,6 +106,37 @@ class OnPolicy:
         self.optim.load_state_dict(state["optim"])
 
 
+class NStep(MultiStepTransform):
+    """TorchRL's n-step transform, with the end flags moved with the next observation.
+
+    ``MultiStepTransform`` sums n rewards and moves every ``"next"`` entry to
+    step t + n − 1, but leaves the done keys at step t (its documented
+    behaviour), so a window that runs into a terminal state keeps
+    ``terminated=False`` and the loss would bootstrap from the terminal
+    observation (measured: tests/test_offpolicy.py). The flags travel here
+    under another name, gathered like the observation, and are put back.
+    Input ``[envs, steps]`` batches in collection order; output the same
+    layout, ``n − 1`` steps late (held in ``_buffer``, which
+    :meth:`OffPolicy.state_dict` saves).
+    """
+
+    _FLAGS = ("done", "terminated", "truncated")
+
+    def _inv_call(self, tensordict):
+        nxt = tensordict.get("next")
+        moved = tensordict.clone(False)
+        for k in self._FLAGS:
+            if k in nxt.keys():
+                moved.set(("next", f"_end_{k}"), nxt.get(k).clone())
+        out = super()._inv_call(moved)
+        if out is not None:
+            for k in self._FLAGS:
+                if ("next", f"_end_{k}") in out.keys(True):
+                    out.set(("next", k), out.get(("next", f"_end_{k}")))
+                    del out["next", f"_end_{k}"]
+        return out
+
+
 class OffPolicy:
     """SAC, TD3 or DDPG with a replay buffer and soft target updates."""
 
@@ -119,13 +151,15 @@ class OffPolicy:
         if cfg.algo == "sac":
             self.actor = make_stochastic_actor(obs_dim, action_spec, cfg.net)
             qnet = make_qvalue(obs_dim, act_dim, cfg.net)
-            self.loss = SACLoss(self.actor, qnet, num_qvalue_nets=2, alpha_init=a.alpha_init, action_spec=action_spec)
+            self.loss = SACLoss(self.actor, qnet, num_qvalue_nets=2, alpha_init=a.alpha_init, action_spec=action_spec,
+                                target_entropy="auto" if a.target_entropy is None else a.target_entropy)
             self.collect_policy = self.actor
         else:
             self.actor = make_deterministic_actor(obs_dim, action_spec, cfg.net)
             qnet = make_qvalue(obs_dim, act_dim, cfg.net)
             if cfg.algo == "td3":
-                self.loss = TD3Loss(self.actor, qnet, bounds=(-1.0, 1.0), num_qvalue_nets=2)
+                self.loss = TD3Loss(self.actor, qnet, bounds=(-1.0, 1.0), num_qvalue_nets=2, policy_noise=a.policy_noise,
+                                    noise_clip=a.noise_clip)
             else:
                 self.loss = DDPGLoss(self.actor, qnet, delay_actor=True, delay_value=True)  # target actor and critic
             # constant Gaussian exploration noise (sigma in action units), clipped to the spec
@@ -140,6 +174,7 @@ class OffPolicy:
         self.optim_critic = torch.optim.Adam(other, lr=a.lr)
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(a.buffer_size), sampler=RandomSampler(),
                                    batch_size=a.batch_size)
+        self.nstep = NStep(a.n_steps, a.gamma) if a.n_steps > 1 else None
 
     def _actor_step(self) -> bool:
         if self.cfg.algo == "td3":
@@ -147,7 +182,10 @@ class OffPolicy:
         return True
 
     def update(self, data: TensorDictBase, progress: float = 0.0) -> dict:
-        self.buffer.extend(data.reshape(-1))
+        if self.nstep is not None:  # [envs, steps] in time order -> n-step transitions, n - 1 steps late
+            data = self.nstep.inv(data)
+        if data is not None:
+            self.buffer.extend(data.reshape(-1))
         if len(self.buffer) < max(self.a.init_random_frames, self.a.batch_size):
             return {}
         logs = []
@@ -172,7 +210,7 @@ class OffPolicy:
         return {
             "loss": self.loss.state_dict(), "optim_actor": self.optim_actor.state_dict(),
             "optim_critic": self.optim_critic.state_dict(), "buffer": self.buffer.state_dict(),
-            "updates": self.updates,
+            "updates": self.updates, "nstep_window": None if self.nstep is None else self.nstep._buffer,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -181,6 +219,8 @@ class OffPolicy:
         self.optim_critic.load_state_dict(state["optim_critic"])
         self.buffer.load_state_dict(state["buffer"])
         self.updates = int(state["updates"])
+        if self.nstep is not None:
+            self.nstep._buffer = state.get("nstep_window")
 
 
 def make_algorithm(cfg: TrainConfig, obs_dim: int, action_spec):

@@ -26,6 +26,11 @@ __all__ = [
 ALGOS = ("ppo", "a2c", "sac", "td3", "ddpg")
 #: default frame budget per algorithm (what the README's figures used)
 DEFAULT_FRAMES = {"ppo": 1_000_000, "a2c": 5_000_000, "sac": 1_000_000, "td3": 1_000_000, "ddpg": 1_000_000}
+#: default vehicles per batch: on-policy methods want wide batches, the replay-buffer ones many updates per frame
+#: (benchmarks/offpolicy_sweep.py: SAC at 1024 envs and 4 steps per env made 2 k updates per 1 M frames, and 0.1 %)
+#: frames between checkpoints by default (TrainConfig.checkpoint_every)
+CHECKPOINT_FRAMES = 163_840
+DEFAULT_NUM_ENVS = {"ppo": 1024, "a2c": 1024, "sac": 256, "td3": 256, "ddpg": 256}
 #: the on-policy settings a task's entry (policies.tasks) does not set
 ALGO_FALLBACKS = {"ppo": {"gamma": 0.99, "steps_per_env": 32, "epochs": 4}, "a2c": {"gamma": 0.99, "steps_per_env": 8}}
 
@@ -188,20 +193,30 @@ class A2CConfig(OnPolicyConfig):
 
 @dataclass(frozen=True)
 class OffPolicyConfig:
-    """Settings shared by the replay-buffer algorithms."""
+    """Settings shared by the replay-buffer algorithms.
+
+    Measured on the 4-DOF ``report_code`` waypoint task (``benchmarks/offpolicy_sweep.py``, README "Off-policy
+    learning"): the update count, not the frame count, limits these methods here, and one-step targets
+    carry the +1000 success bonus back one decision per target-network time constant (1/τ = 200 updates).
+    The former defaults (1024 envs × 4 steps, 8 updates per batch, one-step TD) made 2 k updates in 1 M frames
+    and reached 0.1 % (SAC); one update per 64 frames with 5-step returns: SAC 100 % from 384 k frames on,
+    DDPG 100 % at 1 M, TD3 23 % at 1 M.
+    """
 
     lr: float = 1e-3
     gamma: float = 0.99
     tau: float = 0.005
     """target-network soft update rate"""
-    batch_size: int = 1024
+    batch_size: int = 256
     """transitions per gradient step"""
     buffer_size: int = 200_000
-    updates_per_batch: int = 8
-    """gradient steps per collected batch"""
-    steps_per_env: int = 4
-    init_random_frames: int = 20_000
+    updates_per_batch: int = 4
+    """gradient steps per collected batch (with 256 envs and 1 step each: one update per 64 frames)"""
+    steps_per_env: int = 1
+    init_random_frames: int = 5_000
     """frames in the buffer before the first update"""
+    n_steps: int = 5
+    """n-step returns (TorchRL MultiStepTransform on what enters the buffer; 1: one-step TD)"""
 
 
 @dataclass(frozen=True)
@@ -209,6 +224,8 @@ class SACConfig(OffPolicyConfig):
     """SAC (TorchRL SACLoss, two Q-nets, learned temperature, replay buffer)."""
 
     alpha_init: float = 0.1
+    target_entropy: Optional[float] = None
+    """entropy the temperature is tuned towards (nats); None: TorchRL's default, −(action dimensions)"""
 
 
 @dataclass(frozen=True)
@@ -225,6 +242,10 @@ class TD3Config(DDPGConfig):
 
     policy_delay: int = 2
     """critic updates per actor update"""
+    policy_noise: float = 0.2
+    """std of the target policy smoothing noise (action units; TorchRL's default)"""
+    noise_clip: float = 0.5
+    """the smoothing noise is clipped to ±this"""
 
 
 @dataclass(frozen=True)
@@ -234,8 +255,8 @@ class TrainConfig:
     algo: Literal["ppo", "a2c", "sac", "td3", "ddpg"] = "ppo"
     frames: Optional[int] = None
     """environment frames (vehicle-steps) to train for; default the algorithm's (DEFAULT_FRAMES); on --resume, the run's"""
-    num_envs: int = 1024
-    """vehicles simulated in one batch"""
+    num_envs: Optional[int] = None
+    """vehicles simulated in one batch; default the algorithm's (DEFAULT_NUM_ENVS: 1024 for PPO/A2C, 256 for SAC/TD3/DDPG)"""
     collectors: int = 1
     """>1: collect with this many workers (num_envs split between them)"""
     backend: Literal["local", "ray"] = "local"
@@ -249,8 +270,15 @@ class TrainConfig:
     """training rewards are multiplied by this (TorchRL RewardScaling); evaluation reports raw env rewards"""
     eval_episodes: int = 1000
     """episodes of the final deterministic evaluation"""
-    checkpoint_every: int = 10
-    """batches between checkpoints (one is always written at the end)"""
+    eval_every: int = 0
+    """frames between deterministic evaluations during training (eval/ columns of progress.csv, the learning curve's
+    dashed line; their time is not training time); 0: off"""
+    eval_every_episodes: int = 256
+    """episodes of each evaluation during training (the same goals every time)"""
+    checkpoint_every: Optional[int] = None
+    """batches between checkpoints (one is always written at the end); default about every 160 k frames
+    (10 of PPO's 16 k-frame batches; a checkpoint holds the replay buffer, ~80 MB at 200 k transitions, so
+    every 10 of the off-policy 256-frame batches would spend more time saving than learning)"""
     env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EnvConfig)
     """task and vehicle (flags without prefix: --model, --preset, ...)"""
     net: NetConfig = field(default_factory=NetConfig)
@@ -275,14 +303,21 @@ class TrainConfig:
         from .tasks import task_entry
 
         task_defaults = task_entry(self.env.task).train_defaults.get(self.env.model, {})
+        if self.num_envs is None:
+            return dataclasses.replace(self, num_envs=DEFAULT_NUM_ENVS[self.algo]).validate()
         if self.frames is None:
             frames = task_defaults.get("frames", {}).get(self.algo, DEFAULT_FRAMES[self.algo])
             return dataclasses.replace(self, frames=frames).validate()
         a = self.algo_config
-        unset = {f.name for f in dataclasses.fields(a) if getattr(a, f.name) is None}
-        if unset:  # the task's defaults, then the algorithm's
-            chosen = {**ALGO_FALLBACKS.get(self.algo, {}), **task_defaults.get(self.algo, {})}
+        # None fields take the task's defaults, then the algorithm's (a None neither sets, e.g. SAC's
+        # target_entropy, is a value of its own)
+        chosen = {**ALGO_FALLBACKS.get(self.algo, {}), **task_defaults.get(self.algo, {})}
+        unset = {f.name for f in dataclasses.fields(a) if getattr(a, f.name) is None} & set(chosen)
+        if unset:
             return dataclasses.replace(self, **{self.algo: dataclasses.replace(a, **{k: chosen[k] for k in unset})}).validate()
+        if self.checkpoint_every is None:
+            every = max(1, round(CHECKPOINT_FRAMES / max(self.frames_per_batch, 1)))  # bad sizes: refused below
+            return dataclasses.replace(self, checkpoint_every=every).validate()
         _check("frames", self.frames, 1, 1e12, integer=True)
         _check("num_envs", self.num_envs, 1, 10_000_000, integer=True)
         _check("collectors", self.collectors, 1, 64, integer=True)
@@ -294,15 +329,17 @@ class TrainConfig:
         _check("reward_scale", self.reward_scale, 1e-9, 1e9)
         _check("eval_episodes", self.eval_episodes, 1, 10_000_000, integer=True)
         _check("checkpoint_every", self.checkpoint_every, 1, 1e9, integer=True)
+        _check("eval_every", self.eval_every, 0, 1e12, integer=True)
+        _check("eval_every_episodes", self.eval_every_episodes, 1, 10_000_000, integer=True)
         self.net.validate()
         a = self.algo_config
         _check(f"{self.algo}.lr", a.lr, 1e-9, 1.0)
         _check(f"{self.algo}.gamma", a.gamma, 0.0, 1.0)
         _check(f"{self.algo}.steps_per_env", a.steps_per_env, 1, 100_000, integer=True)
-        for name in ("lmbda", "clip_epsilon", "tau", "exploration_sigma"):
+        for name in ("lmbda", "clip_epsilon", "tau", "exploration_sigma", "policy_noise", "noise_clip"):
             if hasattr(a, name):
                 _check(f"{self.algo}.{name}", getattr(a, name), 0.0, 1.0)
-        for name in ("epochs", "minibatch", "batch_size", "buffer_size", "updates_per_batch", "policy_delay"):
+        for name in ("epochs", "minibatch", "batch_size", "buffer_size", "updates_per_batch", "policy_delay", "n_steps"):
             if hasattr(a, name):
                 _check(f"{self.algo}.{name}", getattr(a, name), 1, 1e9, integer=True)
         self.env.model_options()

@@ -15,6 +15,10 @@ from tensordict import TensorDictBase  # noqa: E402
 __all__ = ["plot_waypoint_trajectories", "plot_learning_curve", "plot_tracking", "plot_hydrobatics"]
 
 
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and v == v and abs(v) != float("inf")
+
+
 def _save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.png")
@@ -31,7 +35,12 @@ def plot_learning_curve(rows: list[dict], path: str | os.PathLike, title: str = 
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     for ax, key, label in zip(axes, ("train/success_rate", "train/episode_return", "train/episode_length"),
                               ("success rate", "episode return (raw reward)", "episode length (steps)")):
-        ax.plot(frames, [r.get(key, float("nan")) for r in rows])
+        ax.plot(frames, [r.get(key, float("nan")) for r in rows], label="training (exploring)")
+        eval_key = {"train/success_rate": "eval/success_rate", "train/episode_length": "eval/mean_length"}.get(key)
+        points = [(r["frames"], r[eval_key]) for r in rows if eval_key and _finite(r.get(eval_key))]
+        if points:  # the deterministic evaluations during training (--eval-every)
+            ax.plot(*zip(*points), "k--o", ms=3, label="deterministic evaluation")
+            ax.legend()
         ax.set_xlabel("frames"), ax.set_ylabel(label), ax.grid(alpha=0.3)
     fig.suptitle(title or "learning curve")
     fig.tight_layout()

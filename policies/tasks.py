@@ -83,7 +83,8 @@ TASKS: dict[str, TaskEntry] = {
         # against 13 s for the fallbacks (32 steps, 4 epochs, γ 0.99, 1 M frames); A2C's γ 0.98 as PPO's.
         # Not for the 6-DOF models: a standard-frame policy trained with them reached 100 % from rest but
         # tumbled on chained goals (5 % on ArduSub SITL's 20-goal validation, against 100 % with the fallbacks)
-        train_defaults={"bluerov2_4dof": {"frames": {"ppo": 655_360},
+        # SAC's 640 k frames: 100 % from 384 k on (seed 0), README "Off-policy learning"
+        train_defaults={"bluerov2_4dof": {"frames": {"ppo": 655_360, "sac": 640_000},
                                           "ppo": {"gamma": 0.98, "steps_per_env": 16, "epochs": 2},
                                           "a2c": {"gamma": 0.98}}}),
     "tracking": TaskEntry(

@@ -183,6 +183,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
             collector.update_policy_weights_()
 
     sync_weights()
+    progress_eval = _ProgressEval(cfg, loc, scale, algo.actor)
     it = iter(collector)
     try:
         while frames < cfg.frames:
@@ -194,6 +195,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
             now = time.perf_counter() - start
             row = {"batch": batch, "frames": frames, "time_s": round(now, 3), "fps": round(frames / max(now, 1e-9)),
                    **_batch_stats(data, cfg.reward_scale), **{(f"loss/{k[5:]}" if k.startswith("loss_") else f"opt/{k}"): v for k, v in logs.items()}}
+            if progress_eval.due(frames - data.numel(), frames):
+                evaluated = progress_eval()
+                start += evaluated.pop("eval/time_s")  # evaluation time is not training time
+                row.update(evaluated)
             rows.append(row)
             _append_row(csv_path, row)
             for k, v in row.items():
@@ -218,6 +223,35 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     plot_learning_curve(rows, out / "learning_curve.png", title=f"{cfg.algo} on {cfg.env.model} ({cfg.env.preset})")
     return metrics
+
+
+class _ProgressEval:
+    """Deterministic evaluation during training (``cfg.eval_every`` frames apart; off at 0).
+
+    The same ``eval_every_episodes`` goals each time (the env is re-seeded), on
+    an env of its own, so the training envs' streams and the global torch RNG
+    are untouched and a run with evaluations trains exactly as one without.
+    """
+
+    def __init__(self, cfg: TrainConfig, loc, scale, actor):
+        self.every, self.actor, self.seed = cfg.eval_every, actor, cfg.seed + 2_000_003
+        self.env = build_env(cfg, cfg.eval_every_episodes, self.seed, loc, scale, train=False) if self.every else None
+
+    def due(self, frames_before: int, frames_after: int) -> bool:
+        return bool(self.every) and frames_after // self.every > frames_before // self.every
+
+    def __call__(self) -> dict:
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        from .evaluate import evaluate
+
+        self.env.set_seed(self.seed)
+        gen_state = torch.get_rng_state()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            m = evaluate(self.env, self.actor)
+        torch.set_rng_state(gen_state)
+        return {"eval/success_rate": m["success_rate"], "eval/mean_length": m["mean_length"],
+                "eval/time_s": m["wall_time_s"]}
 
 
 def _checkpoint(path, cfg, algo, collector, loc, scale, batch, frames, time_s):
