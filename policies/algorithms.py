@@ -113,10 +113,10 @@ class NStep(MultiStepTransform):
     step t + n − 1, but leaves the done keys at step t (its documented
     behaviour), so a window that runs into a terminal state keeps
     ``terminated=False`` and the loss would bootstrap from the terminal
-    observation (measured: tests/test_offpolicy.py). The flags travel here
-    under another name, gathered like the observation, and are put back.
-    Input ``[envs, steps]`` batches in collection order; output the same
-    layout, ``n − 1`` steps late (held in ``_buffer``, which
+    observation (tests/test_offpolicy.py shows the fix). The flags travel
+    here under another name, gathered like the observation, and are put
+    back. Input ``[envs, steps]`` batches in collection order; output the
+    same layout, ``n`` steps late (held in ``_buffer``, which
     :meth:`OffPolicy.state_dict` saves).
     """
 
@@ -182,7 +182,7 @@ class OffPolicy:
         return True
 
     def update(self, data: TensorDictBase, progress: float = 0.0) -> dict:
-        if self.nstep is not None:  # [envs, steps] in time order -> n-step transitions, n - 1 steps late
+        if self.nstep is not None:  # [envs, steps] in time order -> n-step transitions, n steps late
             data = self.nstep.inv(data)
         if data is not None:
             self.buffer.extend(data.reshape(-1))

@@ -27,10 +27,10 @@ ALGOS = ("ppo", "a2c", "sac", "td3", "ddpg")
 #: default frame budget per algorithm (what the README's figures used)
 DEFAULT_FRAMES = {"ppo": 1_000_000, "a2c": 5_000_000, "sac": 1_000_000, "td3": 1_000_000, "ddpg": 1_000_000}
 #: default vehicles per batch: on-policy methods want wide batches, the replay-buffer ones many updates per frame
-#: (benchmarks/offpolicy_sweep.py: SAC at 1024 envs and 4 steps per env made 2 k updates per 1 M frames, and 0.1 %)
+#: (README "Off-policy learning": SAC at 1024 envs and 4 steps per env made 2 k updates per 1 M frames, and 0.1 %)
+DEFAULT_NUM_ENVS = {"ppo": 1024, "a2c": 1024, "sac": 256, "td3": 256, "ddpg": 256}
 #: frames between checkpoints by default (TrainConfig.checkpoint_every)
 CHECKPOINT_FRAMES = 163_840
-DEFAULT_NUM_ENVS = {"ppo": 1024, "a2c": 1024, "sac": 256, "td3": 256, "ddpg": 256}
 #: the on-policy settings a task's entry (policies.tasks) does not set
 ALGO_FALLBACKS = {"ppo": {"gamma": 0.99, "steps_per_env": 32, "epochs": 4}, "a2c": {"gamma": 0.99, "steps_per_env": 8}}
 
@@ -195,8 +195,8 @@ class A2CConfig(OnPolicyConfig):
 class OffPolicyConfig:
     """Settings shared by the replay-buffer algorithms.
 
-    Measured on the 4-DOF ``report_code`` waypoint task (``benchmarks/offpolicy_sweep.py``, README "Off-policy
-    learning"): the update count, not the frame count, limits these methods here, and one-step targets
+    Measured on the 4-DOF ``report_code`` waypoint task (README "Off-policy learning"; ``benchmarks/offpolicy_sweep.py``
+    sweeps them): the update count, not the frame count, limits these methods here, and one-step targets
     carry the +1000 success bonus back one decision per target-network time constant (1/τ = 200 updates).
     The former defaults (1024 envs × 4 steps, 8 updates per batch, one-step TD) made 2 k updates in 1 M frames
     and reached 0.1 % (SAC); one update per 64 frames with 5-step returns: SAC 100 % from 384 k frames on,
