@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -16,7 +17,7 @@ __all__ = ["plot_waypoint_trajectories", "plot_learning_curve", "plot_tracking",
 
 
 def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and v == v and abs(v) != float("inf")
+    return isinstance(v, (int, float)) and math.isfinite(v)
 
 
 def _save(fig, path: Path) -> Path:
