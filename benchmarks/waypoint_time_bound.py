@@ -1,20 +1,39 @@
-"""How short can a 4-DOF waypoint episode be? A rough per-episode bound.
+"""How short can a 4-DOF waypoint episode be? A proven lower bound, by reachability.
 
-    python benchmarks/waypoint_time_bound.py [--episodes 100000]
+    python benchmarks/waypoint_time_bound.py [--goals 512] [--seed 0] [--max-steps 50]
 
-For goals drawn as the ``report_code`` preset draws them (uniform in the
-1 m ball, goal heading U(−π/2, π/2), success at 0.1 m and 0.2 rad), without
-disturbance, each episode needs at least
+:mod:`benchmarks.waypoint_min_time` finds short episodes (an upper bound on
+each goal's minimum); this script proves a lower bound on the same goals (the
+task env's own draw of the ``report_code`` preset, same ``--seed``), on the
+report's model without disturbance (a Gaussian disturbance is unbounded, so no
+bound holds with it).
 
-* ``t_pos``: the steps full surge from rest takes to cover ``d − 0.1`` m
-  (the model's fastest single axis, 0.84 m/s top speed), and
-* ``t_yaw``: the steps full yaw from rest takes to turn ``|Δψ| − 0.2`` rad,
+The argument (outer reachable sets, started at rest):
 
-and the bound is ``max(t_pos, t_yaw)`` (both done at once). This bound is
-not a strict one: moving along a combination of surge, sway and heave is
-faster than surge alone (up to 1.17 m/s along the one diagonal that uses all
-three at full speed). The bound is meant to show the order of the
-achievable mean episode length, not to be exact. Prints JSON.
+1. **Velocity boxes.** The model's velocity update (``envs.vehicles.bluerov2_4dof``,
+   explicit Euler) is, per component, a self term ``v + dt (a v + a₂ v|v|)``,
+   increasing in ``v`` below ``(1 + dt·a) / (2 dt |a₂|)`` (checked), plus a
+   cross product of two other components and ``b·w`` with ``|w| ≤ 1``.
+   Interval arithmetic on that update gives boxes ``B_k`` that contain every
+   velocity reachable after ``k`` steps by any actions.
+2. **Heading intervals.** ``θ_k = Σ_{j<k} ω_j dt`` lies in the sum of the ω intervals.
+3. **Progress towards the goal.** For goal direction ``u`` (unit, from the
+   start), the world displacement in step ``k`` is ``dt (R(θ_k) v_h + v_z ẑ)``,
+   so ``u·Δp_k ≤ dt · max_{θ ∈ Θ_k, v ∈ B_k} u·(R(θ) v_h, v_z)``. The maximum
+   of this linear function of ``v`` is at a corner of the box, and for each
+   corner the best ``θ`` is the point of ``Θ_k`` nearest the angle that aligns
+   it with ``u`` (exact). Success needs ``|p_N − g| < 0.1``, hence
+   ``u·p_N > d₀ − 0.1``: ``N_pos`` is the first ``N`` whose summed bound reaches it.
+4. **Heading.** Success also needs ``|ssa(ψ_g − θ_N)| < 0.2``: ``N_yaw`` is the
+   first ``N`` whose heading interval comes within 0.2 rad of ``ψ_g``.
+
+Each goal then needs at least ``max(N_pos, N_yaw, 1)`` steps, whatever the
+policy. The bound ignores that position and heading share the yaw axis (it
+lets the heading be wherever step 3 likes best and still reach ψ_g at step
+N), so it is loose where both matter. Float64 throughout. The interval
+arithmetic is written out here because the model is five lines of Euler
+update and an interval library (e.g. ``pyinterval``) would be a dependency
+for those five lines. Prints JSON, with means per goal-distance bin.
 """
 
 from __future__ import annotations
@@ -25,37 +44,134 @@ import math
 
 import torch
 
-from envs.vehicles.bluerov2_4dof import BlueROV2_4DOF
+import envs
+from envs.gnc import ssa
+
+DIST_BINS = (0.0, 0.25, 0.5, 0.75, 1.0)  # m, goal-distance bins of the printed table
+HEADING_BINS = (0.0, 0.4, 0.8, 1.2, math.pi / 2 + 1e-9)  # rad, |goal heading| bins (report_code: up to π/2)
+
+
+def _mul(a_lo, a_hi, b_lo, b_hi):
+    """The interval of a·b for a ∈ [a_lo, a_hi], b ∈ [b_lo, b_hi] (tensors, elementwise)."""
+    c = torch.stack((a_lo * b_lo, a_lo * b_hi, a_hi * b_lo, a_hi * b_hi))
+    return c.min(0).values, c.max(0).values
+
+
+def velocity_boxes(params, dt: float, steps: int):
+    """Outer bounds of the 4-DOF model's reachable velocities from rest.
+
+    ``params``: the model's parameter TensorDict of one vehicle (``lin``, ``quad``, ``cross``,
+    ``gain`` ``[4]``/``[3]``, float64). Returns ``lo, hi`` ``[steps + 1, 4]`` (vx, vy, vz m/s, ω rad/s
+    after k steps; row 0 is the start, at rest).
+    """
+    lin, quad, cross, gain = (params[k] for k in ("lin", "quad", "cross", "gain"))
+    lo, hi = torch.zeros(4, dtype=torch.float64), torch.zeros(4, dtype=torch.float64)
+    los, his = [lo], [hi]
+    for _ in range(steps):
+        vmax = torch.maximum(lo.abs(), hi.abs())
+        limit = (1 + dt * lin) / (2 * dt * quad.abs().clamp_min(1e-300))
+        if (vmax >= limit).any():
+            raise RuntimeError("self term not monotone over the box; the bound does not apply")
+
+        def f(v):
+            return v + dt * (lin * v + quad * v * v.abs())
+
+        c_lo, c_hi = torch.zeros(4, dtype=torch.float64), torch.zeros(4, dtype=torch.float64)
+        for out, (i, j), k in ((0, (1, 3), 0), (1, (0, 3), 1), (3, (0, 1), 2)):  # vy ω → vx, vx ω → vy, vx vy → ω
+            p_lo, p_hi = _mul(lo[i], hi[i], lo[j], hi[j])
+            q = torch.stack((cross[k] * p_lo, cross[k] * p_hi))
+            c_lo[out], c_hi[out] = q.min(), q.max()
+        b = gain.abs()
+        lo, hi = f(lo) + dt * (c_lo - b), f(hi) + dt * (c_hi + b)
+        los.append(lo)
+        his.append(hi)
+    return torch.stack(los), torch.stack(his)
+
+
+def _nearest_distance(angle, lo, hi):
+    """Angular distance from ``angle`` to the nearest point of the arc [lo, hi] (rad, elementwise)."""
+    half = (hi - lo) / 2
+    d = ssa(angle - (lo + hi) / 2).abs()
+    return torch.where(half >= math.pi, torch.zeros_like(d), (d - half).clamp_min(0.0))
+
+
+def lower_bound_steps(goal, lo, hi, dt: float, dist: float, head: float, max_n: int) -> dict[str, torch.Tensor]:
+    """Per goal ``[G, 4]`` (x, y, z, ψ from a start at the origin, heading 0, at rest): proven minimum steps.
+
+    ``lo, hi`` from :func:`velocity_boxes`. Returns ``position``, ``heading`` and ``bound`` (the larger,
+    at least 1) as int64 ``[G]``; ``max_n + 1`` where not reachable within ``max_n``.
+    """
+    th_lo = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(lo[:-1, 3] * dt, 0)))  # θ_k, k = 0..max_n
+    th_hi = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(hi[:-1, 3] * dt, 0)))
+    d0 = goal[:, :3].norm(dim=-1)
+    u = goal[:, :3] / d0.clamp_min(1e-12).unsqueeze(-1)
+    uh = u[:, :2].norm(dim=-1)
+    phi_u = torch.atan2(u[:, 1], u[:, 0])
+    gain = []  # [k][G]: the bound on u·Δp in step k (state k -> k + 1)
+    for k in range(max_n):
+        best = torch.full_like(d0, -math.inf)
+        for vx in (lo[k, 0], hi[k, 0]):
+            for vy in (lo[k, 1], hi[k, 1]):
+                speed = torch.hypot(vx, vy)
+                off = _nearest_distance(phi_u - torch.atan2(vy, vx), th_lo[k], th_hi[k])
+                best = torch.maximum(best, uh * speed * torch.cos(off))
+        vz = torch.where(u[:, 2] >= 0, hi[k, 2].expand_as(d0), lo[k, 2].expand_as(d0))
+        gain.append(dt * (best + u[:, 2] * vz))
+    reach = torch.cumsum(torch.stack(gain), 0)  # [max_n, G]: bound on u·p_N for N = 1..max_n
+    need = (d0 - dist).clamp_min(0.0)
+    ok_pos = torch.cat((need.eq(0).unsqueeze(0), reach > need.unsqueeze(0)), 0)  # N = 0..max_n
+    heading_gap = torch.stack([_nearest_distance(goal[:, 3], th_lo[n], th_hi[n]) for n in range(max_n + 1)])
+    ok_yaw = heading_gap < head
+
+    def first(ok):
+        n = torch.arange(max_n + 1).unsqueeze(-1).expand_as(ok)
+        return torch.where(ok, n, max_n + 1).min(0).values
+
+    n_pos, n_yaw = first(ok_pos), first(ok_yaw)
+    return {"position": n_pos, "heading": n_yaw, "bound": torch.maximum(torch.maximum(n_pos, n_yaw), torch.ones_like(n_pos))}
+
+
+def binned(values: torch.Tensor, key: torch.Tensor, bins=DIST_BINS, unit: str = "m") -> dict[str, float]:
+    """Mean of ``values`` (NaN entries left out) per bin of ``key`` (default goal distance, :data:`DIST_BINS`)."""
+    out = {}
+    for a, b in zip(bins[:-1], bins[1:]):
+        sel = (key >= a) & (key < b) & ~values.double().isnan()
+        out[f"{a:.2f}-{b:.2f} {unit}"] = round(float(values[sel].double().mean()), 2) if sel.any() else None
+    return out
+
+
+def goals_and_bound(goals: int, seed: int, max_steps: int, preset: str = "report_code"):
+    """The env's first ``goals`` goals for ``seed`` (as waypoint_min_time draws them) and their bounds."""
+    env = envs.make("waypoint", model="bluerov2_4dof", batch_size=[goals], preset=preset, disturbance=False, seed=seed)
+    td = env.reset()
+    state = td["state"].double()
+    if state[:, :3].abs().max() > 0 or state[:, 3].abs().max() > 0 or state[:, 4:].abs().max() > 0:
+        raise RuntimeError("the bound assumes a start at the origin, heading 0, at rest (report_code)")
+    goal = td["goal"].double()
+    params = env.params[0].apply(lambda t: t.double() if t.is_floating_point() else t)
+    lo, hi = velocity_boxes(params, env.model.dt, max_steps)
+    return goal, lower_bound_steps(goal, lo, hi, env.model.dt, env.success_distance, env.success_heading, max_steps), (lo, hi)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=100_000)
+    ap.add_argument("--goals", type=int, default=512)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-steps", type=int, default=50)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    model = BlueROV2_4DOF(disturbance=False)
-    p = model.default_params([2], dtype=torch.float64)
-    s = torch.zeros(2, 8, dtype=torch.float64)
-    full = torch.tensor([[1.0, 0, 0, 0], [0, 0, 0, 1.0]], dtype=torch.float64)
-    dist, ang = [0.0], [0.0]
-    for _ in range(80):
-        s = model.step(s, full, p)
-        dist.append(s[0, 0].item())
-        ang.append(s[1, 3].item())
-    dist, ang = torch.tensor(dist), torch.tensor(ang)
-    g = torch.Generator().manual_seed(0)
-    n = args.episodes
-    r = torch.rand(n, generator=g, dtype=torch.float64) ** (1 / 3)
-    dpsi = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * math.pi
-    t_pos = torch.searchsorted(dist, (r - 0.1).clamp_min(0))
-    t_yaw = torch.searchsorted(ang, (dpsi.abs() - 0.2).clamp_min(0))
-    bound = torch.maximum(torch.maximum(t_pos, t_yaw), torch.ones_like(t_pos))
+    goal, b, (lo, hi) = goals_and_bound(args.goals, args.seed, args.max_steps)
+    d0 = goal[:, :3].norm(dim=-1)
+    top = torch.maximum(lo[-1].abs(), hi[-1].abs())
     print(json.dumps({
-        "episodes": n,
-        "mean_steps_position_only": round(float(t_pos.double().mean()), 2),
-        "mean_steps_heading_only": round(float(t_yaw.double().mean()), 2),
-        "mean_steps_bound": round(float(bound.double().mean()), 2),
-        "steps_full_surge_to_0.9m": int(torch.searchsorted(dist, torch.tensor(0.9, dtype=torch.float64))),
+        "preset": "report_code", "goals": args.goals, "seed": args.seed,
+        "mean_bound_steps": round(float(b["bound"].double().mean()), 2),
+        "mean_position_only": round(float(b["position"].double().mean()), 2),
+        "mean_heading_only": round(float(b["heading"].double().mean()), 2),
+        "bound_by_goal_distance": binned(b["bound"], d0),
+        "bound_by_goal_heading": binned(b["bound"], goal[:, 3].abs(), HEADING_BINS, "rad"),
+        "speed_bounds_after_max_steps": {"vx": round(float(top[0]), 3), "vy": round(float(top[1]), 3),
+                                         "vz": round(float(top[2]), 3), "omega": round(float(top[3]), 3)},
     }, indent=2))
 
 

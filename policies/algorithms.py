@@ -148,20 +148,21 @@ class OffPolicy:
         # (SAC's automatic target entropy is −prod(shape))
         action_spec = action_spec[(0,) * (len(action_spec.shape) - 1)]
         self.updates = 0
+        loss_kw = {} if a.loss_function is None else {"loss_function": a.loss_function}
         if cfg.algo == "sac":
             self.actor = make_stochastic_actor(obs_dim, action_spec, cfg.net)
             qnet = make_qvalue(obs_dim, act_dim, cfg.net)
             self.loss = SACLoss(self.actor, qnet, num_qvalue_nets=2, alpha_init=a.alpha_init, action_spec=action_spec,
-                                target_entropy="auto" if a.target_entropy is None else a.target_entropy)
+                                target_entropy="auto" if a.target_entropy is None else a.target_entropy, **loss_kw)
             self.collect_policy = self.actor
         else:
             self.actor = make_deterministic_actor(obs_dim, action_spec, cfg.net)
             qnet = make_qvalue(obs_dim, act_dim, cfg.net)
             if cfg.algo == "td3":
                 self.loss = TD3Loss(self.actor, qnet, bounds=(-1.0, 1.0), num_qvalue_nets=2, policy_noise=a.policy_noise,
-                                    noise_clip=a.noise_clip)
+                                    noise_clip=a.noise_clip, **loss_kw)
             else:
-                self.loss = DDPGLoss(self.actor, qnet, delay_actor=True, delay_value=True)  # target actor and critic
+                self.loss = DDPGLoss(self.actor, qnet, delay_actor=True, delay_value=True, **loss_kw)  # target actor and critic
             # constant Gaussian exploration noise (sigma in action units), clipped to the spec
             self.noise = AdditiveGaussianModule(action_spec, sigma_init=a.exploration_sigma,
                                                 sigma_end=a.exploration_sigma, annealing_num_steps=1)

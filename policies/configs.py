@@ -58,6 +58,8 @@ class EnvConfig:
     """waypoint task: observe a filterpy navigation filter's estimate (simulated IMU/depth/USBL) instead of the true state"""
     max_obs_lag: int = 0
     """waypoint task: observation latency randomisation, each episode a lag of 0..N decisions (0: off)"""
+    time_penalty: float = 0.0
+    """waypoint task: per-step penalty subtracted from the reward (the report's "time penalty"; 0: off)"""
     max_tilt: Optional[float] = None
     """waypoint and tracking tasks, 6-DOF: |roll|/|pitch| limit (rad) that fails an episode; default 20° in STABILIZE/ALT_HOLD, off in MANUAL; inf: off"""
     track: Optional[str] = None
@@ -195,7 +197,7 @@ class A2CConfig(OnPolicyConfig):
 class OffPolicyConfig:
     """Settings shared by the replay-buffer algorithms.
 
-    Measured on the 4-DOF ``report_code`` waypoint task (README "Off-policy learning"; ``benchmarks/offpolicy_sweep.py``
+    Measured on the 4-DOF ``report_code`` waypoint task (README "Off-policy learning"; ``benchmarks/train_sweep.py``
     sweeps them): the update count, not the frame count, limits these methods here, and one-step targets
     carry the +1000 success bonus back one decision per target-network time constant (1/τ = 200 updates).
     The former defaults (1024 envs × 4 steps, 8 updates per batch, one-step TD) made 2 k updates in 1 M frames
@@ -217,6 +219,8 @@ class OffPolicyConfig:
     """frames in the buffer before the first update"""
     n_steps: int = 5
     """n-step returns (TorchRL MultiStepTransform on what enters the buffer; 1: one-step TD)"""
+    loss_function: Optional[Literal["l2", "smooth_l1"]] = None
+    """critic loss; None: the TorchRL loss's own default (SACLoss, TD3Loss: smooth_l1; DDPGLoss: l2)"""
 
 
 @dataclass(frozen=True)
@@ -246,6 +250,9 @@ class TD3Config(DDPGConfig):
     """std of the target policy smoothing noise (action units; TorchRL's default)"""
     noise_clip: float = 0.5
     """the smoothing noise is clipped to ±this"""
+    loss_function: Optional[Literal["l2", "smooth_l1"]] = "l2"
+    """critic loss: l2 (as DDPGLoss), not TD3Loss's smooth_l1, whose gradient stops growing past a TD error of 1
+    (measured, README "Off-policy learning": 23.2 % with smooth_l1, 100 % with l2 at 1 M frames)"""
 
 
 @dataclass(frozen=True)
@@ -302,7 +309,7 @@ class TrainConfig:
             raise ValueError(f"unknown algo {self.algo!r}; known: {list(ALGOS)}")
         from .tasks import task_entry
 
-        task_defaults = task_entry(self.env.task).train_defaults.get(self.env.model, {})
+        task_defaults = task_entry(self.env.task).defaults_for(self.env)
         if self.num_envs is None:
             return dataclasses.replace(self, num_envs=DEFAULT_NUM_ENVS[self.algo]).validate()
         if self.frames is None:
@@ -342,6 +349,8 @@ class TrainConfig:
         for name in ("epochs", "minibatch", "batch_size", "buffer_size", "updates_per_batch", "policy_delay", "n_steps"):
             if hasattr(a, name):
                 _check(f"{self.algo}.{name}", getattr(a, name), 1, 1e9, integer=True)
+        if getattr(a, "loss_function", None) not in (None, "l2", "smooth_l1"):
+            raise ValueError(f"{self.algo}.loss_function must be 'l2' or 'smooth_l1' (or None), got {a.loss_function!r}")
         self.env.model_options()
         return self
 

@@ -51,8 +51,15 @@ class TaskEntry:
     export_refusal: Optional[str]
     #: the vehicle model it flies when it has its own (not a BlueROV2 model)
     own_model: Optional[str] = None
-    #: training defaults per vehicle model: ``{model: {"frames": {algo: n}, algo: {field: value}}}`` (TrainConfig)
+    #: training defaults per vehicle model: ``{model: {"frames": {algo: n}, algo: {field: value}}}`` (TrainConfig);
+    #: a ``(model, preset)`` key lays its own entries over the model's for that preset (:meth:`defaults_for`)
     train_defaults: dict = field(default_factory=dict)
+
+    def defaults_for(self, env_cfg) -> dict:
+        """The training defaults of ``env_cfg``'s model, with its ``(model, preset)`` entry laid over them."""
+        base = self.train_defaults.get(env_cfg.model, {})
+        over = self.train_defaults.get((env_cfg.model, env_cfg.preset), {})
+        return {k: {**base.get(k, {}), **over.get(k, {})} for k in (*base, *(k for k in over if k not in base))}
 
     @property
     def env_class(self) -> type:
@@ -61,7 +68,8 @@ class TaskEntry:
 
 def _waypoint_options(cfg) -> dict:
     return {"preset": cfg.preset, "reward": cfg.reward, **({"estimate": True} if cfg.estimate else {}),
-            **({"max_obs_lag": cfg.max_obs_lag} if cfg.max_obs_lag else {}), **_tilt(cfg)}
+            **({"max_obs_lag": cfg.max_obs_lag} if cfg.max_obs_lag else {}),
+            **({"time_penalty": cfg.time_penalty} if cfg.time_penalty else {}), **_tilt(cfg)}
 
 
 def _tilt(cfg) -> dict:
@@ -76,7 +84,7 @@ def _tracking_metrics(rollout, env) -> dict:
 
 TASKS: dict[str, TaskEntry] = {
     "waypoint": TaskEntry(
-        name="waypoint", options=("preset", "reward", "estimate", "max_obs_lag", "max_tilt"), env_options=_waypoint_options,
+        name="waypoint", options=("preset", "reward", "estimate", "max_obs_lag", "time_penalty", "max_tilt"), env_options=_waypoint_options,
         baselines=("report_pid",), metrics=None, plot=reports.plot_waypoint_run,
         eval_options=("preset", "estimate"), export_refusal=None,
         # measured by benchmarks/ppo_sweep.py on the 4-DOF model: 98 % training success in 6-9 s (seeds 0-2)
@@ -86,7 +94,9 @@ TASKS: dict[str, TaskEntry] = {
         # SAC's 640 k frames: 100 % from 384 k on (seed 0), README "Off-policy learning"
         train_defaults={"bluerov2_4dof": {"frames": {"ppo": 655_360, "sac": 640_000},
                                           "ppo": {"gamma": 0.98, "steps_per_env": 16, "epochs": 2},
-                                          "a2c": {"gamma": 0.98}}}),
+                                          "a2c": {"gamma": 0.98}},
+                        # the report preset's heading (0.1 rad) takes longer: README "Time-optimal waypoints"
+                        ("bluerov2_4dof", "report"): {"frames": {"ppo": 4_500_000}}}),
     "tracking": TaskEntry(
         name="tracking", options=("shapes", "sensor_noise", "current_max", "randomise", "max_tilt"),
         env_options=lambda cfg: {"shapes": _names(cfg.shapes, "line"), "current_max": cfg.current_max,

@@ -8,7 +8,8 @@ import torch
 from tensordict import TensorDict
 
 from policies.algorithms import NStep
-from policies.configs import SACConfig, TrainConfig
+from policies.algorithms import make_algorithm
+from policies.configs import EnvConfig, SACConfig, TD3Config, TrainConfig
 from policies.train import load_run, train
 
 
@@ -86,6 +87,17 @@ def test_offpolicy_defaults_resolve_and_bad_values_are_refused():
         TrainConfig(algo="sac", sac=SACConfig(n_steps=0)).validate()
     with pytest.raises(ValueError, match="eval_every"):
         TrainConfig(eval_every=-1).validate()
+    with pytest.raises(ValueError, match="td3.loss_function"):
+        TrainConfig(algo="td3", td3=TD3Config(loss_function="huber")).validate()
+    # the critic losses the defaults build: TD3 on l2 (its smooth_l1 reached 23 %), SAC and DDPG on TorchRL's own
+    env = TrainConfig().env.make(1, 0)
+    for algo, loss in (("td3", "l2"), ("sac", "smooth_l1"), ("ddpg", "l2")):
+        built = make_algorithm(TrainConfig(algo=algo).validate(), env.observation_dim, env.action_spec)
+        assert built.loss.loss_function == loss, algo
+    # per-preset training defaults: the report preset's PPO budget is its own, other settings the model's
+    report = TrainConfig(env=EnvConfig(preset="report")).validate()
+    code = TrainConfig().validate()
+    assert report.frames > code.frames and (report.ppo.gamma, report.ppo.epochs) == (code.ppo.gamma, code.ppo.epochs)
 
 
 @pytest.mark.slow

@@ -1,7 +1,9 @@
-"""Sweep off-policy settings on a task: time to a success level, and the final deterministic evaluation.
+"""Sweep training settings on a task: time to a success level, and the final deterministic evaluation.
 
-    python benchmarks/offpolicy_sweep.py --algo sac --frames 600000 \\
+    python benchmarks/train_sweep.py --algo sac --frames 600000 \\
         --grid sac.n_steps=1,5 sac.updates_per_batch=2,4 [--seeds 0,1] [--set env.frame=vectored_6dof ...]
+    python benchmarks/train_sweep.py --algo ppo --frames 3000000 --eval-every 262144 \\
+        --set env.preset=report --grid ppo.gamma=0.98,0.99
 
 Each combination of the ``--grid`` values (dotted ``TrainConfig`` field
 names, as the CLI's flags but with underscores) is one ``torchsub train``
@@ -12,7 +14,9 @@ goals. For each run it prints one JSON line: the settings, the frames and
 training seconds at which that evaluation first reached ``--level``
 (None if never), and the final 1000-episode evaluation. It runs exactly
 what ``torchsub train ... --eval-every N`` runs (the README's "Off-policy
-learning" rows), for many settings in one command.
+learning" and "Time-optimal waypoints" rows), for many settings in one command,
+for any algorithm (``benchmarks/ppo_sweep.py`` is the earlier PPO-only sweep
+that chose the 4-DOF PPO defaults, kept as it was run).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from policies.configs import EnvConfig, TrainConfig
+from policies.configs import ALGOS, EnvConfig, TrainConfig
 from policies.train import read_progress, train
 
 
@@ -68,7 +72,7 @@ def first_reaching(rows: list[dict], level: float) -> tuple[int | None, float | 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--algo", required=True, choices=["sac", "td3", "ddpg"])
+    ap.add_argument("--algo", required=True, choices=list(ALGOS))
     ap.add_argument("--frames", type=int, required=True)
     ap.add_argument("--grid", nargs="*", action="extend", default=[], help="NAME=v1,v2 ... (every combination)")
     ap.add_argument("--set", nargs="*", action="extend", default=[], help="NAME=v ... (fixed for every run)")
