@@ -27,10 +27,14 @@ The argument (outer reachable sets, started at rest):
 4. **Heading.** Success also needs ``|ssa(ψ_g − θ_N)| < 0.2``: ``N_yaw`` is the
    first ``N`` whose heading interval comes within 0.2 rad of ``ψ_g``.
 
-Each goal then needs at least ``max(N_pos, N_yaw, 1)`` steps, whatever the
-policy. The bound ignores that position and heading share the yaw axis (it
-lets the heading be wherever step 3 likes best and still reach ψ_g at step
-N), so it is loose where both matter. Float64 throughout. The interval
+5. **Both at once.** At horizon ``N`` the heading must end within 0.2 rad of
+   ``ψ_g``, so each earlier ``θ_k`` lies within 0.2 rad of ``ψ_g`` less what the
+   ω boxes can turn from step k to N; step 3 is redone with those narrower
+   intervals, and ``N`` counts only if every one is non-empty and the progress
+   bound still reaches ``d₀ − 0.1``.
+
+Each goal then needs at least the first such ``N`` (≥ ``max(N_pos, N_yaw)``, and
+≥ 1) steps, whatever the policy. Float64 throughout. The interval
 arithmetic is written out here because the model is five lines of Euler
 update and an interval library (e.g. ``pyinterval``) would be a dependency
 for those five lines. Prints JSON, with means per goal-distance bin.
@@ -95,40 +99,60 @@ def _nearest_distance(angle, lo, hi):
     return torch.where(half >= math.pi, torch.zeros_like(d), (d - half).clamp_min(0.0))
 
 
+def _progress_bound(u, lo, hi, th_lo, th_hi, dt: float) -> torch.Tensor:
+    """Bound on ``u·Δp_k`` ``[K, G]`` for steps k = 0..K−1 with heading θ_k in [th_lo, th_hi] ``[K, G]`` (step 3)."""
+    uh = u[:, :2].norm(dim=-1)
+    phi_u = torch.atan2(u[:, 1], u[:, 0])
+    K = th_lo.shape[0]
+    best = torch.full_like(th_lo, -math.inf)
+    for vx in (lo[:K, 0:1], hi[:K, 0:1]):
+        for vy in (lo[:K, 1:2], hi[:K, 1:2]):
+            off = _nearest_distance(phi_u - torch.atan2(vy, vx), th_lo, th_hi)
+            best = torch.maximum(best, uh * torch.hypot(vx, vy) * torch.cos(off))
+    vz = torch.where(u[:, 2] >= 0, hi[:K, 2:3], lo[:K, 2:3])
+    return dt * (best + u[:, 2] * vz)
+
+
 def lower_bound_steps(goal, lo, hi, dt: float, dist: float, head: float, max_n: int) -> dict[str, torch.Tensor]:
     """Per goal ``[G, 4]`` (x, y, z, ψ from a start at the origin, heading 0, at rest): proven minimum steps.
 
-    ``lo, hi`` from :func:`velocity_boxes`. Returns ``position``, ``heading`` and ``bound`` (the larger,
-    at least 1) as int64 ``[G]``; ``max_n + 1`` where not reachable within ``max_n``.
+    ``lo, hi`` from :func:`velocity_boxes`. Returns, as int64 ``[G]`` (``max_n + 1`` where not reachable
+    within ``max_n``): ``position`` (step 3 alone), ``heading`` (step 4 alone) and ``bound``, the first N
+    at which both hold *together*: at horizon N the heading must end within ``head`` of ψ_g, so each
+    θ_k (k < N) also lies within ``head`` of ψ_g minus what the ω boxes can turn from k to N; step 3 then
+    takes that narrower interval. At least 1.
     """
-    th_lo = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(lo[:-1, 3] * dt, 0)))  # θ_k, k = 0..max_n
-    th_hi = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(hi[:-1, 3] * dt, 0)))
+    zero = torch.zeros(1, dtype=torch.float64)
+    turn_lo = torch.cat((zero, torch.cumsum(lo[:-1, 3] * dt, 0)))  # θ_k bounds from the start, k = 0..max_n
+    turn_hi = torch.cat((zero, torch.cumsum(hi[:-1, 3] * dt, 0)))
+    psi = goal[:, 3]
+    if float(turn_hi[-1].clamp_min(-turn_lo[-1])) + float(psi.abs().max()) + head >= 2 * math.pi:
+        raise RuntimeError("headings a full turn away are reachable: the bound does not handle the wrap")
     d0 = goal[:, :3].norm(dim=-1)
     u = goal[:, :3] / d0.clamp_min(1e-12).unsqueeze(-1)
-    uh = u[:, :2].norm(dim=-1)
-    phi_u = torch.atan2(u[:, 1], u[:, 0])
-    gain = []  # [k][G]: the bound on u·Δp in step k (state k -> k + 1)
-    for k in range(max_n):
-        best = torch.full_like(d0, -math.inf)
-        for vx in (lo[k, 0], hi[k, 0]):
-            for vy in (lo[k, 1], hi[k, 1]):
-                speed = torch.hypot(vx, vy)
-                off = _nearest_distance(phi_u - torch.atan2(vy, vx), th_lo[k], th_hi[k])
-                best = torch.maximum(best, uh * speed * torch.cos(off))
-        vz = torch.where(u[:, 2] >= 0, hi[k, 2].expand_as(d0), lo[k, 2].expand_as(d0))
-        gain.append(dt * (best + u[:, 2] * vz))
-    reach = torch.cumsum(torch.stack(gain), 0)  # [max_n, G]: bound on u·p_N for N = 1..max_n
     need = (d0 - dist).clamp_min(0.0)
-    ok_pos = torch.cat((need.eq(0).unsqueeze(0), reach > need.unsqueeze(0)), 0)  # N = 0..max_n
-    heading_gap = torch.stack([_nearest_distance(goal[:, 3], th_lo[n], th_hi[n]) for n in range(max_n + 1)])
-    ok_yaw = heading_gap < head
 
-    def first(ok):
+    def first(ok):  # ok [max_n + 1, G] for N = 0..max_n
         n = torch.arange(max_n + 1).unsqueeze(-1).expand_as(ok)
         return torch.where(ok, n, max_n + 1).min(0).values
 
-    n_pos, n_yaw = first(ok_pos), first(ok_yaw)
-    return {"position": n_pos, "heading": n_yaw, "bound": torch.maximum(torch.maximum(n_pos, n_yaw), torch.ones_like(n_pos))}
+    # the two conditions apart
+    free = _progress_bound(u, lo, hi, turn_lo[:max_n].unsqueeze(-1).expand(-1, len(psi)),
+                           turn_hi[:max_n].unsqueeze(-1).expand(-1, len(psi)), dt)
+    ok_pos = torch.cat((need.eq(0).unsqueeze(0), torch.cumsum(free, 0) > need), 0)
+    ok_yaw = torch.stack([_nearest_distance(psi, turn_lo[n], turn_hi[n]) for n in range(max_n + 1)]) < head
+    # together: for each horizon N, the heading interval of every step k < N narrowed by the end condition
+    ok_both = [need.eq(0) & ok_yaw[0]]
+    for n in range(1, max_n + 1):
+        left_lo = (turn_lo[n] - turn_lo[:n]).unsqueeze(-1)  # what ω can turn from step k to N, k = 0..N−1
+        left_hi = (turn_hi[n] - turn_hi[:n]).unsqueeze(-1)
+        th_lo = torch.maximum(turn_lo[:n].unsqueeze(-1), psi - head - left_hi)
+        th_hi = torch.minimum(turn_hi[:n].unsqueeze(-1), psi + head - left_lo)
+        feasible = (th_lo <= th_hi).all(0) & ok_yaw[n]
+        reach = _progress_bound(u, lo, hi, th_lo, torch.maximum(th_lo, th_hi), dt).sum(0)
+        ok_both.append(feasible & ((need == 0) | (reach > need)))
+    n_pos, n_yaw, n_both = first(ok_pos), first(ok_yaw), first(torch.stack(ok_both))
+    return {"position": n_pos, "heading": n_yaw, "bound": torch.maximum(n_both, torch.ones_like(n_both))}
 
 
 def binned(values: torch.Tensor, key: torch.Tensor, bins=DIST_BINS, unit: str = "m") -> dict[str, float]:

@@ -94,10 +94,11 @@ def test_offpolicy_defaults_resolve_and_bad_values_are_refused():
     for algo, loss in (("td3", "l2"), ("sac", "smooth_l1"), ("ddpg", "l2")):
         built = make_algorithm(TrainConfig(algo=algo).validate(), env.observation_dim, env.action_spec)
         assert built.loss.loss_function == loss, algo
-    # per-preset training defaults: the report preset's PPO budget is its own, other settings the model's
+    # per-preset training defaults: the report preset's PPO frames and epochs are its own, the rest the model's
     report = TrainConfig(env=EnvConfig(preset="report")).validate()
     code = TrainConfig().validate()
-    assert report.frames > code.frames and (report.ppo.gamma, report.ppo.epochs) == (code.ppo.gamma, code.ppo.epochs)
+    assert (report.frames, report.ppo.epochs, code.frames, code.ppo.epochs) == (3_000_000, 4, 655_360, 2)
+    assert (report.ppo.gamma, report.ppo.steps_per_env) == (code.ppo.gamma, code.ppo.steps_per_env) == (0.98, 16)
 
 
 @pytest.mark.slow
