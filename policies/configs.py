@@ -202,7 +202,7 @@ class OffPolicyConfig:
     carry the +1000 success bonus back one decision per target-network time constant (1/τ = 200 updates).
     The former defaults (1024 envs × 4 steps, 8 updates per batch, one-step TD) made 2 k updates in 1 M frames
     and reached 0.1 % (SAC); one update per 64 frames with 5-step returns: SAC 100 % from 384 k frames on,
-    DDPG 100 % at 1 M, TD3 23 % at 1 M.
+    DDPG 100 % at 1 M, TD3 100 % at 1 M (on an l2 critic loss, TD3Config.loss_function).
     """
 
     lr: float = 1e-3

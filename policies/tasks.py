@@ -96,7 +96,7 @@ TASKS: dict[str, TaskEntry] = {
                                           "ppo": {"gamma": 0.98, "steps_per_env": 16, "epochs": 2},
                                           "a2c": {"gamma": 0.98}},
                         # the report preset's heading (0.1 rad) takes longer: README "Time-optimal waypoints"
-                        ("bluerov2_4dof", "report"): {"frames": {"ppo": 3_000_000}, "ppo": {"epochs": 4}}}),
+                        ("bluerov2_4dof", "report"): {"frames": {"ppo": 2_097_152}, "ppo": {"epochs": 4}}}),
     "tracking": TaskEntry(
         name="tracking", options=("shapes", "sensor_noise", "current_max", "randomise", "max_tilt"),
         env_options=lambda cfg: {"shapes": _names(cfg.shapes, "line"), "current_max": cfg.current_max,

@@ -97,7 +97,7 @@ def test_offpolicy_defaults_resolve_and_bad_values_are_refused():
     # per-preset training defaults: the report preset's PPO frames and epochs are its own, the rest the model's
     report = TrainConfig(env=EnvConfig(preset="report")).validate()
     code = TrainConfig().validate()
-    assert (report.frames, report.ppo.epochs, code.frames, code.ppo.epochs) == (3_000_000, 4, 655_360, 2)
+    assert (report.frames, report.ppo.epochs, code.frames, code.ppo.epochs) == (2_097_152, 4, 655_360, 2)
     assert (report.ppo.gamma, report.ppo.steps_per_env) == (code.ppo.gamma, code.ppo.steps_per_env) == (0.98, 16)
 
 
@@ -110,3 +110,17 @@ def test_sac_defaults_learn_the_report_code_task(tmp_path):
     m = train(TrainConfig(algo="sac", frames=448_000, eval_episodes=500, seed=0), tmp_path / "sac", progress=False)
     assert m["success_rate"] >= 0.95, m
     assert m["mean_length"] < 25, m
+
+
+def test_time_penalty_reaches_the_waypoint_reward_and_is_refused_elsewhere():
+    cfg = EnvConfig(time_penalty=3.0)
+    a, b = EnvConfig().make(4, 0), cfg.make(4, 0)
+    assert b.time_penalty == 3.0
+    action = torch.zeros(4, a.action_spec.shape[-1])
+    ra = a.step(a.reset().set("action", action))["next", "reward"]
+    rb = b.step(b.reset().set("action", action))["next", "reward"]
+    assert torch.allclose(rb, ra - 3.0)  # same seed, same goals: the penalty is subtracted once per step
+    with pytest.raises(ValueError, match="--time-penalty applies to the waypoint task"):
+        EnvConfig(task="tracking", model="bluerov2_6dof", time_penalty=3.0).make(2, 0)
+    with pytest.raises(ValueError, match="time_penalty"):
+        EnvConfig(time_penalty=-1.0).make(2, 0)
