@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from waypoint_min_time import shortest_episodes
-from waypoint_time_bound import DIST_BINS, HEADING_BINS, binned, goals_and_bound
+from waypoint_time_bound import HEADING_BINS, bin_masks, binned, goals_and_bound
 
 import envs
 
@@ -40,7 +40,7 @@ def policy_lengths(run: Path, goals: int, seed: int, disturbance: bool):
     """(length [G] int64, success [G] bool, goal [G, 4]) of a run's deterministic policy, one episode per goal."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from policies.evaluate import run_episodes
+    from policies.evaluate import episode_outcomes, run_episodes
     from policies.train import build_env, load_run
 
     cfg, policy, loc, scale = load_run(run)
@@ -50,10 +50,7 @@ def policy_lengths(run: Path, goals: int, seed: int, disturbance: bool):
     env = build_env(cfg, goals, seed, loc, scale, train=False)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = run_episodes(env, policy)
-    done = rollout["next", "done"].squeeze(-1)
-    first = torch.where(done.any(-1), done.float().argmax(-1), done.shape[1] - 1)
-    success = rollout["next", "success"].squeeze(-1).gather(-1, first.unsqueeze(-1)).squeeze(-1)
-    return first + 1, success, rollout["goal"][:, 0].double()
+    return (*episode_outcomes(rollout), rollout["goal"][:, 0].double())
 
 
 def main() -> None:
@@ -81,8 +78,7 @@ def main() -> None:
 
     best = optimiser.clone()
     out = {"goals": args.goals, "seed": args.seed, "iters": args.iters, "restarts": args.restarts, "shrink": args.shrink,
-           "goals_per_bin": {k: int(((d0 >= a) & (d0 < b)).sum()) for k, a, b in
-                             zip(binned(d0, d0), DIST_BINS[:-1], DIST_BINS[1:])},
+           "goals_per_bin": {k: int(m.sum()) for k, m in bin_masks(d0).items()},
            "bound": {"mean": round(float(bound["bound"].double().mean()), 2), **by(bound["bound"])},
            "runs": {}}
     curves = {}

@@ -155,13 +155,16 @@ def lower_bound_steps(goal, lo, hi, dt: float, dist: float, head: float, max_n: 
     return {"position": n_pos, "heading": n_yaw, "bound": torch.maximum(n_both, torch.ones_like(n_both))}
 
 
+def bin_masks(key: torch.Tensor, bins=DIST_BINS, unit: str = "m") -> dict[str, torch.Tensor]:
+    """Label ("lo-hi unit") -> boolean mask of the entries of ``key`` in that bin (default goal distance)."""
+    return {f"{a:.2f}-{b:.2f} {unit}": (key >= a) & (key < b) for a, b in zip(bins[:-1], bins[1:])}
+
+
 def binned(values: torch.Tensor, key: torch.Tensor, bins=DIST_BINS, unit: str = "m") -> dict[str, float]:
-    """Mean of ``values`` (NaN entries left out) per bin of ``key`` (default goal distance, :data:`DIST_BINS`)."""
-    out = {}
-    for a, b in zip(bins[:-1], bins[1:]):
-        sel = (key >= a) & (key < b) & ~values.double().isnan()
-        out[f"{a:.2f}-{b:.2f} {unit}"] = round(float(values[sel].double().mean()), 2) if sel.any() else None
-    return out
+    """Mean of ``values`` (NaN entries left out) per bin of ``key`` (:func:`bin_masks`)."""
+    keep = ~values.double().isnan()
+    return {label: round(float(values[m & keep].double().mean()), 2) if (m & keep).any() else None
+            for label, m in bin_masks(key, bins, unit).items()}
 
 
 def goals_and_bound(goals: int, seed: int, max_steps: int, preset: str = "report_code"):

@@ -13,7 +13,7 @@ import time
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["run_episodes", "episode_metrics", "evaluate", "tracking_metrics", "hydrobatics_metrics", "evaluate_run",
+__all__ = ["run_episodes", "last_steps", "episode_outcomes", "episode_metrics", "evaluate", "tracking_metrics", "hydrobatics_metrics", "evaluate_run",
            "evaluate_policy", "eval_overrides", "eval_setup"]
 
 
@@ -28,19 +28,30 @@ def run_episodes(env, policy, max_steps: int | None = None) -> TensorDictBase:
     return env.rollout(steps, policy=policy, break_when_any_done=False, auto_reset=True)
 
 
+def last_steps(rollout: TensorDictBase) -> torch.Tensor:
+    """Index ``[B]`` (int64) of each episode's last step in a ``[B, T]`` rollout: its first done, else T − 1."""
+    done = rollout["next", "done"].squeeze(-1)  # [B, T]
+    return torch.where(done.any(-1), done.float().argmax(-1), done.shape[1] - 1)
+
+
+def episode_outcomes(rollout: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(length [B] int64, success [B] bool)`` of each episode of a ``[B, T]`` rollout (success at its last step)."""
+    first = last_steps(rollout)
+    success = rollout["next", "success"].squeeze(-1).gather(-1, first.unsqueeze(-1)).squeeze(-1)
+    return first + 1, success
+
+
 def episode_metrics(rollout: TensorDictBase) -> dict:
     """Per-episode success, return and length from a ``[B, T]`` rollout."""
     done = rollout["next", "done"].squeeze(-1)  # [B, T]
     B, T = done.shape
     any_done = done.any(-1)
-    first = torch.where(any_done, done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
+    length, success = episode_outcomes(rollout)
     t = torch.arange(T, device=done.device).expand(B, T)
-    alive = t <= first.unsqueeze(-1)
+    alive = t < length.unsqueeze(-1)
     reward = rollout["next", "reward"].squeeze(-1)
     returns = (reward * alive).sum(-1).double()
-    lengths = (first + 1).double()
-    idx = first.unsqueeze(-1)
-    success = rollout["next", "success"].squeeze(-1).gather(-1, idx).squeeze(-1)
+    lengths = length.double()
     success_pos = rollout["next", "success_position"].squeeze(-1)
     # position-only success: the position condition was met at some step of the episode
     success_pos = (success_pos & alive).any(-1)
@@ -67,7 +78,7 @@ def attitude_metrics(rollout: TensorDictBase, model) -> dict:
         return {}
     done = rollout["next", "done"].squeeze(-1)
     B, T = done.shape
-    first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
+    first = last_steps(rollout)
     alive = torch.arange(T, device=done.device).expand(B, T) <= first.unsqueeze(-1)
     roll, pitch = model.roll_pitch(state)
     return {"max_abs_roll_deg": round(float(torch.rad2deg(roll.abs() * alive).max()), 2),
@@ -95,7 +106,7 @@ def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor, dt: float |
     """
     done = rollout["next", "done"].squeeze(-1)
     B, T = done.shape
-    first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
+    first = last_steps(rollout)
     ct = rollout["next", "cross_track"].squeeze(-1).detach()
     alive = torch.arange(T, device=done.device).expand(B, T) <= first.unsqueeze(-1)
     rms = ((ct**2 * alive).sum(-1) / alive.sum(-1)).sqrt()
@@ -137,7 +148,7 @@ def hydrobatics_metrics(rollout: TensorDictBase, env) -> dict:
 
     done = rollout["next", "done"].squeeze(-1)
     B, T = done.shape
-    first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1, device=done.device))
+    first = last_steps(rollout)
     at = first.unsqueeze(-1)
     alive = torch.arange(T, device=done.device).expand(B, T) <= at
 

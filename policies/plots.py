@@ -13,6 +13,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
+from .evaluate import episode_outcomes  # noqa: E402
+
 __all__ = ["plot_waypoint_trajectories", "plot_learning_curve", "plot_tracking", "plot_hydrobatics"]
 
 
@@ -55,15 +57,12 @@ def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.Pa
     and end). Steps after an episode's first ``done`` are not drawn.
     """
     path = Path(path)
-    done = rollout["next", "done"].squeeze(-1)
-    B, T = done.shape
-    n = min(max_episodes, B)
     rollout = rollout.cpu()
-    done = done.cpu()
-    first = torch.where(done.any(-1), done.float().argmax(-1), torch.full((B,), T - 1))
+    n = min(max_episodes, rollout.shape[0])
+    length, success = episode_outcomes(rollout)
+    first = length - 1
     states = torch.cat((rollout["state"][:, :1], rollout["next", "state"]), 1)  # [B, T+1, n]
     goal = rollout["goal"][:, 0]
-    success = rollout["next", "success"].squeeze(-1).gather(-1, first.unsqueeze(-1)).squeeze(-1)
     fig = plt.figure(figsize=(12, 5.5))
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
     ax2 = fig.add_subplot(1, 2, 2)
