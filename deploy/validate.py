@@ -8,7 +8,8 @@ What it does, for a 6-DOF waypoint policy (its manifest names the frame):
    train on), kept inside a box around the start so the chain never reaches
    the surface.
 2. **SITL.** :class:`deploy.sitl.ArduSubSitl` starts ArduSub SITL with our
-   bridge (true state recorded at 50 Hz of SITL time); the
+   bridge (true state recorded at 50 Hz of SITL time; the bridge runs the
+   policy's physical parameters, or ``bridge_parameters``); the
    :class:`deploy.runner.Runner` flies the chain on the autopilot's
    ``LOCAL_POSITION_NED`` (its EKF), holding each goal ``hold_s`` before the
    next, giving up a leg after ``goal_timeout_s``, in the flight mode the
@@ -24,7 +25,9 @@ What it does, for a 6-DOF waypoint policy (its manifest names the frame):
 5. **Step tests.** With the runner's pilot input, 2 s steps on forward,
    lateral, throttle (down) and yaw at 0.5 and 1.0 (2 s neutral between), on
    SITL, timed on SITL's clock;
-   the model is stepped from the bridge's true state at the instant the motor
+   the model (in MANUAL, with the policy's physical parameters: a SITL vehicle
+   run on other parameters, ``bridge_parameters``, shows here as the model's
+   error) is stepped from the bridge's true state at the instant the motor
    outputs change, with the same pilot axes (times ArduSub's gain: 1 for
    ``RC_CHANNELS_OVERRIDE``, the boot gain 0.5 for ``MANUAL_CONTROL``). The response (surge, sway, heave speed in the body frame; yaw
    rate) is compared as the RMS difference over the 2 s relative to the
@@ -167,7 +170,8 @@ class SitlPilot:
         self.m.close()
 
 
-def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: float = 2.0, pause: float = 2.0) -> list[dict]:
+def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: float = 2.0, pause: float = 2.0,
+                parameters: str = "von_benzon_2022") -> list[dict]:
     """2 s pilot-axis steps on SITL, each against the model stepped from the same true state (module docstring)."""
     from pymavlink import mavutil
 
@@ -199,7 +203,7 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
     finally:
         m.close()
     truth = torch.tensor(sitl.bridge.truth, dtype=torch.float64)
-    model = envs.make_model("bluerov2_6dof", frame=frame)
+    model = envs.make_model("bluerov2_6dof", frame=frame, parameters=parameters)  # the policy's model, in MANUAL
     params = model.default_params([1])
     out = []
     n = int(seconds / model.dt)
@@ -235,8 +239,12 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
 
 def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: float = 3.0, hold_s: float = 1.0,
                   goal_timeout_s: float = 6.0, steps: bool = True, sitl_options: dict | None = None,
-                  runner_options: dict | None = None, progress: bool = True) -> dict:
-    """Fly ``policy`` over the same seeded goals in the sim and on ArduSub SITL; the comparison (module docstring)."""
+                  runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
+    """Fly ``policy`` over the same seeded goals in the sim and on ArduSub SITL; the comparison (module docstring).
+
+    ``bridge_parameters``: the SITL vehicle's physical parameters (a set name or a parameter file); default the
+    policy's model's (its manifest's ``parameters``). The sim side always flies the policy's own model.
+    """
     from .export import PolicyFileError, load_policy
     from .runner import Runner, RunnerConfig
     from .sitl import ArduSubSitl
@@ -255,14 +263,16 @@ def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: f
     t_start = time.monotonic()
     cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, "hold_s": hold_s, "goal_timeout_s": goal_timeout_s,
                           "exit_on_arrival": True, **(runner_options or {})})
-    with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth), bridge_options={"record_hz": 50},
-                     **(sitl_options or {})) as sitl:
+    vehicle = bridge_parameters or man.get("model_options", {}).get("parameters", "von_benzon_2022")
+    with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth),
+                     bridge_options={"record_hz": 50, "parameters": vehicle}, **(sitl_options or {})) as sitl:
         cfg.connect = sitl.url
         runner = Runner(policy, goals, cfg)
         if progress:
             print(f"sitl-validate: {frame}, {n_goals} goals; waiting for the EKF (about 45 s) ...", file=sys.stderr, flush=True)
         flight = runner.run()
-        step_results = _step_tests(sitl, cfg, frame) if steps else []
+        own = man.get("model_options", {}).get("parameters", "von_benzon_2022")
+        step_results = _step_tests(sitl, cfg, frame, parameters=own) if steps else []
         truth = torch.tensor(sitl.bridge.truth, dtype=torch.float64)
         sitl_log = sitl.log_tail(200)
     if len(runner.legs) != n_goals:

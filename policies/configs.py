@@ -54,6 +54,8 @@ class EnvConfig:
     """6-DOF only: thruster frame, standard 'vectored' (6, default) or Heavy 'vectored_6dof' (8)"""
     disturbance: Optional[bool] = None
     """4-DOF only: draw the identified per-step disturbance (default True)"""
+    parameters: Optional[str] = None
+    """physical parameters: a set (6-DOF von_benzon_2022 (default) | wu_2018; 4-DOF report) or a parameter file PATH (`torchsub fit` writes them)"""
     estimate: bool = False
     """waypoint task: observe a filterpy navigation filter's estimate (simulated IMU/depth/USBL) instead of the true state"""
     max_obs_lag: int = 0
@@ -85,7 +87,18 @@ class EnvConfig:
 
     def model_options(self) -> dict:
         if self.task == "pipeline":
+            if self.parameters is not None:
+                raise ValueError("--parameters applies to the BlueROV2 models; the pipeline task flies the paper's AUV")
             return {}
+        params = {}
+        if self.parameters is not None:  # a file is recorded absolute, so a run (and its export) finds it from anywhere
+            from envs.vehicles.parameter_file import is_parameter_file, load_parameter_file
+
+            value = self.parameters
+            if is_parameter_file(value):
+                value = str(Path(value).resolve())
+                load_parameter_file(value, self.model)  # a clear error now, not when the env is built
+            params = {"parameters": value}
         if self.model == "bluerov2_6dof":
             if self.disturbance is not None:
                 raise ValueError("--disturbance applies to bluerov2_4dof only")
@@ -93,11 +106,11 @@ class EnvConfig:
                 raise ValueError("the hydrobatics task flies the Heavy frame (--frame vectored_6dof)")
             frame = "vectored_6dof" if self.task == "hydrobatics" else (self.frame or "vectored")
             return {"frame": frame, **({"action_mode": self.action_mode} if self.action_mode else {}),
-                    **({"mode": self.mode} if self.mode not in (None, "manual") else {})}
+                    **({"mode": self.mode} if self.mode not in (None, "manual") else {}), **params}
         for flag, value in (("--frame", self.frame), ("--action-mode", self.action_mode), ("--mode", self.mode)):
             if value is not None:
                 raise ValueError(f"{flag} applies to bluerov2_6dof only, not {self.model}")
-        return {"disturbance": True if self.disturbance is None else self.disturbance}
+        return {"disturbance": True if self.disturbance is None else self.disturbance, **params}
 
     def make(self, batch_size: int, seed: int):
         """The TorchRL env (no transforms) with ``batch_size`` vehicles."""
@@ -351,7 +364,9 @@ class TrainConfig:
                 _check(f"{self.algo}.{name}", getattr(a, name), 1, 1e9, integer=True)
         if getattr(a, "loss_function", None) not in (None, "l2", "smooth_l1"):
             raise ValueError(f"{self.algo}.loss_function must be 'l2' or 'smooth_l1' (or None), got {a.loss_function!r}")
-        self.env.model_options()
+        opts = self.env.model_options()  # checks them; a parameter file is recorded absolute (config.json, resume)
+        if "parameters" in opts and opts["parameters"] != self.env.parameters:
+            return dataclasses.replace(self, env=dataclasses.replace(self.env, parameters=opts["parameters"]))
         return self
 
 

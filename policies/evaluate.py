@@ -195,7 +195,8 @@ def hydrobatics_metrics(rollout: TensorDictBase, env) -> dict:
 def eval_overrides(task: str, **values) -> dict:
     """The EnvConfig overrides of an evaluation, checked against the task's entry (None: not given).
 
-    ``rate`` (hydrobatics: fix the reference's peak rate, rad/s) becomes ``rate_range``.
+    ``rate`` (hydrobatics: fix the reference's peak rate, rad/s) becomes ``rate_range``. ``parameters`` (another
+    vehicle: a parameter set or file) applies to every task on a BlueROV2 model.
     """
     from .tasks import TASKS, task_entry
 
@@ -207,7 +208,7 @@ def eval_overrides(task: str, **values) -> dict:
         values["rate_range"] = (float(rate), float(rate))
     out = {k: v for k, v in values.items() if v is not None and v is not False}
     for name in out:
-        if name not in entry.eval_options:
+        if name not in entry.eval_options and name != "parameters":
             flag = "--rate" if name == "rate_range" else f"--{name.replace('_', '-')}"
             users = [t for t, e in TASKS.items() if name in e.eval_options]
             raise ValueError(f"{flag} applies to {' and '.join(users)} runs, not {task!r} runs")

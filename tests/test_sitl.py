@@ -262,6 +262,31 @@ def test_assisted_modes_layer_matches_ardusub_stabilize_and_alt_hold(tmp_path):
     assert plot_modes(result, tmp_path / "m.png").stat().st_size > 20_000
 
 
+# ------------------------------------------------------------------ system identification from the firmware's log
+@needs_sitl
+def test_fit_from_ardusub_own_dataflash_log(tmp_path):
+    """The dive plan flown on SITL with the bridge running another vehicle (von Benzon ±30 %, thrust ×1.3),
+    ArduSub's own .bin read back, and the fit from the default prior finds the thrust and the translational drag."""
+    from pathlib import Path
+
+    from deploy.ardulog import read_log
+    from deploy.diveplan import record_dive_sitl
+    from deploy.fit import fit_logs
+    from envs.vehicles.parameter_file import load_parameter_file
+
+    truth = Path(__file__).parents[1] / "benchmarks" / "sysid" / "heavy_truth.json"
+    dive = record_dive_sitl(tmp_path / "dive.bin", parameters=str(truth), random_s=10.0, progress=False)
+    log = read_log(dive["log"])
+    assert {"RCOU", "XKF1", "XKQ", "IMU"} <= set(log.counts) and log.duration_s > 140
+    assert float(log.valid.double().mean()) > 0.95
+    res = fit_logs([dive["log"]], out=tmp_path / "fit.json", leads=(0.05,), iters=60, blocks=0, progress=False)
+    fitted, tv = load_parameter_file(tmp_path / "fit.json", "bluerov2_6dof"), load_parameter_file(truth, "bluerov2_6dof")
+    assert fitted["thrust_scale"] == pytest.approx(tv["thrust_scale"], rel=0.10)
+    for j in (0, 1, 2):  # surge, sway, heave quadratic drag: the prior is 30 % off on each
+        assert fitted["quadratic_damping"][j] == pytest.approx(tv["quadratic_damping"][j], rel=0.15), j
+    assert res["excitation"]["not_excited"] == []
+
+
 # ------------------------------------------------------------------ flights on the real firmware
 @pytest.fixture(scope="module")
 def policies(tmp_path_factory):

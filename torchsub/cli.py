@@ -136,6 +136,7 @@ def eval_cmd(
     rate: Optional[float] = None,
     current_max: Optional[float] = None,
     sensor_noise: Optional[float] = None,
+    parameters: Optional[str] = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     threads: int = 1,
 ) -> None:
@@ -156,13 +157,14 @@ def eval_cmd(
         rate: hydrobatics runs: fix the reference's peak rate (rad/s) instead of the trained range.
         current_max: tracking and hydrobatics runs: evaluate in currents up to this (m/s) instead of the trained ones.
         sensor_noise: tracking runs: observation noise, a multiple of the nominal sensor model, instead of the trained one.
+        parameters: evaluate on another vehicle: a parameter set or a parameter file (`torchsub fit` writes them).
         json_output: print one JSON object (otherwise a short summary).
         threads: torch CPU threads.
     """
     _threads(threads)
     options = dict(episodes=episodes, seed=seed, baselines=baselines, trajectory=trajectory, preset=preset,
                    estimate=estimate, shapes=shapes, manoeuvres=manoeuvres, rate=rate, current_max=current_max,
-                   sensor_noise=sensor_noise)
+                   sensor_noise=sensor_noise, parameters=parameters)
     if run.is_file():  # an exported policy
         from deploy.export import evaluate_exported
 
@@ -279,7 +281,7 @@ def sitl_bridge_cmd(
     host: str = "127.0.0.1",
     port: int = 9002,
     frame: Literal["vectored", "vectored_6dof"] = "vectored",
-    parameters: Literal["von_benzon_2022", "wu_2018"] = "von_benzon_2022",
+    parameters: str = "von_benzon_2022",
     thrust_curve: Literal["von_benzon_2022", "ardusub_sitl"] = "von_benzon_2022",
     current: tuple[float, float, float] = (0.0, 0.0, 0.0),
     start_depth: float = 0.0,
@@ -292,7 +294,7 @@ def sitl_bridge_cmd(
         host: address to listen on (loopback by default).
         port: UDP port (SITL sends to 9002, +10 per instance).
         frame: ArduSub frame: 'vectored' (FRAME_CONFIG 1, 6 motors) or 'vectored_6dof' (Heavy, 8).
-        parameters: 6-DOF parameter set.
+        parameters: 6-DOF parameter set (von_benzon_2022, wu_2018) or a parameter file (`torchsub fit` writes them).
         thrust_curve: T200 curve of the thrusters.
         current: ocean current, NED (m/s).
         start_depth: start (and reset) depth (m, down +).
@@ -328,6 +330,7 @@ def sitl_validate_cmd(
     instance: int = 0,
     speedup: float = 1.0,
     pilot_input: Literal["rc_override", "manual_control"] = "rc_override",
+    bridge_parameters: Optional[str] = None,
     plot: Optional[Path] = None,
     json_out: Optional[Path] = None,
 ) -> None:
@@ -349,6 +352,8 @@ def sitl_validate_cmd(
         instance: SITL instance (-I): MAVLink TCP 5760+10*i, physics UDP 9002+10*i.
         speedup: SITL --speedup (lockstep: the bridge's speed caps it).
         pilot_input: how the runner sends the pilot axes.
+        bridge_parameters: the SITL vehicle's physics (a parameter set or file; default: the policy's own model's).
+            The sim side always flies the policy's model, so a different vehicle here measures the sim-to-real gap.
         plot: write the sim-vs-SITL plot here (default: beside the policy, <name>.sitl-validate.png).
         json_out: also write the full result (paths included) to this file.
     """
@@ -360,7 +365,7 @@ def sitl_validate_cmd(
     result = sitl_validate(policy, n_goals=goals, seed=seed, start_depth=start_depth, hold_s=hold,
                            goal_timeout_s=goal_timeout, steps=steps,
                            sitl_options={"binary": sitl, "instance": instance, "speedup": speedup},
-                           runner_options={"pilot_input": pilot_input})
+                           runner_options={"pilot_input": pilot_input}, bridge_parameters=bridge_parameters)
     png = plot_validation(result, plot or Path(policy).with_suffix(".sitl-validate.png"))
     if json_out is not None:
         json_out.write_text(json.dumps(result))
@@ -410,6 +415,115 @@ def sitl_modes_cmd(
              "modes": {m: {k: v for k, v in r.items() if k != "trace"} for m, r in result["modes"].items()}}
     # (the full result, with the recorded flight, goes to --json-out)
     print(json.dumps(brief, indent=2))
+
+
+def fit_cmd(
+    logs: tyro.conf.Positional[tuple[Path, ...]] = (),
+    model: Literal["bluerov2_6dof", "bluerov2_4dof"] = "bluerov2_6dof",
+    frame: Literal["vectored", "vectored_6dof"] = "vectored_6dof",
+    prior: Optional[str] = None,
+    out: Path = Path("fitted.json"),
+    validate: tuple[Path, ...] = (),
+    horizon: Optional[int] = None,
+    stride: Optional[int] = None,
+    iters: int = 200,
+    blocks: int = 5,
+    dt: float = 0.1,
+    predict_s: float = 5.0,
+    plan: bool = False,
+    plan_seed: int = 0,
+    plot: Optional[Path] = None,
+    threads: int = 1,
+) -> None:
+    """Fit the vehicle model to ArduSub dive logs (.bin DataFlash or .tlog telemetry); write a parameter file; print JSON.
+
+    With --plan: print the excitation dive plan (MANUAL_CONTROL sticks at 10 Hz) instead, to fly first
+    (`torchsub fly-plan`, or `torchsub sitl-dive` on SITL).
+
+    Args:
+        logs: dive logs to fit (.bin or .tlog; several are fitted together).
+        model: the model to fit: bluerov2_6dof (from motor outputs) or bluerov2_4dof (the report's model, from pilot axes).
+        frame: 6-DOF thruster frame of the vehicle that flew the logs (and of --plan).
+        prior: start and prior values: a parameter set or file (default the model's own).
+        out: the parameter file to write (envs.make(..., parameters=PATH), torchsub train/sitl-bridge --parameters).
+        validate: held-out logs: open-loop prediction errors of the fitted and of the prior model on them.
+        horizon: steps per segment (default 20 = 2 s for the 6-DOF model, 1 for the 4-DOF model).
+        stride: steps between segment starts (default 3; 1 for the 4-DOF model).
+        iters: L-BFGS iterations.
+        blocks: jackknife blocks for the uncertainty (0: Hessian only).
+        dt: the log's resampling step and the model's control period (s).
+        predict_s: the --validate prediction horizon (s).
+        plan: print the dive plan and exit.
+        plan_seed: seed of the plan's random section (another seed: a held-out dive).
+        plot: also plot the held-out predictions against the log here (PNG; needs --validate).
+        threads: torch CPU threads.
+    """
+    _threads(threads)
+    from deploy.fit import fit_logs, plan_json
+
+    if plan:
+        if logs:
+            raise ValueError("--plan prints the dive plan; give logs without --plan to fit them")
+        print(json.dumps(plan_json(frame if model == "bluerov2_6dof" else "vectored", plan_seed)))
+        return
+    if not logs:
+        raise ValueError("give one or more dive logs (.bin or .tlog) to fit, or --plan for the dive to fly first")
+    result = fit_logs(list(logs), model=model, frame=frame, prior=prior, out=out, validate=list(validate),
+                      horizon=horizon, stride=stride, iters=iters, blocks=blocks, dt=dt, predict_s=predict_s, plot=plot)
+    print(json.dumps(result, indent=2))
+
+
+def fly_plan_cmd(
+    plan: tyro.conf.Positional[Path],
+    connect: str = "udpout:127.0.0.1:14550",
+    telemetry_timeout: float = 1.0,
+    record: Optional[Path] = None,
+) -> None:
+    """Fly a dive plan (`torchsub fit --plan > plan.json`) in MANUAL over MAVLink on the wall clock; neutral and disarm at the end.
+
+    Set JS_GAIN_DEFAULT 1 on the vehicle first (MANUAL_CONTROL is scaled by the joystick gain); log on the
+    vehicle (DataFlash, LOG_DISARMED 0 logs while armed) or record the telemetry (.tlog) with your ground station.
+
+    Args:
+        plan: the plan JSON printed by `torchsub fit --plan`.
+        connect: pymavlink URL of the vehicle.
+        telemetry_timeout: stop (neutral, disarm) when nothing arrives for this long (s).
+        record: also record the telemetry as a .tlog here (the streams the fit needs are requested at 20 Hz).
+    """
+    from deploy.diveplan import fly_plan, read_plan
+
+    print(json.dumps(fly_plan(connect, read_plan(plan), telemetry_timeout_s=telemetry_timeout, record=record)))
+
+
+def sitl_dive_cmd(
+    out: tyro.conf.Positional[Path],
+    frame: Literal["vectored", "vectored_6dof"] = "vectored_6dof",
+    seed: int = 0,
+    parameters: str = "von_benzon_2022",
+    start_depth: float = 15.0,
+    sitl: Optional[Path] = None,
+    instance: int = 0,
+) -> None:
+    """Fly the dive plan on ArduSub SITL (the bridge running --parameters) and keep ArduSub's own .bin log at OUT.
+
+    Run inside a network namespace (netns-run), as the other sitl-* commands.
+
+    Args:
+        out: where to copy SITL's DataFlash log.
+        frame: ArduSub frame.
+        seed: the plan's seed (another seed: a held-out dive).
+        parameters: the SITL vehicle's physics: a parameter set or file.
+        start_depth: the bridge's start depth (m, down +).
+        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL).
+        instance: SITL instance (-I).
+    """
+    import torch
+
+    from deploy.diveplan import record_dive_sitl
+
+    torch.set_num_threads(1)
+    print(json.dumps(record_dive_sitl(out, frame=frame, seed=seed, parameters=parameters, start_depth=start_depth,
+                                      sitl_options={"binary": sitl, "instance": instance})))
 
 
 def test_vehicle_cmd(
@@ -584,6 +698,9 @@ def main(argv: list[str] | None = None) -> None:
         "sitl-bridge": sitl_bridge_cmd,
         "sitl-validate": sitl_validate_cmd,
         "sitl-modes": sitl_modes_cmd,
+        "sitl-dive": sitl_dive_cmd,
+        "fit": fit_cmd,
+        "fly-plan": fly_plan_cmd,
         "test-vehicle": test_vehicle_cmd,
         "paper": paper_cmd,
         "perception-bench": perception_bench_cmd,

@@ -38,13 +38,14 @@ env's generator. With ``disturbance=False`` d = 0.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, Sequence
 
 import torch
 from tensordict import TensorDict
 
 from .base import VehicleModel, stack_last
+from .parameter_file import ParameterFileError, is_parameter_file, load_parameter_file
 
 __all__ = ["BlueROV2_4DOF", "REPORT_COEFFICIENTS", "DISTURBANCE_MEAN", "DISTURBANCE_COV"]
 
@@ -78,10 +79,14 @@ class BlueROV2_4DOF(VehicleModel):
         dt: Euler step and control period (s); the report's 0.1 s. The
             coefficients were identified at this step, so change it only to
             study the integrator.
+        parameters: ``"report"`` (the identified coefficients above) or the path of a parameter file
+            (:mod:`envs.vehicles.parameter_file`, keys ``lin quad cross gain dist_mean dist_cov``).
     """
 
     disturbance: bool = True
     dt: float = 0.1
+    parameters: str = "report"
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     name: ClassVar[str] = "bluerov2_4dof"
     state_dim: ClassVar[int] = 8
@@ -93,30 +98,53 @@ class BlueROV2_4DOF(VehicleModel):
     def __post_init__(self):
         if not (math.isfinite(self.dt) and 0.0 < self.dt <= 1.0):
             raise ValueError(f"bluerov2_4dof: dt must be in (0, 1] s, got {self.dt!r}")
+        if is_parameter_file(self.parameters):
+            try:
+                self._cache["values"] = load_parameter_file(self.parameters, self.name)
+            except ParameterFileError as exc:
+                raise ValueError(f"bluerov2_4dof: {exc}") from None
+        elif self.parameters != "report":
+            raise ValueError(f"bluerov2_4dof: unknown parameters {self.parameters!r}; known: ['report'] "
+                             f"or the path of a parameter file (.json, written by `torchsub fit`)")
 
     @property
     def noise_dim(self) -> int:  # type: ignore[override]
         return 4 if self.disturbance else 0
 
-    def default_params(self, batch_shape: Sequence[int], device=None, dtype=torch.float32) -> TensorDict:
+    def parameter_values(self) -> dict:
+        """The coefficients of ``parameters`` (the report's or a file's) as plain lists, keys as the params."""
+        if "values" in self._cache:
+            return dict(self._cache["values"])
         c = REPORT_COEFFICIENTS
+        return {
+            # [vx, vy, vz, ω] linear damping (1/s)
+            "lin": [c["a_vx"], c["a_vy"], c["a_vz"], c["a_vw"]],
+            # [vx, vy, vz, ω] quadratic damping
+            "quad": [c["a_vx2"], c["a_vy2"], c["a_vz2"], c["a_vw2"]],
+            # cross couplings [a_vyw (vy ω → vx), a_vwx (vx ω → vy), a_vxy (vx vy → ω)]
+            "cross": [c["a_vyw"], c["a_vwx"], c["a_vxy"]],
+            # control effectiveness [b_vx, b_vy, b_vz, b_vw]
+            "gain": [c["b_vx"], c["b_vy"], c["b_vz"], c["b_vw"]],
+            "dist_mean": list(DISTURBANCE_MEAN),
+            "dist_cov": [x for row in DISTURBANCE_COV for x in row],
+        }
+
+    def default_params(self, batch_shape: Sequence[int], device=None, dtype=torch.float32) -> TensorDict:
+        p = self.parameter_values()
         batch_shape = tuple(batch_shape)
 
         def vec(*values):
             return torch.tensor(values, device=device, dtype=dtype).expand(*batch_shape, len(values)).clone()
 
-        chol = torch.linalg.cholesky(torch.tensor(DISTURBANCE_COV, dtype=torch.float64)).to(device=device, dtype=dtype)
+        cov = torch.tensor(p["dist_cov"], dtype=torch.float64).reshape(4, 4)
+        chol = torch.linalg.cholesky(cov).to(device=device, dtype=dtype)
         return TensorDict(
             {
-                # [vx, vy, vz, ω] linear damping (1/s)
-                "lin": vec(c["a_vx"], c["a_vy"], c["a_vz"], c["a_vw"]),
-                # [vx, vy, vz, ω] quadratic damping
-                "quad": vec(c["a_vx2"], c["a_vy2"], c["a_vz2"], c["a_vw2"]),
-                # cross couplings [a_vyw (vy ω → vx), a_vwx (vx ω → vy), a_vxy (vx vy → ω)]
-                "cross": vec(c["a_vyw"], c["a_vwx"], c["a_vxy"]),
-                # control effectiveness [b_vx, b_vy, b_vz, b_vw]
-                "gain": vec(c["b_vx"], c["b_vy"], c["b_vz"], c["b_vw"]),
-                "dist_mean": vec(*DISTURBANCE_MEAN),
+                "lin": vec(*p["lin"]),
+                "quad": vec(*p["quad"]),
+                "cross": vec(*p["cross"]),
+                "gain": vec(*p["gain"]),
+                "dist_mean": vec(*p["dist_mean"]),
                 "dist_chol": chol.expand(*batch_shape, 4, 4).clone(),
             },
             batch_size=batch_shape,

@@ -55,6 +55,7 @@ from tensordict import TensorDict
 from ..gnc import cross, euler_to_quat, quat_kinematics, quat_rotate, quat_rotate_inverse, quat_to_euler
 from . import autopilot as ap
 from .base import VehicleModel, stack_last
+from .parameter_file import ParameterFileError, is_parameter_file, load_parameter_file
 from .thrusters import FRAMES, ROW_AXES, THRUST_CURVES, Frame, mix, mix_rows
 
 __all__ = ["BlueROV2_6DOF", "PARAMETER_SETS", "GRAVITY"]
@@ -116,7 +117,8 @@ class BlueROV2_6DOF(VehicleModel):
         frame: ``"vectored"`` (standard, 6 thrusters; pilot axes forward,
             lateral, throttle, yaw) or ``"vectored_6dof"`` (Heavy, 8
             thrusters; adds roll, pitch).
-        parameters: ``"von_benzon_2022"`` (default) or ``"wu_2018"``.
+        parameters: ``"von_benzon_2022"`` (default), ``"wu_2018"``, or the path of a parameter file
+            (:mod:`envs.vehicles.parameter_file`; ``torchsub fit`` writes them).
         action_mode: ``"pilot"`` (ArduSub pilot axes mixed as ArduSub does) or
             ``"thrusters"`` (one output in [-1, 1] per thruster).
         thrust_curve: ``"von_benzon_2022"`` or ``"ardusub_sitl"``.
@@ -142,9 +144,16 @@ class BlueROV2_6DOF(VehicleModel):
     motion_feature_names: ClassVar[tuple[str, ...]] = ("u", "v", "w", "p", "q", "r", "gx", "gy", "gz")
 
     def __post_init__(self):
+        if is_parameter_file(self.parameters):
+            try:
+                self._cache["values"] = load_parameter_file(self.parameters, self.name)
+            except ParameterFileError as exc:
+                raise ValueError(f"bluerov2_6dof: {exc}") from None
+        elif self.parameters not in PARAMETER_SETS:
+            raise ValueError(f"bluerov2_6dof: unknown parameters {self.parameters!r}; known: {sorted(PARAMETER_SETS)} "
+                             f"or the path of a parameter file (.json, written by `torchsub fit`)")
         for value, known, what in (
             (self.frame, FRAMES, "frame"),
-            (self.parameters, PARAMETER_SETS, "parameters"),
             (self.action_mode, ACTION_MODES, "action_mode"),
             (self.thrust_curve, THRUST_CURVES, "thrust_curve"),
         ):
@@ -191,8 +200,17 @@ class BlueROV2_6DOF(VehicleModel):
         return self.frame_spec.axes
 
     # -------------------------------------------------------------- parameters
-    def default_params(self, batch_shape: Sequence[int], device=None, dtype=torch.float32) -> TensorDict:
+    def parameter_values(self) -> dict:
+        """The physical parameters of ``parameters`` (a set or a file) as plain numbers and lists (SI units)."""
+        if "values" in self._cache:
+            return dict(self._cache["values"])
         p = PARAMETER_SETS[self.parameters]
+        return {"mass": p.mass, "volume": p.volume, "rho": p.rho, "inertia": list(p.inertia), "cob": list(p.cob),
+                "added_mass": list(p.added_mass), "linear_damping": list(p.linear_damping),
+                "quadratic_damping": list(p.quadratic_damping), "thrust_scale": 1.0}
+
+    def default_params(self, batch_shape: Sequence[int], device=None, dtype=torch.float32) -> TensorDict:
+        p = self.parameter_values()
         batch_shape = tuple(batch_shape)
 
         def vec(values):
@@ -202,16 +220,17 @@ class BlueROV2_6DOF(VehicleModel):
 
         return TensorDict(
             {
-                "mass": vec(p.mass).squeeze(-1),
-                "volume": vec(p.volume).squeeze(-1),
-                "rho": vec(p.rho).squeeze(-1),
-                "inertia": vec(p.inertia),
-                "cob": vec(p.cob),
-                "added_mass": vec(p.added_mass),
-                "linear_damping": vec(p.linear_damping),
-                "quadratic_damping": vec(p.quadratic_damping),
+                "mass": vec(p["mass"]).squeeze(-1),
+                "volume": vec(p["volume"]).squeeze(-1),
+                "rho": vec(p["rho"]).squeeze(-1),
+                "inertia": vec(p["inertia"]),
+                "cob": vec(p["cob"]),
+                "added_mass": vec(p["added_mass"]),
+                "linear_damping": vec(p["linear_damping"]),
+                "quadratic_damping": vec(p["quadratic_damping"]),
                 "current": vec(self.current),
-                "thrust_scale": vec(1.0).squeeze(-1),  # dimensionless, for domain randomisation
+                # dimensionless: 1 for a named set (domain randomisation scales it); a fitted file's value
+                "thrust_scale": vec(p["thrust_scale"]).squeeze(-1),
             },
             batch_size=batch_shape,
             device=device,
@@ -412,7 +431,10 @@ class BlueROV2_6DOF(VehicleModel):
             k4 = f(torch.add(x, k3, alpha=h), tau, pre)
             x = torch.add(x, k1.add_(k4).add_(k2.add_(k3), alpha=2.0), alpha=h / 6.0)
             q = x[3:7]
-            q.mul_(q.square().sum(0, keepdim=True).rsqrt())  # renormalise the quaternion
+            if x.requires_grad:  # out of place, so autograd can differentiate the step (envs.sysid)
+                x = torch.cat((x[0:3], q * q.square().sum(0, keepdim=True).rsqrt(), x[7:]), 0)
+            else:
+                q.mul_(q.square().sum(0, keepdim=True).rsqrt())  # renormalise the quaternion
         return x.movedim(0, -1)  # batch-first shape, batch-innermost memory (envs.tasks.base)
 
     def step_flags(self, params) -> tuple:

@@ -1,0 +1,292 @@
+"""ArduSub dive logs read through pymavlink (``mavutil``), resampled onto one clock, for ``torchsub fit``.
+
+Two kinds of log, chosen by the file's suffix:
+
+* **DataFlash** ``.bin`` (the autopilot's own log, ``LOG_BACKEND_TYPE`` 1; SITL
+  writes ``logs/NNNNNNNN.BIN`` in its working directory): ``RCOU`` (servo PWM,
+  µs), the EKF's attitude ``XKQ`` (quaternion, core 0; else ``ATT`` Euler,
+  deg), velocity and position ``XKF1`` (``VN VE VD``, ``PN PE PD``, NED, core
+  0; ``NKF1``/``NKQ`` for EKF2 logs) and the gyro ``IMU`` (instance 0, rad/s,
+  body). The clock is ``TimeUS``.
+* **Telemetry** ``.tlog`` (what a ground station records): ``SERVO_OUTPUT_RAW``
+  (``servoN_raw``), ``ATTITUDE`` (Euler and body rates, rad, rad/s),
+  ``LOCAL_POSITION_NED`` (m, m/s); the clock is the vehicle's
+  ``time_boot_ms``/``time_usec``. ``SCALED_IMU`` is not needed (``ATTITUDE``
+  carries the rates).
+
+Everything is resampled onto a uniform grid of step ``dt`` over the span all
+sources cover: states by linear interpolation (quaternions normalised, sign
+aligned), motor PWM by zero-order hold (the last output at or before each
+grid time, as the thrusters hold it). A grid point is valid only where every
+source has a sample within ``max_gap_s`` on each side, from the first motor
+output off neutral on (before it a vehicle may be on deck or held), and
+(DataFlash) while armed; gaps are never filled.
+
+What a user gets wrong gets one clear :class:`LogError` naming it: a missing
+file, an unknown suffix, a file that is not a log of that kind, a log without
+the messages the fit needs (it names them and what they are for), a log
+shorter than a few seconds, non-finite values.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from . import DeployError
+
+__all__ = ["DiveLog", "LogError", "read_log", "to_record", "NEEDS"]
+
+#: what the fit needs, per log kind: role -> accepted message types (the first present is used)
+NEEDS = {
+    "bin": {"motor outputs": ("RCOU",), "EKF velocity and position": ("XKF1", "NKF1"),
+            "attitude": ("XKQ", "NKQ", "ATT"), "gyro": ("IMU",)},
+    "tlog": {"motor outputs": ("SERVO_OUTPUT_RAW",), "EKF velocity and position": ("LOCAL_POSITION_NED",),
+             "attitude": ("ATTITUDE",), "gyro": ("ATTITUDE",)},
+}
+
+
+class LogError(DeployError):
+    """A dive log that cannot be read, or lacks what the fit needs (the message says which)."""
+
+
+@dataclass
+class DiveLog:
+    """One dive on a uniform clock (all tensors float64, ``N`` grid points).
+
+    Attributes:
+        t: ``[N]`` s since the first grid point. pwm: ``[N, 16]`` motor PWM (µs; 0 = not driven).
+        quat: ``[N, 4]`` attitude ``[w, x, y, z]`` body->NED. vel_ned: ``[N, 3]`` m/s. pos_ned: ``[N, 3]`` m.
+        gyro: ``[N, 3]`` body rates (rad/s). valid: ``[N]`` bool (module docstring). dt: grid step (s).
+        path, kind: where it came from; counts: messages read per type.
+    """
+
+    t: torch.Tensor
+    pwm: torch.Tensor
+    quat: torch.Tensor
+    vel_ned: torch.Tensor
+    pos_ned: torch.Tensor
+    gyro: torch.Tensor
+    valid: torch.Tensor
+    dt: float
+    path: str
+    kind: str
+    counts: dict = field(default_factory=dict)
+    pwm_times: torch.Tensor | None = None  # the raw motor-output samples' times (s, on the grid's clock) ...
+    pwm_raw: torch.Tensor | None = None  # ... and values [M, 16], for :meth:`outputs` with a lead
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1] - self.t[0]) if len(self.t) else 0.0
+
+    def outputs(self, n: int, lead_s: float = 0.0, jitter: torch.Generator | None = None) -> torch.Tensor:
+        """Motor outputs ``[N, n]`` in [−1, 1] from the first ``n`` channels (``(pwm − 1500)/400``; 0 µs neutral).
+
+        ``lead_s``: each grid point takes the last output logged at or before ``t + lead_s``. The log shows an
+        output change only at its first sample after it (``RCOU`` at ~10 Hz), and the logged motion may lag the
+        outputs, so the logged outputs trail the thrust; :func:`deploy.fit.fit_logs` picks the lead that fits
+        the data best (measured on ArduSub SITL: 0.1 s, README "System identification").
+        """
+        if (lead_s or jitter is not None) and self.pwm_times is not None:
+            ts = self.pwm_times
+            if jitter is not None:  # each sample that shows a change: anywhere within ± half its interval
+                gap = torch.cat((ts[:1] * 0, ts[1:] - ts[:-1]))
+                changed = torch.cat((torch.tensor([False]), (self.pwm_raw[1:, :n] != self.pwm_raw[:-1, :n]).any(-1)))
+                u = torch.rand(len(ts), generator=jitter, dtype=ts.dtype) - 0.5
+                ts = torch.where(changed, ts + u * gap, ts)
+                ts = torch.cummax(ts, 0).values  # keep the samples in order
+            i = (torch.searchsorted(ts.contiguous(), self.t + lead_s, right=True) - 1).clamp(min=0)
+            p = self.pwm_raw[i, :n]
+        else:
+            p = self.pwm[:, :n]
+        return torch.where(p > 0, (p - 1500.0) / 400.0, torch.zeros_like(p)).clamp(-1.0, 1.0)
+
+
+def _euler_to_quat(roll, pitch, yaw):
+    from envs.gnc import euler_to_quat
+
+    return euler_to_quat(torch.stack((roll, pitch, yaw), -1))
+
+
+def _read_messages(path: Path, kind: str) -> tuple[dict[str, list], dict]:
+    """Rows per role: ``(t_s, values...)``; raises :class:`LogError` for unreadable files."""
+    from pymavlink import mavutil
+
+    types = sorted({t for roles in NEEDS[kind].values() for t in roles} | ({"ARM", "EV"} if kind == "bin" else set()))
+    try:
+        if kind == "bin":
+            m = mavutil.mavlink_connection(str(path), zero_time_base=False)
+        else:
+            m = mavutil.mavlink_connection(str(path), dialect="ardupilotmega", robust_parsing=True)
+    except Exception as exc:  # noqa: BLE001 - pymavlink raises many kinds for a file that is not a log
+        raise LogError(f"{path}: not a readable {'DataFlash' if kind == 'bin' else 'telemetry'} log ({exc})") from None
+    rows: dict[str, list] = {t: [] for t in types}
+    counts: dict[str, int] = {}
+    while True:
+        try:
+            msg = m.recv_match(type=types)
+        except Exception as exc:  # noqa: BLE001 - a corrupt block deep in the file
+            raise LogError(f"{path}: corrupt log after {sum(counts.values())} messages ({type(exc).__name__}: {exc})") from None
+        if msg is None:
+            break
+        name = msg.get_type()
+        if name == "BAD_DATA":
+            continue
+        counts[name] = counts.get(name, 0) + 1
+        d = msg.to_dict()
+        if kind == "bin":
+            if name in ("XKF1", "NKF1", "XKQ", "NKQ") and d.get("C", 0) != 0 or name == "IMU" and d.get("I", 0) != 0:
+                continue
+            rows[name].append((d["TimeUS"] * 1e-6, d))
+        else:
+            if msg.get_srcSystem() != 1:
+                continue  # the vehicle's own messages only (a GCS's echo, a camera, ...)
+            tb = d.get("time_boot_ms")
+            ts = tb * 1e-3 if tb is not None else d.get("time_usec", 0) * 1e-6
+            rows[name].append((ts, d))
+    m.close()
+    if not counts:
+        raise LogError(f"{path}: no {'DataFlash' if kind == 'bin' else 'MAVLink'} messages in the file "
+                       f"(empty, truncated at the start, or not a log)")
+    return rows, counts
+
+
+def _pick(rows: dict, kind: str, path: Path) -> dict[str, str]:
+    chosen, missing = {}, []
+    for role, types in NEEDS[kind].items():
+        have = [t for t in types if len(rows.get(t, ())) >= 2]
+        if have:
+            chosen[role] = have[0]
+        else:
+            missing.append(f"{role} ({' or '.join(types)})")
+    if missing:
+        raise LogError(f"{path}: the log lacks what the fit needs: {'; '.join(missing)}. "
+                       + ("Log with LOG_BITMASK including ATTITUDE_MED, RCOUT, IMU and NKF/XKF (ArduSub's default)"
+                          if kind == "bin" else "Record telemetry with these streams on (SR0_* / SET_MESSAGE_INTERVAL)"))
+    return chosen
+
+
+def _table(rows: list, columns, path: Path, what: str) -> tuple[torch.Tensor, torch.Tensor]:
+    t = torch.tensor([r[0] for r in rows], dtype=torch.float64)
+    v = torch.tensor([[float(r[1][c]) for c in columns] for r in rows], dtype=torch.float64)
+    order = torch.argsort(t, stable=True)
+    t, v = t[order], v[order]
+    keep = torch.cat((torch.tensor([True]), t[1:] > t[:-1]))  # one sample per time stamp
+    t, v = t[keep], v[keep]
+    bad = ~torch.isfinite(v).all(-1)
+    if bool(bad.all()):
+        raise LogError(f"{path}: every {what} sample is non-finite")
+    return t[~bad], v[~bad]  # non-finite samples are dropped, so their time becomes a gap (never a value)
+
+
+def _interp(t_src: torch.Tensor, v_src: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    i = torch.searchsorted(t_src, t).clamp(1, len(t_src) - 1)
+    t0, t1 = t_src[i - 1], t_src[i]
+    w = ((t - t0) / (t1 - t0)).clamp(0.0, 1.0).unsqueeze(-1)
+    return v_src[i - 1] + w * (v_src[i] - v_src[i - 1])
+
+
+def _covered(t_src: torch.Tensor, t: torch.Tensor, max_gap: float) -> torch.Tensor:
+    """Grid points with a sample of this source within ``max_gap`` before and after."""
+    i = torch.searchsorted(t_src, t)
+    before = torch.where(i > 0, t - t_src[(i - 1).clamp(min=0)], torch.full_like(t, math.inf))
+    after = torch.where(i < len(t_src), t_src[i.clamp(max=len(t_src) - 1)] - t, torch.full_like(t, math.inf))
+    exact = (i < len(t_src)) & (t_src[i.clamp(max=len(t_src) - 1)] == t)
+    return exact | ((before <= max_gap) & (after <= max_gap))
+
+
+def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: float = 5.0) -> DiveLog:
+    """Read one ``.bin`` or ``.tlog`` dive log onto a grid of step ``dt`` (module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise LogError(f"log {path} does not exist")
+    suffix = path.suffix.lower()
+    if suffix not in (".bin", ".tlog"):
+        raise LogError(f"log {path}: unknown kind {path.suffix!r}; give a DataFlash .bin or a telemetry .tlog")
+    if not (0.005 <= dt <= 1.0):
+        raise LogError(f"dt must be in [0.005, 1] s, got {dt}")
+    kind = suffix[1:]
+    rows, counts = _read_messages(path, kind)
+    chosen = _pick(rows, kind, path)
+    if kind == "bin":
+        t_out, pwm = _table(rows["RCOU"], [f"C{i}" for i in range(1, 15)], path, "RCOU")
+        pwm = torch.cat((pwm, torch.zeros(len(pwm), 2, dtype=torch.float64)), 1)
+        kf = chosen["EKF velocity and position"]
+        t_v, nav = _table(rows[kf], ["VN", "VE", "VD", "PN", "PE", "PD"], path, kf)
+        att = chosen["attitude"]
+        if att in ("XKQ", "NKQ"):
+            t_q, q = _table(rows[att], ["Q1", "Q2", "Q3", "Q4"], path, att)
+        else:
+            t_q, e = _table(rows[att], ["Roll", "Pitch", "Yaw"], path, att)
+            q = _euler_to_quat(*torch.deg2rad(e).unbind(-1))
+        t_g, gyro = _table(rows["IMU"], ["GyrX", "GyrY", "GyrZ"], path, "IMU")
+        arm_events = sorted([(r[0], bool(r[1]["ArmState"])) for r in rows.get("ARM", [])])
+    else:
+        t_out, pwm = _table(rows["SERVO_OUTPUT_RAW"], [f"servo{i}_raw" for i in range(1, 17)], path, "SERVO_OUTPUT_RAW")
+        t_v, nav = _table(rows["LOCAL_POSITION_NED"], ["vx", "vy", "vz", "x", "y", "z"], path, "LOCAL_POSITION_NED")
+        t_q, a = _table(rows["ATTITUDE"], ["roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"], path, "ATTITUDE")
+        q = _euler_to_quat(*a[:, :3].unbind(-1))
+        t_g, gyro = t_q, a[:, 3:6]
+        arm_events = []
+    q = q / q.norm(dim=-1, keepdim=True)
+    # consecutive samples on the same hemisphere, so that interpolating them is interpolating the rotation
+    sign = torch.ones(len(q), dtype=q.dtype)
+    dots = (q[1:] * q[:-1]).sum(-1)
+    sign[1:] = torch.cumprod(torch.where(dots < 0, -1.0, 1.0).to(q.dtype), 0)
+    q = q * sign.unsqueeze(-1)
+    start = max(float(s[0]) for s in (t_out, t_v, t_q, t_g))
+    end = min(float(s[-1]) for s in (t_out, t_v, t_q, t_g))
+    if end - start < min_duration_s:
+        raise LogError(f"{path}: only {max(end - start, 0.0):.1f} s where motor outputs, velocity, attitude and gyro "
+                       f"all overlap; the fit needs at least {min_duration_s:g} s (a truncated log?)")
+    t = start + dt * torch.arange(int(math.floor((end - start) / dt)) + 1, dtype=torch.float64)
+    i_out = (torch.searchsorted(t_out, t, right=True) - 1).clamp(min=0)
+    quat = _interp(t_q, q, t)
+    quat = quat / quat.norm(dim=-1, keepdim=True)
+    nav_g = _interp(t_v, nav, t)
+    valid = _covered(t_v, t, max_gap_s) & _covered(t_q, t, max_gap_s) & _covered(t_g, t, max_gap_s)
+    valid &= (t - t_out[i_out]) <= max_gap_s
+    # from the first motor output off neutral on: before it the vehicle may be on deck, on a stand or held by a
+    # diver (the SITL bridge holds it at its start pose, deploy.sitl_bridge), which no model of free motion fits
+    moving = (pwm[:, :8] != 1500) & (pwm[:, :8] > 0)
+    if bool(moving.any()):
+        valid &= t >= t_out[int(moving.any(-1).nonzero()[0])]
+    if arm_events:  # DataFlash: only while armed (a log may begin before arming)
+        ev_t = torch.tensor([e[0] for e in arm_events], dtype=torch.float64)
+        ev_a = torch.tensor([e[1] for e in arm_events])
+        j = torch.searchsorted(ev_t, t, right=True) - 1
+        armed = torch.where(j >= 0, ev_a[j.clamp(min=0)], torch.tensor(True))  # logs start at arming by default
+        valid &= armed
+    return DiveLog(t=t - start, pwm=pwm[i_out], quat=quat, vel_ned=nav_g[:, 0:3], pos_ned=nav_g[:, 3:6],
+                   gyro=_interp(t_g, gyro, t), valid=valid, dt=float(dt), path=str(path), kind=kind,
+                   counts={k: counts[k] for k in sorted(counts)}, pwm_times=t_out - start, pwm_raw=pwm)
+
+
+def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator | None = None):
+    """The :class:`envs.sysid.Record` of a dive for ``model`` (its state layout and action space).
+
+    ``bluerov2_6dof`` (``action_mode="thrusters"``): the motor outputs of the frame's thrusters, the state from
+    the EKF's position, velocity (rotated into the body frame) and attitude and the gyro. ``bluerov2_4dof``: the
+    pilot axes the standard frame's mixer turned into those outputs (least squares over its six motors: exact
+    while no motor saturates), the state from the same navigation (:meth:`state_from_navigation`).
+    """
+    from envs.gnc import quat_to_euler
+    from envs.sysid import Record, body_state_6dof
+
+    if model.name == "bluerov2_6dof":
+        n = model.frame_spec.n_thrusters
+        state = body_state_6dof(log.pos_ned, log.quat, log.vel_ned, log.gyro)
+        return Record(state=state, inputs=log.outputs(n, lead_s, jitter), valid=log.valid, dt=log.dt, name=log.path)
+    if model.name == "bluerov2_4dof":
+        from envs.vehicles.thrusters import FRAMES
+
+        frame = FRAMES["vectored"]
+        A = frame.axis_matrix().to(torch.float64)  # [4 axes, 6 motors]: outputs = axes @ A
+        axes = log.outputs(frame.n_thrusters, lead_s, jitter) @ torch.linalg.pinv(A)
+        order = [frame.axes.index(a) for a in ("forward", "lateral", "throttle", "yaw")]  # the 4-DOF action order
+        state = model.state_from_navigation(log.pos_ned, log.vel_ned, quat_to_euler(log.quat), log.gyro)
+        return Record(state=state, inputs=axes[:, order].clamp(-1, 1), valid=log.valid, dt=log.dt, name=log.path)
+    raise LogError(f"no dive-log fit for model {model.name!r}")

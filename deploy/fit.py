@@ -1,0 +1,152 @@
+"""``torchsub fit``: dive logs -> a fitted parameter file, with its uncertainty and a held-out check.
+
+The pieces: :mod:`deploy.ardulog` reads the logs onto one clock,
+:mod:`envs.sysid` fits the batched model to them (method, loss, priors and
+bounds in its docstring), :mod:`envs.vehicles.parameter_file` writes the
+result where ``envs.make(..., parameters=PATH)``, ``torchsub train
+--parameters`` and ``torchsub sitl-bridge --parameters`` read it.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+
+from . import DeployError
+from .diveplan import plan_json
+
+__all__ = ["fit_logs", "plan_json", "plot_predictions"]
+
+
+def _model(model: str, frame: str, prior: str | None, dt: float):
+    import envs
+
+    opts = {"dt": dt}
+    if model == "bluerov2_6dof":
+        opts.update(frame=frame, action_mode="thrusters")
+    if prior is not None:
+        opts["parameters"] = prior
+    return envs.make_model(model, **opts)
+
+
+#: input leads tried (s): the log's outputs are moved this much earlier (:meth:`deploy.ardulog.DiveLog.outputs`)
+LEADS = (0.0, 0.05, 0.1, 0.15, 0.2)
+
+
+def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", prior: str | None = None,
+             out: Path | None = Path("fitted.json"), validate=(), horizon: int | None = None, stride: int | None = None,
+             iters: int = 200, blocks: int = 5, dt: float = 0.1, predict_s: float = 5.0, plot: Path | None = None,
+             leads=LEADS, timing_variants: int = 3, progress: bool = True) -> dict:
+    """Read ``logs``, fit, write ``out`` (a parameter file with the fit's report), check on ``validate`` logs.
+
+    The input lead (how much the logged outputs trail the motion they cause) is chosen from ``leads`` by the
+    loss of a short fit (a quarter of ``iters``) at each; the full fit runs at the best one.
+    ``timing_variants`` refits with the logged output changes moved within their sampling interval give the
+    input-timing uncertainty (:func:`envs.sysid.fit`; 0: none).
+    """
+    from envs import sysid
+    from envs.vehicles.parameter_file import save_parameter_file
+
+    from .ardulog import read_log, to_record
+
+    def say(msg):
+        if progress:
+            print(f"fit: {msg}", file=sys.stderr, flush=True)
+
+    if not logs:
+        raise DeployError("no dive logs given")
+    if not (0.5 <= predict_s <= 60.0):
+        raise DeployError(f"predict_s must be in [0.5, 60] s, got {predict_s}")
+    m = _model(model, frame, prior, dt)
+    dives = []
+    for p in logs:
+        log = read_log(p, dt=dt)
+        say(f"{p}: {log.duration_s:.1f} s, {float(log.valid.double().mean()):.1%} valid ({log.kind}: "
+            + ", ".join(f"{k} {v}" for k, v in log.counts.items()) + ")")
+        dives.append(log)
+    records = [to_record(log, m) for log in dives]
+    try:
+        exc = sysid.excitation(m, records)
+    except ValueError as e:
+        raise DeployError(f"{', '.join(map(str, logs))}: {e}") from None
+    if exc["not_excited"]:
+        say(f"not excited: {', '.join(exc['not_excited'])} (their parameters stay near the prior)")
+    leads = tuple(float(x) for x in leads)
+    if not leads or any(not (0.0 <= x <= 1.0) for x in leads):
+        raise DeployError(f"leads must be in [0, 1] s, got {leads}")
+    lead_losses = {}
+    if len(leads) > 1:
+        for lead in leads:
+            short = sysid.fit(m, [to_record(log, m, lead) for log in dives], horizon=horizon, stride=stride,
+                              iters=max(iters // 4, 10), blocks=0)
+            lead_losses[lead] = round(short.loss, 2)
+            say(f"input lead {lead:.2f} s: loss {short.loss:.1f}")
+    lead = min(lead_losses, key=lead_losses.get) if lead_losses else leads[0]
+    records = [to_record(log, m, lead) for log in dives]
+    gen = torch.Generator().manual_seed(0)
+    variants = [[to_record(log, m, lead, jitter=gen).inputs for log in dives] for _ in range(timing_variants)]
+    say(f"fitting {model} ({frame if model == 'bluerov2_6dof' else 'report model'}), input lead {lead:.2f} s ...")
+    res = sysid.fit(m, records, horizon=horizon, stride=stride, iters=iters, blocks=blocks, progress=say,
+                    input_variants=variants)
+    say(f"{res.segments} segments of {res.horizon} steps, {res.iterations} evaluations, {res.seconds:.1f} s, "
+        f"reduced chi2 {res.chi2_reduced:.3g}")
+    prior_name = prior or m.parameters
+    result = {"model": model, "frame": frame if model == "bluerov2_6dof" else None, "prior": prior_name,
+              "logs": [str(p) for p in logs], "excitation": exc, "input_lead_s": lead,
+              "input_lead_losses": {str(k): v for k, v in lead_losses.items()}, **res.as_dict(),
+              "not_pinned": [r["name"] for r in res.report if not r["pinned"]]}
+    if validate:
+        n = int(round(predict_s / dt))
+        held = [to_record(read_log(p, dt=dt), m, lead) for p in validate]
+        prior_vals = m.parameter_values()
+        result["validation"] = {"logs": [str(p) for p in validate],
+                                "fitted": sysid.prediction_errors(m, res.values, held, n, max(n // 5, 1)),
+                                "prior": sysid.prediction_errors(m, prior_vals, held, n, max(n // 5, 1))}
+        if plot is not None:
+            result["plot"] = str(plot_predictions(m, {"fitted": res.values, f"prior ({prior_name})": prior_vals},
+                                                  held[0], n, Path(plot)))
+    if out is not None:
+        src = (f"torchsub fit of {model} to {', '.join(Path(p).name for p in logs)} (prior {prior_name}); "
+               f"fitted: {', '.join(sysid.FIT_KEYS[model])}")
+        result["parameter_file"] = str(save_parameter_file(out, model, res.values, src, fit=result))
+    return result
+
+
+def plot_predictions(model, variants: dict, record, horizon: int, path: Path, windows: int = 4) -> Path:
+    """Open-loop predictions of each parameter variant against the log, over ``windows`` evenly spaced windows."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs import sysid
+
+    x0, u, y, _ = sysid.segments([record], horizon, horizon)
+    x0 = sysid.prediction_start(model, x0, y)
+    pick = torch.linspace(0, x0.shape[0] - 1, min(windows, x0.shape[0])).long()
+    cols = ((0, "north (m)"), (1, "east (m)"), (2, "down (m)"))
+    fig, axes = plt.subplots(len(pick), len(cols), figsize=(4.2 * len(cols), 2.6 * len(pick)), squeeze=False)
+    t = model.dt * torch.arange(1, horizon + 1)
+    preds = {}
+    with torch.no_grad():
+        for name, vals in variants.items():
+            vt = {k: torch.as_tensor(v, dtype=torch.float64).reshape(-1) for k, v in vals.items()}
+            preds[name] = sysid.predict(model, vt, x0[pick], u[pick])
+    for r, _ in enumerate(pick):
+        for c, (col, label) in enumerate(cols):
+            ax = axes[r, c]
+            ax.plot(t, y[pick[r], :, col], "k", lw=1.6, label="log (EKF)")
+            for name, p in preds.items():
+                ax.plot(t, p[r, :, col], lw=1.1, ls="--", label=name)
+            ax.set_title(f"window {int(pick[r])}: {label}", fontsize=9)
+            ax.grid(alpha=0.3)
+            if r == 0 and c == 0:
+                ax.legend(fontsize=7)
+    fig.suptitle(f"{model.name}: open-loop predictions over {horizon * model.dt:.1f} s from the log's state")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

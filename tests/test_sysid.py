@@ -1,0 +1,294 @@
+"""System identification (`torchsub fit`): parameter files, dive plans, log reading, the fit, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from pathlib import Path
+
+import pytest
+import torch
+
+import envs
+from deploy import DeployError
+from deploy.ardulog import LogError, read_log, to_record
+from deploy.diveplan import AMPLITUDES, dive_plan, plan_duration, plan_json, read_plan
+from envs import sysid
+from envs.vehicles.parameter_file import ParameterFileError, load_parameter_file, save_parameter_file
+
+DATA = Path(__file__).parent / "data"
+TRUTH = Path(__file__).parents[1] / "benchmarks" / "sysid" / "heavy_truth.json"
+
+
+# ----------------------------------------------------------------------------- parameter files
+def test_parameter_file_reaches_the_env_and_the_bridge(tmp_path):
+    vals = envs.make_model("bluerov2_6dof").parameter_values()
+    vals["quadratic_damping"] = [2 * v for v in vals["quadratic_damping"]]
+    vals["thrust_scale"] = 0.8
+    path = save_parameter_file(tmp_path / "p.json", "bluerov2_6dof", vals, "test")
+    env = envs.make("waypoint", model="bluerov2_6dof", frame="vectored_6dof", parameters=str(path), batch_size=[3])
+    assert torch.allclose(env.params["quadratic_damping"][0], torch.tensor(vals["quadratic_damping"]))
+    assert torch.allclose(env.params["thrust_scale"], torch.full((3,), 0.8))
+    from deploy.sitl_bridge import SitlBridge
+
+    bridge = SitlBridge(port=0, frame="vectored_6dof", parameters=str(path))
+    try:
+        assert float(bridge.params["thrust_scale"][0]) == pytest.approx(0.8)
+    finally:
+        bridge.sock.close()
+    # the 4-DOF model takes one too
+    v4 = envs.make_model("bluerov2_4dof").parameter_values()
+    v4["gain"] = [1.0, 1.0, 1.0, 2.0]
+    p4 = save_parameter_file(tmp_path / "p4.json", "bluerov2_4dof", v4, "test")
+    env4 = envs.make("waypoint", model="bluerov2_4dof", parameters=str(p4), batch_size=[2])
+    assert env4.params["gain"][1].tolist() == [1.0, 1.0, 1.0, 2.0]
+
+
+@pytest.mark.parametrize("edit, match", [
+    (None, "does not exist"),
+    ("{not json", "not readable JSON"),
+    ({"format": "other"}, "not a torchsub parameter file"),
+    ({"model": "bluerov2_4dof"}, "not 'bluerov2_6dof'"),
+    ({"drop": "added_mass"}, "needs \\['added_mass'\\]"),
+    ({"set": ("mass", float("nan"))}, "non-finite"),
+    ({"set": ("mass", -1.0)}, "must be > 0"),
+    ({"set": ("inertia", [1.0, 2.0])}, "list of 3"),
+    ({"set": ("bogus", 1.0)}, "unknown parameter"),
+])
+def test_parameter_file_bad_input(tmp_path, edit, match):
+    path = tmp_path / "bad.json"
+    doc = {"format": "torchsub-parameters/1", "model": "bluerov2_6dof", "source": "t",
+           "values": envs.make_model("bluerov2_6dof").parameter_values()}
+    if isinstance(edit, str):
+        path.write_text(edit)
+    elif isinstance(edit, dict):
+        if "drop" in edit:
+            del doc["values"][edit["drop"]]
+        elif "set" in edit:
+            doc["values"][edit["set"][0]] = edit["set"][1]
+        else:
+            doc.update(edit)
+        path.write_text(json.dumps(doc))
+    with pytest.raises(ParameterFileError, match=match):
+        load_parameter_file(path, "bluerov2_6dof")
+    if edit is not None:  # through the model: a ValueError at construction, naming the model
+        with pytest.raises(ValueError, match="bluerov2_6dof"):
+            envs.make_model("bluerov2_6dof", parameters=str(path))
+    with pytest.raises(ValueError, match="unknown parameters 'nope'"):
+        envs.make_model("bluerov2_6dof", parameters="nope")
+
+
+def test_train_config_records_a_parameter_file_absolute(monkeypatch, tmp_path):
+    from policies.configs import EnvConfig, TrainConfig
+
+    monkeypatch.chdir(TRUTH.parent)
+    cfg = TrainConfig(env=EnvConfig(model="bluerov2_6dof", parameters=TRUTH.name)).validate()
+    assert Path(cfg.env.parameters).is_absolute() and Path(cfg.env.parameters) == TRUTH.resolve()
+    with pytest.raises(ValueError, match="does not exist"):
+        TrainConfig(env=EnvConfig(model="bluerov2_6dof", parameters=str(tmp_path / "x.json"))).validate()
+
+
+# ----------------------------------------------------------------------------- the dive plan
+def test_dive_plan_is_seeded_bounded_and_round_trips(tmp_path):
+    a, b, c = dive_plan("vectored_6dof", 0), dive_plan("vectored_6dof", 0), dive_plan("vectored_6dof", 1)
+    assert a == b and a != c and len(a) == len(c)
+    assert 150 < plan_duration(a) < 240
+    for _, axes in a:
+        assert set(axes) == {"forward", "lateral", "throttle", "yaw", "roll", "pitch"}
+        for k, v in axes.items():
+            assert abs(v) <= AMPLITUDES[k][-1] + 1e-9
+    # every axis is stepped both ways at its largest amplitude
+    for k in ("forward", "lateral", "throttle", "yaw"):
+        vals = [axes[k] for _, axes in a]
+        assert max(vals) == pytest.approx(AMPLITUDES[k][-1]) and min(vals) == pytest.approx(-AMPLITUDES[k][-1])
+    assert set(dive_plan("vectored", 0)[0][1]) == {"forward", "lateral", "throttle", "yaw"}
+    doc = plan_json("vectored_6dof", 0)
+    assert doc["rows"][0]["manual_control"]["z"] == 500  # neutral throttle
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps(doc))
+    assert read_plan(path) == [(t, {k: float(v) for k, v in ax.items()}) for t, ax in a]
+    doc["rows"][3]["axes"]["forward"] = 2.0
+    path.write_text(json.dumps(doc))
+    with pytest.raises(DeployError, match="row 3 has bad axes"):
+        read_plan(path)
+    path.write_text("[]")
+    with pytest.raises(DeployError, match="not a plan"):
+        read_plan(path)
+    with pytest.raises(DeployError, match="unknown frame"):
+        dive_plan("x")
+
+
+# ----------------------------------------------------------------------------- logs
+def test_read_dataflash_log_of_ardusub_sitl():
+    """The head (25 s) of a real ArduSub 4.7 SITL dive log (`torchsub sitl-dive`), read onto a 10 Hz grid."""
+    log = read_log(DATA / "sitl_dive_head.bin")
+    assert log.kind == "bin" and 24.0 < log.duration_s < 26.0
+    assert {"RCOU", "XKF1", "XKQ", "IMU"} <= set(log.counts)
+    # valid from the first motor output off neutral on (before it the bridge holds the vehicle at its start)
+    first = int(log.valid.nonzero()[0])
+    assert bool(log.valid[first:].all()) and 2.0 < float(log.t[first]) < 5.0  # spool-up, 2 s neutral
+    assert float((log.pwm[:first, :8] == 1500).double().mean()) == 1.0
+    assert torch.allclose(log.quat.norm(dim=-1), torch.ones(len(log.t), dtype=torch.float64))
+    out = log.outputs(8)
+    assert out.abs().max() <= 1.0 and float((out.abs() > 0.07).any(-1).double().mean()) > 0.3
+    # the plan's first step is a forward step: motors 1-4 on, 5-8 (vertical) off, and the vehicle moves north
+    on = (out[:, :4].abs() > 0.2).all(-1)
+    assert bool(on.any()) and float(out[on][:, 4:].abs().max()) == 0.0
+    assert float(log.vel_ned[on][:, 0].max()) > 0.2
+    lead = log.outputs(8, lead_s=0.1)
+    k = int(on.nonzero()[0])
+    assert bool((lead[k - 1, :4].abs() > 0.2).all())  # the same change, one 0.1 s step earlier
+    jittered = log.outputs(8, lead_s=0.05, jitter=torch.Generator().manual_seed(1))
+    moved = (jittered != log.outputs(8, lead_s=0.05)).any(-1)
+    assert 0 < int(moved.sum()) < len(moved) // 2  # only around the changes
+
+
+def test_read_log_bad_input(tmp_path):
+    with pytest.raises(LogError, match="does not exist"):
+        read_log(tmp_path / "none.bin")
+    (tmp_path / "x.csv").write_text("t,a\n")
+    with pytest.raises(LogError, match="unknown kind"):
+        read_log(tmp_path / "x.csv")
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(bytes(range(256)) * 40)
+    with pytest.raises(LogError, match="junk.bin"):
+        read_log(junk)
+    short = tmp_path / "short.bin"  # truncated: the formats and parameters, then only a few seconds of flight
+    short.write_bytes((DATA / "sitl_dive_head.bin").read_bytes()[:250_000])
+    with pytest.raises(LogError, match=r"truncated|lacks|only"):
+        read_log(short)
+    # a telemetry log without the motor outputs names what is missing
+    tl = tmp_path / "nomotors.tlog"
+    _write_tlog(tl, *_sim_4dof(40), skip=("SERVO_OUTPUT_RAW",))
+    with pytest.raises(LogError, match=r"motor outputs \(SERVO_OUTPUT_RAW\)"):
+        read_log(tl)
+
+
+def _sim_4dof(seconds: float, seed: int = 0, parameters: str = "report", idle: bool = False):
+    """The 4-DOF model flown by the dive plan's sticks (standard frame axes), with its disturbance: (t, states, axes)."""
+    model = envs.make_model("bluerov2_4dof", parameters=parameters)
+    params = model.default_params([1], dtype=torch.float64)
+    g = torch.Generator().manual_seed(seed)
+    plan = dive_plan("vectored", seed, random_s=seconds)
+    plan = plan[-int(seconds * 10):]  # the random section (all axes at once) and the end
+    x = model.initial_state(torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+    states, axes = [], []
+    for _, a in plan:
+        u = torch.tensor([[0.0 if idle else a[k] for k in ("forward", "lateral", "throttle", "yaw")]], dtype=torch.float64)
+        states.append(x[0])
+        axes.append(u[0])
+        x = model.step(x, u, params, torch.randn(1, 4, generator=g, dtype=torch.float64))
+    return torch.arange(len(plan), dtype=torch.float64) * 0.1, torch.stack(states), torch.stack(axes)
+
+
+def _write_tlog(path, t, states, axes, skip=()):
+    """A ground station's .tlog of that flight: SERVO_OUTPUT_RAW (the standard frame's mix), ATTITUDE,
+    LOCAL_POSITION_NED at 10 Hz from the vehicle (sysid 1), each after its 8-byte time stamp."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from envs.vehicles.thrusters import FRAMES, mix
+
+    frame = FRAMES["vectored"]
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    model = envs.make_model("bluerov2_4dof")
+    nav = model.navigation(states)
+    out = mix(axes, frame, frame.axis_matrix().to(torch.float64))
+    with open(path, "wb") as f:
+        for k in range(len(t)):
+            ms = int(round(1000 * float(t[k]))) + 5000
+            pwm = [int(round(1500 + 400 * float(o))) for o in out[k]] + [1500, 1500]
+            msgs = {
+                "SERVO_OUTPUT_RAW": mav.servo_output_raw_encode(ms * 1000, 0, *pwm),
+                "ATTITUDE": mav.attitude_encode(ms, 0.0, 0.0, float(nav["euler"][k, 2]), 0.0, 0.0,
+                                                float(nav["body_rates"][k, 2])),
+                "LOCAL_POSITION_NED": mav.local_position_ned_encode(ms, *[float(v) for v in nav["position_ned"][k]],
+                                                                    *[float(v) for v in nav["velocity_ned"][k]]),
+            }
+            for name, msg in msgs.items():
+                if name not in skip:
+                    f.write(struct.pack(">Q", int(1.7e15 + ms * 1000)) + msg.pack(mav))
+
+
+# ----------------------------------------------------------------------------- the fit
+def test_fit_recovers_the_6dof_vehicle_from_its_motion():
+    """Noise-free motion of the 'true' vehicle under 70 s of the plan: the fit from the default prior lands on it."""
+    truth = envs.make_model("bluerov2_6dof", frame="vectored_6dof", parameters=str(TRUTH))
+    params = truth.default_params([1], dtype=torch.float64)
+    x = truth.initial_state(torch.tensor([[0.0, 0.0, 10.0]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+    states, inputs = [], []
+    for _, a in dive_plan("vectored_6dof", 0)[:700]:
+        u = truth.thruster_outputs(torch.tensor([[a[k] for k in truth.action_names]], dtype=torch.float64))
+        states.append(x[0])
+        inputs.append(u[0])
+        x = truth.step(x, torch.tensor([[a[k] for k in truth.action_names]], dtype=torch.float64), params)
+    rec = sysid.Record(torch.stack(states), torch.stack(inputs), torch.ones(len(states), dtype=torch.bool), 0.1)
+    model = envs.make_model("bluerov2_6dof", frame="vectored_6dof", action_mode="thrusters")
+    res = sysid.fit(model, [rec], horizon=10, stride=5, iters=60, blocks=0)
+    tv = load_parameter_file(TRUTH, "bluerov2_6dof")
+    assert res.values["thrust_scale"] == pytest.approx(tv["thrust_scale"], rel=0.03)
+    for key, j in (("quadratic_damping", 0), ("quadratic_damping", 1), ("added_mass", 2), ("linear_damping", 2)):
+        assert res.values[key][j] == pytest.approx(tv[key][j], rel=0.08), (key, j)
+    names = {r["name"] for r in res.report}
+    assert {"thrust_scale", "added_mass[0]", "quadratic_damping[5]"} <= names
+    # the default model predicts this motion worse than the fitted one
+    fit_err = sysid.prediction_errors(model, res.values, [rec], 30, 30)
+    prior_err = sysid.prediction_errors(model, model.parameter_values(), [rec], 30, 30)
+    assert fit_err["position_rms_m"] < 0.3 * prior_err["position_rms_m"]
+
+
+def test_fit_reproduces_the_report_4dof_identification_from_a_tlog(tmp_path):
+    """The report's 4-DOF model (with its disturbance) flown 120 s, logged as a .tlog, fitted from a prior at
+    half the gains and twice the damping: gains and damping come back, and the disturbance's mean and spread."""
+    from deploy.fit import fit_logs
+
+    t, states, axes = _sim_4dof(120, seed=3)
+    tl = tmp_path / "dive.tlog"
+    _write_tlog(tl, t, states, axes)
+    prior = envs.make_model("bluerov2_4dof").parameter_values()
+    prior["gain"] = [0.5 * g for g in prior["gain"]]
+    prior["lin"] = [2 * v for v in prior["lin"]]
+    pp = save_parameter_file(tmp_path / "prior.json", "bluerov2_4dof", prior, "test prior")
+    res = fit_logs([tl], model="bluerov2_4dof", prior=str(pp), out=tmp_path / "fit.json", leads=(0.0,), iters=80,
+                   blocks=3, progress=False)
+    vals = load_parameter_file(tmp_path / "fit.json", "bluerov2_4dof")
+    truth = envs.make_model("bluerov2_4dof").parameter_values()
+    for j in range(4):
+        assert vals["gain"][j] == pytest.approx(truth["gain"][j], rel=0.15), j
+    for j in (0, 1, 3):  # surge, sway, yaw damping (heave's is not excited apart from the gain's share)
+        assert vals["lin"][j] == pytest.approx(truth["lin"][j], rel=0.3), j
+    cov = torch.tensor(vals["dist_cov"]).reshape(4, 4)
+    true_cov = torch.tensor(truth["dist_cov"]).reshape(4, 4)
+    assert torch.allclose(cov.diagonal().sqrt(), true_cov.diagonal().sqrt(), rtol=0.2)
+    assert res["input_lead_s"] == 0.0 and len(res["report"]) == 19
+
+
+def test_fit_bad_input(tmp_path):
+    from deploy.fit import fit_logs
+
+    t, states, axes = _sim_4dof(40, idle=True)
+    tl = tmp_path / "idle.tlog"
+    _write_tlog(tl, t, states, axes)
+    with pytest.raises(DeployError, match="too little excitation"):
+        fit_logs([tl], model="bluerov2_4dof", out=None, leads=(0.0,), progress=False)
+    with pytest.raises(DeployError, match="no dive logs"):
+        fit_logs([], progress=False)
+    with pytest.raises(DeployError, match="leads"):
+        t, states, axes = _sim_4dof(40)
+        _write_tlog(tl, t, states, axes)
+        fit_logs([tl], model="bluerov2_4dof", out=None, leads=(-1.0,), progress=False)
+    model = envs.make_model("bluerov2_6dof")  # pilot axes: the logs give motor outputs
+    with pytest.raises(ValueError, match="action_mode='thrusters'"):
+        sysid.fit(model, [])
+
+
+def test_cli_fit_plan_prints_the_plan(capsys):
+    from torchsub.cli import main
+
+    main(["fit", "--plan", "--frame", "vectored_6dof", "--plan-seed", "2"])
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["format"] == "torchsub-dive-plan/1" and doc["seed"] == 2 and doc["mode"] == "MANUAL"
+    assert math.isclose(doc["seconds"], plan_duration(dive_plan("vectored_6dof", 2)))
+    with pytest.raises(SystemExit):
+        main(["fit"])  # no logs: a clear error, exit 2
+    assert "give one or more dive logs" in capsys.readouterr().err
