@@ -48,11 +48,19 @@ def test_stick_scaling_follows_the_firmware():
     assert float(ap.pilot_yaw_rate(torch.tensor(0.049), P)) == 0.0
     assert float(ap.pilot_yaw_rate(torch.tensor(0.051), P)) > 0.0
     assert float(ap.pilot_yaw_rate(torch.tensor(-1.0), P)) == pytest.approx(-math.radians(45 * 3.375), rel=1e-6)
-    # throttle in ALT_HOLD: control_in dead band ±THR_DZ·gain around mid stick; the SITL-measured gain factor
-    assert float(ap.pilot_climb_rate(torch.tensor(0.0), P)) == 0.0
-    assert float(ap.pilot_climb_rate(torch.tensor(-0.09), P)) == 0.0  # inside the dead band (1464 µs)
-    assert float(ap.pilot_climb_rate(torch.tensor(-0.25), P)) == pytest.approx(-0.186, rel=0.01)  # SITL's PSCD.DVD
-    assert float(ap.pilot_climb_rate(torch.tensor(1.0), P)) <= P["PILOT_SPEED_UP"] / 100.0
+    # throttle in ALT_HOLD: control_in dead band ±THR_DZ·gain around mid stick, then each frame's pilot speeds;
+    # the targets as SITL's own logs show them (PSCD.DVD)
+    heavy, standard = ap.frame_params("vectored_6dof"), ap.frame_params("vectored")
+    for q in (heavy, standard):
+        assert float(ap.pilot_climb_rate(torch.tensor(0.0), q)) == 0.0
+        assert float(ap.pilot_climb_rate(torch.tensor(-0.09), q)) == 0.0  # inside the dead band (1464 µs)
+        assert float(ap.pilot_climb_rate(torch.tensor(1.0), q)) == pytest.approx(q["PILOT_SPEED_UP"] / 100.0)
+    assert float(ap.pilot_climb_rate(torch.tensor(-0.25), heavy)) == pytest.approx(-0.186, rel=0.01)
+    assert float(ap.pilot_climb_rate(torch.tensor(0.15), standard)) == pytest.approx(0.119, rel=0.01)
+    assert float(ap.pilot_climb_rate(torch.tensor(-0.12), standard)) == pytest.approx(-0.056, rel=0.03)
+    assert heavy["PSC_ACCZ_P"] == 0.5 and standard["PSC_ACCZ_P"] == 2.0  # sub-6dof.parm keeps the compiled default
+    with pytest.raises(ValueError, match="no autopilot parameters for frame"):
+        ap.frame_params("x")
 
 
 def test_sqrt_controller_is_linear_then_square_root_and_continuous():
@@ -66,7 +74,10 @@ def test_sqrt_controller_is_linear_then_square_root_and_continuous():
     assert torch.allclose(out[big], torch.sign(e[big]) * torch.sqrt(2 * a * (e[big].abs() - lin / 2)), atol=1e-6)
     assert (out.diff().abs() < 0.02).all()  # continuous across the boundary
     with pytest.raises(ValueError, match="too slow"):
-        ap.constants(ap.AutopilotConfig("alt_hold", rate_hz=10.0, params={**P, "PSC_JERK_Z": 800.0}))
+        ap.constants(ap.AutopilotConfig("alt_hold", rate_hz=10.0, params={**P, "PSC_POSZ_P": 20.0}))
+    # a float gain faster than the tick is capped at |e|/dt, as the firmware does: no overshoot in one step
+    capped = ap.sqrt_controller(e, 50.0, 1.0, dt)
+    assert bool((capped.abs() <= e.abs() / dt + 1e-6).all()) and float(capped[-1]) == pytest.approx(math.sqrt(2 * (1 - 1 / 5000)))
 
 
 @pytest.mark.parametrize("frame", ["vectored", "vectored_6dof"])
@@ -86,7 +97,8 @@ def test_stabilize_turns_the_yaw_stick_into_a_rate_then_holds_the_heading(frame)
 def test_alt_hold_holds_depth_where_manual_lets_the_buoyant_vehicle_rise():
     m = _model("vectored_6dof", "alt_hold")
     z = _fly(m, [0.0, 0.0, 0.0, 0.0], 10.0)[:, 2]
-    assert float((z - 3.0).abs().max()) < 0.03
+    # the Heavy frame's compiled-default accel gains (PSC_ACCZ_P 0.5, I 0.1) let it sag ~3 cm at entry, then recover
+    assert float((z - 3.0).abs().max()) < 0.05 and float((z[-1] - 3.0).abs()) < 0.01
     manual = envs.make_model("bluerov2_6dof", frame="vectored_6dof")
     params = manual.default_params([1], dtype=torch.float64)
     s = manual.initial_state(torch.tensor([[0.0, 0.0, 3.0]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64))

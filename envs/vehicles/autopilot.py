@@ -19,10 +19,10 @@ Sticks (``RC_CHANNELS_OVERRIDE`` PWM ``1500 + 400·a``, what the runner sends)
     * throttle, STABILIZE: straight to the mixer (as MANUAL).
     * throttle, ALT_HOLD: ``control_in = 1000·(pwm − 1130)/770`` (RC3_DZ 30),
       dead band ``±THR_DZ·gain`` around mid stick (480), then
-      ``PILOT_SPEED_DN``/``PILOT_SPEED_UP`` (``Sub::get_pilot_desired_climb_rate``),
-      times the joystick gain: measured on this SITL, whose log's desired
-      climb rate (``PSCD.DVD``) for a −0.25 stick was 0.186 m/s where the
-      formula gives 0.372 m/s.
+      ``PILOT_SPEED_DN``/``PILOT_SPEED_UP`` (``Sub::get_pilot_desired_climb_rate``;
+      the joystick gain scales only the dead band). Checked against SITL's
+      log (``PSCD.DVD``): 0.119 m/s for a +0.15 stick on the standard frame
+      (``PILOT_SPEED_UP`` 200), 0.186 m/s for −0.25 on the Heavy frame (100).
     * roll, pitch: held level (targets 0).
 
 Attitude (``AC_AttitudeControl``, ``AC_AttitudeControl_Sub``)
@@ -64,8 +64,13 @@ Differences from the firmware, and why
       surface or sea floor), SET_ATTITUDE_TARGET, battery limits.
 
 Parameter values: :data:`ARDUSUB_DEFAULTS`, as read from ArduSub V4.7.0-dev
-SITL with ArduPilot's ``sub.parm`` (``PARAM_REQUEST_LIST``; identical for
-both frames).
+SITL with ArduPilot's ``sub.parm`` (``PARAM_REQUEST_LIST``), and per frame
+:data:`FRAME_PARAMS` (:func:`frame_params`): the depth loop's six values that
+ArduPilot's ``sub.parm`` sets for the standard frame while ``sub-6dof.parm``
+leaves the Heavy frame on the firmware's compiled defaults (read from each
+frame's DataFlash ``PARM`` records). Until this split the layer flew the
+Heavy frame's depth loop with the standard frame's gains and halved the
+standard frame's climb rates (a factor fitted to a Heavy-frame flight).
 
 Shapes: every function works component-first, each quantity a ``[B]``
 tensor (the 6-DOF model's integrator layout); the controller's memory is a
@@ -79,7 +84,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-__all__ = ["MODES", "ASSISTED_MODES", "ARDUSUB_DEFAULTS", "AutopilotConfig", "N_STATE", "STATE_NAMES",
+__all__ = ["MODES", "ASSISTED_MODES", "ARDUSUB_DEFAULTS", "FRAME_PARAMS", "frame_params", "AutopilotConfig", "N_STATE", "STATE_NAMES",
            "initial_memory", "constants", "tick", "sqrt_controller", "pilot_yaw_rate", "pilot_climb_rate"]
 
 #: flight modes of the layer (``manual``: sticks straight to the mixer, as before)
@@ -103,6 +108,24 @@ ARDUSUB_DEFAULTS = {
     "PSC_ACCZ_P": 2.0, "PSC_ACCZ_I": 4.0, "PSC_ACCZ_FF": 0.75, "PSC_ACCZ_IMAX": 100.0, "PSC_ACCZ_FLTE": 20.0,
     "MOT_THST_HOVER": 0.5, "INS_ACCEL_FILTER": 20.0,
 }
+
+#: the depth loop's parameters that differ between the frames' SITL defaults (module docstring): ``sub.parm``
+#: (standard) sets them, ``sub-6dof.parm`` (Heavy) leaves ArduSub's compiled defaults; both read back from the
+#: ``PARM`` records of each frame's ArduSub V4.7.0-dev SITL DataFlash log
+FRAME_PARAMS = {
+    "vectored": {"PILOT_SPEED_UP": 200.0, "PILOT_ACCEL_Z": 200.0, "PSC_JERK_Z": 8.0,
+                 "PSC_ACCZ_P": 2.0, "PSC_ACCZ_I": 4.0, "PSC_ACCZ_FF": 0.75},
+    "vectored_6dof": {"PILOT_SPEED_UP": 100.0, "PILOT_ACCEL_Z": 100.0, "PSC_JERK_Z": 50.0,
+                      "PSC_ACCZ_P": 0.5, "PSC_ACCZ_I": 0.1, "PSC_ACCZ_FF": 0.0},
+}
+
+
+def frame_params(frame: str) -> dict:
+    """The layer's parameters for one ArduSub frame (:data:`ARDUSUB_DEFAULTS` with :data:`FRAME_PARAMS`)."""
+    if frame not in FRAME_PARAMS:
+        raise ValueError(f"no autopilot parameters for frame {frame!r}; frames: {sorted(FRAME_PARAMS)}")
+    return {**ARDUSUB_DEFAULTS, **FRAME_PARAMS[frame]}
+
 
 #: the controller's memory, one row each (component-first ``[N_STATE, B]``)
 STATE_NAMES = (
@@ -144,12 +167,17 @@ def sqrt_controller(error: torch.Tensor, p, accel, dt: float) -> torch.Tensor:
 
     ``p`` and ``accel`` are floats or tensors broadcasting against ``error`` (one per row); ``accel > 0``.
     The firmware also caps the output at ``|e|/dt``; that cap never binds while ``p·dt ≤ 1`` (the
-    square-root branch lies below the linear one), which :func:`constants` checks, so it is left out.
+    square-root branch lies below the linear one), which :func:`constants` checks for the tensor gains, so
+    it is applied only for a float ``p`` with ``p·dt > 1`` (the Heavy frame's velocity shaping at 40 Hz:
+    ``PSC_JERK_Z / PILOT_ACCEL_Z`` = 50/s).
     """
     lin = accel / (p * p)
     mag = error.abs()
     root = torch.sqrt((mag * (2.0 * accel) - accel * lin).clamp_min_(0.0))
-    return torch.where(mag <= lin, p * error, torch.copysign(root, error))
+    out = torch.where(mag <= lin, p * error, torch.copysign(root, error))
+    if isinstance(p, (int, float)) and p * dt > 1.0:
+        out = torch.maximum(torch.minimum(out, mag / dt), -mag / dt)
+    return out
 
 
 def _inv_sqrt_controller(v: float, p: float, accel: float) -> float:
@@ -194,7 +222,7 @@ def pilot_climb_rate(stick: torch.Tensor, P: dict) -> torch.Tensor:
     rate = torch.where(control_in < bottom, dn * (control_in - bottom) / bottom,
                        torch.where(control_in > top, up * (control_in - top) / (1000.0 - top),
                                    torch.zeros_like(control_in)))
-    return rate.clamp(-dn, up) * (P["JS_GAIN_DEFAULT"] / 100.0)  # the gain: measured (module docstring)
+    return rate.clamp(-dn, up) / 100.0  # cm/s -> m/s
 
 
 def initial_memory(euler: torch.Tensor, z: torch.Tensor, vz: torch.Tensor) -> torch.Tensor:
@@ -229,8 +257,8 @@ def constants(cfg: AutopilotConfig, device=None, dtype=torch.float32) -> dict:
               min(max(0.5 * acc[1], math.radians(40.0)), math.radians(720.0)),
               min(max(0.5 * acc[2], math.radians(10.0)), math.radians(120.0)))
     axes = ("RLL", "PIT", "YAW")
-    gains = [1.0 / max(P["ATC_INPUT_TC"], 0.01), P["PSC_POSZ_P"], P["PSC_JERK_Z"] / (P["PILOT_ACCEL_Z"] / 100.0),
-             *(P[f"ATC_ANG_{a}_P"] for a in axes)]
+    # (the velocity shaping's PSC_JERK_Z / PILOT_ACCEL_Z is not among them: sqrt_controller caps it, see there)
+    gains = [1.0 / max(P["ATC_INPUT_TC"], 0.01), P["PSC_POSZ_P"], *(P[f"ATC_ANG_{a}_P"] for a in axes)]
     if max(gains) * dt > 1.0:
         raise ValueError(f"autopilot rate {cfg.rate_hz} Hz is too slow for its gains (p·dt = {max(gains) * dt:.2f} > 1)")
 
@@ -295,8 +323,11 @@ def tick(cfg: AutopilotConfig, k: dict, mem: torch.Tensor, sticks: torch.Tensor,
     err = tgt - euler
     err = torch.cat((err[0:2], _wrap(err[2:3])), 0).clamp(-lim, lim)
     fb = sqrt_controller(err, k["ang_p"], k["acc_fb"], dt)
-    sr, cr = torch.sin(tgt[0]), torch.cos(tgt[0])
-    sp, cp = torch.sin(tgt[1]), torch.cos(tgt[1])
+    # the target's Euler rates as body rates at the *measured* attitude: the firmware rotates the target's angular
+    # velocity into the body frame by the attitude error (``attitude_controller_run_quat``), so a yaw-rate target
+    # on a pitched vehicle asks for roll rate too, and the vehicle turns about the vertical, not its tilted z axis
+    sr, cr = torch.sin(euler[0]), torch.cos(euler[0])
+    sp, cp = torch.sin(euler[1]), torch.cos(euler[1])
     ff = torch.stack((dtgt[0] - sp * d_y, cr * dtgt[1] + sr * cp * d_y, cp * cr * d_y - sr * dtgt[1]), 0)
     w_t = fb + ff
     # yaw feedback fades out between 30° and 60° of tilt error (the rate target becomes the measured rate)

@@ -171,7 +171,7 @@ class BlueROV2_6DOF(VehicleModel):
             if self.action_mode != "pilot":
                 raise ValueError(f"bluerov2_6dof: mode {self.mode!r} flies the pilot's sticks through ArduSub's "
                                  f"controllers; action_mode={self.action_mode!r} bypasses them (use action_mode='pilot')")
-            ap.AutopilotConfig(self.mode, self.autopilot_hz)  # checks the rate
+            ap.AutopilotConfig(self.mode, self.autopilot_hz, ap.frame_params(self.frame))  # checks the rate
             ticks = self.dt * self.autopilot_hz
             if abs(ticks - round(ticks)) > 1e-6 or round(ticks) < 1:
                 raise ValueError(f"bluerov2_6dof: autopilot_hz {self.autopilot_hz} must give a whole number of "
@@ -382,7 +382,7 @@ class BlueROV2_6DOF(VehicleModel):
         if key not in self._cache:
             f = self.frame_spec
             rows = Frame(f.name, ROW_AXES, f.factors, f.positions, f.fv_coupling, f.group_normalise)
-            cfg = ap.AutopilotConfig(self.mode, self.autopilot_hz)
+            cfg = ap.AutopilotConfig(self.mode, self.autopilot_hz, ap.frame_params(self.frame))
             self._cache[key] = (rows, rows.axis_matrix().T.contiguous().to(device=device, dtype=dtype), cfg,
                                 ap.constants(cfg, device, dtype))
         return self._cache[key]
