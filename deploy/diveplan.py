@@ -36,8 +36,9 @@ import time
 import torch
 
 from . import DeployError
+from .ardusub import PILOT_AXES, encode_manual_control
 
-__all__ = ["dive_plan", "plan_duration", "plan_json", "read_plan", "manual_control_fields", "fly_plan", "fly_plan_sitl",
+__all__ = ["dive_plan", "plan_duration", "plan_json", "read_plan", "fly_plan", "fly_plan_sitl",
            "record_dive_sitl", "PLAN_HZ", "AMPLITUDES"]
 
 PLAN_HZ = 10.0
@@ -100,13 +101,6 @@ def dive_plan(frame: str = "vectored_6dof", seed: int = 0, random_s: float = RAN
 
 def plan_duration(plan) -> float:
     return plan[-1][0] + 1.0 / PLAN_HZ if plan else 0.0
-
-
-def manual_control_fields(axes: dict) -> dict:
-    """``MANUAL_CONTROL`` fields of one row (:func:`deploy.ardusub.encode_manual_control`)."""
-    from .ardusub import encode_manual_control
-
-    return encode_manual_control(axes)
 
 
 def _set_mode_and_arm(m, mode: int = 19) -> None:
@@ -175,7 +169,7 @@ def fly_plan(url: str, plan, telemetry_timeout_s: float = 1.0, connect_timeout_s
                     last_rx = time.monotonic()
                 if time.monotonic() - last_rx > telemetry_timeout_s:
                     raise DeployError(f"telemetry lost {time.monotonic() - t0 - 1.5:.1f} s into the plan; stopped")
-            f = manual_control_fields(axes)
+            f = encode_manual_control(axes)
             m.mav.manual_control_send(m.target_system or 1, f["x"], f["y"], f["z"], f["r"], 0, 0,
                                       f["enabled_extensions"], f["s"], f["t"])
             if sent % 10 == 0:
@@ -188,7 +182,7 @@ def fly_plan(url: str, plan, telemetry_timeout_s: float = 1.0, connect_timeout_s
             tlog.close()
         try:
             if connected:  # neutral sticks and a disarm, whatever ended the plan
-                f = manual_control_fields(dict.fromkeys(plan[0][1], 0.0))
+                f = encode_manual_control(dict.fromkeys(plan[0][1], 0.0))
                 m.mav.manual_control_send(m.target_system or 1, f["x"], f["y"], f["z"], f["r"], 0)
                 m.mav.command_long_send(m.target_system or 1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0,
                                         0, 0, 0, 0, 0, 0)
@@ -272,7 +266,7 @@ def plan_json(frame: str = "vectored_6dof", seed: int = 0) -> dict:
     plan = dive_plan(frame, seed)
     return {"format": "torchsub-dive-plan/1", "frame": frame, "seed": seed, "hz": PLAN_HZ,
             "seconds": round(plan_duration(plan), 2), "mode": "MANUAL", "js_gain": 1.0,
-            "rows": [{"t": t, "axes": axes, "manual_control": manual_control_fields(axes)} for t, axes in plan]}
+            "rows": [{"t": t, "axes": axes, "manual_control": encode_manual_control(axes)} for t, axes in plan]}
 
 
 def read_plan(path) -> list[tuple[float, dict]]:
@@ -280,7 +274,6 @@ def read_plan(path) -> list[tuple[float, dict]]:
     import json
     from pathlib import Path
 
-    from .ardusub import PILOT_AXES
 
     path = Path(path)
     try:

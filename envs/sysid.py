@@ -144,15 +144,18 @@ class _Param:
                 else:  # the step of θ = 1 (and the prior's σ / ln 3): the prior's size, at least a floor per key
                     self.entries.append((key, j, max(abs(v), _LINEAR_FLOORS[key]), "linear"))
         self.names = [f"{k}[{j}]" if len(self.prior[k]) > 1 else k for k, j, _, _ in self.entries]
+        self.is_log = torch.tensor([kind == "log" for *_, kind in self.entries])
         self.scalar = {k for k in self.prior if len(self.prior[k]) == 1 and not isinstance(prior[k], (list, tuple))}
 
     def __len__(self):
         return len(self.entries)
 
     def theta(self, phi: torch.Tensor) -> torch.Tensor:
-        kinds = [e[3] for e in self.entries]
-        bounded = _BOUND * torch.tanh(phi / _BOUND)
-        return torch.where(torch.tensor([k == "log" for k in kinds]), bounded, phi)
+        return torch.where(self.is_log, _BOUND * torch.tanh(phi / _BOUND), phi)
+
+    def dtheta_dphi(self, phi: torch.Tensor) -> torch.Tensor:
+        """``∂θ/∂φ`` per entry: the tanh bound's slope for log entries, 1 for linear ones."""
+        return torch.where(self.is_log, 1.0 - torch.tanh(phi / _BOUND).square(), torch.ones_like(phi))
 
     def start(self) -> torch.Tensor:
         """``φ`` of the prior (0 for every entry, except a log entry whose prior is 0: at its floor, also 0)."""
@@ -361,9 +364,7 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
             progress(f"input timing {k + 1}/{len(input_variants)}")
     std_timing = (torch.stack(timing).std(0) if len(timing) >= 2
                   else torch.full((P,), float("nan"), dtype=torch.float64))
-    th = par.theta(phi)
-    dth = par.theta(phi + 1e-6 * torch.ones_like(phi)) - th  # ∂θ/∂φ (tanh bound) per entry, times 1e-6
-    jac = (dth / 1e-6).clamp_min(1e-12)
+    jac = par.dtheta_dphi(phi).clamp_min(1e-12)
     cov_theta = cov * jac.unsqueeze(0) * jac.unsqueeze(1)
     std_theta = cov_theta.diagonal().clamp_min(0).sqrt()
     if jack:
@@ -372,26 +373,20 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
     else:
         std_jack = torch.full_like(std_theta, float("nan"))
     corr = cov_theta / (std_theta.unsqueeze(0) * std_theta.unsqueeze(1)).clamp_min(1e-30)
-    dp = par.dvalue_dtheta(phi)
+    dp = par.dvalue_dtheta(phi)  # θ -> parameter units (for a log entry the value itself: θ's std is relative)
+    fitted = par.values(phi.detach())
     vals = par.as_plain(phi)
     report = []
-    for i, (key, j, ref, kind) in enumerate(par.entries):
-        value = float(par.values(phi.detach())[key][j])
+    for i, (key, j, _, _) in enumerate(par.entries):
+        value = float(fitted[key][j])
         c = corr[i].clone()
         c[i] = 0.0
         partner = int(c.abs().argmax()) if len(par) > 1 else i
-        if kind == "log":  # a log parameter's θ std is its relative std
-            rels = [float(std_theta[i]), float(std_jack[i]), float(std_timing[i])]
-        else:
-            scale = max(abs(value), 1e-9)
-            rels = [float(v) * ref / scale for v in (std_theta[i], std_jack[i], std_timing[i])]
-        rel = max(r for r in rels if math.isfinite(r))
-        report.append({"name": par.names[i], "value": value, "prior": par.prior[key][j],
-                       "std_hessian": float(std_theta[i] * (dp[i] if kind == "log" else ref)),
-                       "std_jackknife": (float(std_jack[i] * (dp[i] if kind == "log" else ref))
-                                         if math.isfinite(float(std_jack[i])) else None),  # None: no jackknife
-                       "std_timing": (float(std_timing[i] * (dp[i] if kind == "log" else ref))
-                                      if math.isfinite(float(std_timing[i])) else None),
+        stds = [float(v[i] * dp[i]) for v in (std_theta, std_jack, std_timing)]  # Hessian, jackknife, timing
+        rel = max(sd / max(abs(value), 1e-9) for sd in stds if math.isfinite(sd))
+        report.append({"name": par.names[i], "value": value, "prior": par.prior[key][j], "std_hessian": stds[0],
+                       "std_jackknife": stds[1] if math.isfinite(stds[1]) else None,  # None: not computed
+                       "std_timing": stds[2] if math.isfinite(stds[2]) else None,
                        "rel_std": rel, "most_correlated": par.names[partner], "correlation": round(float(c[partner]), 3),
                        "pinned": bool(rel < pinned_rel)})
     if model.name == "bluerov2_4dof":  # the disturbance's covariance: of the one-step acceleration residuals
