@@ -4,7 +4,7 @@
    4-DOF model with its identified per-step disturbance, in real time, on UDP.
 2. ``fly_plan`` flies the standard frame's dive plan (``torchsub fit --plan``)
    in MANUAL over MAVLink and records the telemetry as a ``.tlog``
-   (``SERVO_OUTPUT_RAW``, ``ATTITUDE``, ``LOCAL_POSITION_NED`` at 20 Hz).
+   (``SERVO_OUTPUT_RAW``, ``ATTITUDE``, ``LOCAL_POSITION_NED`` at 50 Hz).
 3. ``torchsub fit`` (``deploy.fit.fit_logs``, model ``bluerov2_4dof``) fits
    the report's 15 coefficients and the disturbance's mean and covariance,
    from a prior far from them (gains halved, damping doubled, cross terms

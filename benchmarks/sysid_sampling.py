@@ -1,16 +1,18 @@
-"""Does logging the motor outputs at ArduSub's ~10 Hz alone bias ``torchsub fit``? (prints JSON)
+"""Does the motor outputs' sampling alone bias ``torchsub fit``, and what fixes it? (prints JSON)
 
 The dive plan flown in the sim on the validation's true vehicle
 (``benchmarks/sysid/heavy_truth.json``) at 100 Hz, noise-free, with the plan's
 rows changing between grid points (at 0.037 s + k·0.1 s, as a pilot's input
 does). The record the fit gets is exact in its states; only its inputs are
-what a DataFlash log gives: the outputs sampled at the real dive log's own
-``RCOU`` time stamps (their intervals: median 0.1 s, up to 0.5 s), then held onto the 0.1 s
-grid with each input lead of ``--leads``. Every fitted parameter's error
-against the truth is printed per lead.
+what a log gives: the outputs sampled at a real DataFlash dive log's own
+``RCOU`` time stamps (their intervals: median 0.1 s, up to 0.5 s), or with
+``--interval S`` every S seconds (a ``.tlog``'s ``SERVO_OUTPUT_RAW`` stream), then
+held onto the 0.1 s grid with each input lead of ``--leads`` (``--mean``: the
+hold's mean over each step, :func:`deploy.ardulog.held_outputs`). Every fitted
+parameter's error against the truth is printed per lead.
 
-Usage: ``python benchmarks/sysid_sampling.py runs/sysid/dive0.bin`` (the log whose RCOU timing is borrowed;
-~1 min per lead).
+Usage: ``python benchmarks/sysid_sampling.py --log runs/sysid/dive0.bin`` (the log whose RCOU timing is
+borrowed), ``python benchmarks/sysid_sampling.py --interval 0.02 --mean --leads 0 0.02``; ~1 min per lead.
 """
 
 from __future__ import annotations
@@ -32,7 +34,10 @@ TRUTH = Path(__file__).parent / "sysid" / "heavy_truth.json"
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("log", type=Path, help="a DataFlash dive log whose RCOU time stamps are used")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--log", type=Path, help="a DataFlash dive log whose RCOU time stamps are used")
+    src.add_argument("--interval", type=float, help="sample the outputs every this many seconds instead")
+    ap.add_argument("--mean", action="store_true", help="each step's input: the hold's mean over the step")
     ap.add_argument("--leads", type=float, nargs="+", default=[0.0, 0.05, 0.1])
     ap.add_argument("--iters", type=int, default=80)
     args = ap.parse_args()
@@ -60,18 +65,24 @@ def main() -> None:
         x = truth.step(x, out_at(i * 0.01).unsqueeze(0), params)
     states = torch.stack(states)
     n = len(states)
-    log_rows, _ = ardulog._read_messages(args.log, "bin")
-    t_rc, _ = ardulog._table(log_rows["RCOU"], ["C1"], str(args.log), "RCOU")
-    ts = 0.02 + torch.cumsum((t_rc[1:] - t_rc[:-1]).clamp(max=0.5), 0)
+    if args.log is not None:
+        log_rows, _ = ardulog._read_messages(args.log, "bin")
+        t_rc, _ = ardulog._table(log_rows["RCOU"], ["C1"], str(args.log), "RCOU")
+        ts = 0.02 + torch.cumsum((t_rc[1:] - t_rc[:-1]).clamp(max=0.5), 0)
+    else:
+        if not (0.001 <= args.interval <= 0.5):
+            raise SystemExit(f"--interval must be in [0.001, 0.5] s, got {args.interval}")
+        ts = 0.005 + args.interval * torch.arange(int(horizon_s / args.interval) + 1, dtype=torch.float64)
     ts = ts[ts < horizon_s].contiguous()
     samples = torch.stack([out_at(float(t)) for t in ts])
     grid = torch.arange(n, dtype=torch.float64) * 0.1
     model = envs.make_model("bluerov2_6dof", frame=frame, action_mode="thrusters")
     tv = load_parameter_file(TRUTH, "bluerov2_6dof")
-    out = {"log": str(args.log), "rcou_interval_s": round(float((t_rc[1:] - t_rc[:-1]).median()), 4), "leads": {}}
+    out = {"log": str(args.log) if args.log else None, "output_interval_s": round(float((ts[1:] - ts[:-1]).median()), 4),
+           "mean": args.mean, "leads": {}}
     for lead in args.leads:
-        i = (torch.searchsorted(ts, grid + lead, right=True) - 1).clamp(min=0)
-        rec = sysid.Record(states, samples[i], torch.ones(n, dtype=torch.bool), 0.1)
+        inputs = ardulog.held_outputs(ts, samples, grid, lead, 0.1 if args.mean else None)
+        rec = sysid.Record(states, inputs, torch.ones(n, dtype=torch.bool), 0.1)
         res = sysid.fit(model, [rec], iters=args.iters, blocks=0)
         errs = {}
         for r in res.report:

@@ -14,10 +14,20 @@ Two kinds of log, chosen by the file's suffix:
   ``time_boot_ms``/``time_usec``. ``SCALED_IMU`` is not needed (``ATTITUDE``
   carries the rates).
 
+* **Both**, ``DIVE.bin+DIVE.tlog`` (one argument): the states from the
+  DataFlash log, the motor outputs from the ``.tlog``'s ``SERVO_OUTPUT_RAW``
+  of the same flight, whose stream can run at 50 Hz (``torchsub fly-plan
+  --record``, ``torchsub sitl-dive``) where the DataFlash log has ``RCOU``
+  only at ~10 Hz (ArduSub's ``Sub::ten_hz_logging_loop``). Both carry the
+  autopilot's boot clock (``TimeUS``; ``time_usec``, unwrapped at 2³² µs), so
+  they merge without a fitted offset; a ``.tlog`` of another flight, whose
+  outputs do not match the ``.bin``'s ``RCOU``, is refused.
+
 Everything is resampled onto a uniform grid of step ``dt`` over the span all
 sources cover: states by linear interpolation (quaternions normalised, sign
 aligned), motor PWM by zero-order hold (the last output at or before each
-grid time, as the thrusters hold it). A grid point is valid only where every
+grid time, as the thrusters hold it; :meth:`DiveLog.outputs` can instead give
+the hold's mean over each step). A grid point is valid only where every
 source has a sample within ``max_gap_s`` on each side, from the first motor
 output off neutral on (before it a vehicle may be on deck or held), and
 (DataFlash) while armed; gaps are never filled.
@@ -38,7 +48,7 @@ import torch
 
 from . import DeployError
 
-__all__ = ["DiveLog", "LogError", "read_log", "to_record", "NEEDS"]
+__all__ = ["DiveLog", "LogError", "read_log", "to_record", "held_outputs", "split_log_arg", "NEEDS"]
 
 #: what the fit needs, per log kind: role -> accepted message types (the first present is used)
 NEEDS = {
@@ -82,27 +92,63 @@ class DiveLog:
     def duration_s(self) -> float:
         return float(self.t[-1] - self.t[0]) if len(self.t) else 0.0
 
-    def outputs(self, n: int, lead_s: float = 0.0, jitter: torch.Generator | None = None) -> torch.Tensor:
+    def outputs(self, n: int, lead_s: float = 0.0, jitter: torch.Generator | None = None,
+                mean: bool = False) -> torch.Tensor:
         """Motor outputs ``[N, n]`` in [−1, 1] from the first ``n`` channels (``(pwm − 1500)/400``; 0 µs neutral).
 
         ``lead_s``: each grid point takes the last output logged at or before ``t + lead_s``. The log shows an
         output change only at its first sample after it (``RCOU`` at ~10 Hz), and the logged motion may lag the
         outputs, so the logged outputs trail the thrust; :func:`deploy.fit.fit_logs` picks the lead that fits
-        the data best (measured on ArduSub SITL: 0.1 s, README "System identification").
+        the data best (measured on ArduSub SITL: README "System identification"). ``mean``: the held outputs'
+        time average over ``[t + lead_s, t + lead_s + dt)`` instead, the step's mean input (:func:`held_outputs`).
+        ``jitter``: every sample that shows a change moved anywhere within ± half its interval (seeded), for the
+        fit's input-timing uncertainty.
         """
-        if (lead_s or jitter is not None) and self.pwm_times is not None:
-            ts = self.pwm_times
-            if jitter is not None:  # each sample that shows a change: anywhere within ± half its interval
-                gap = torch.cat((ts[:1] * 0, ts[1:] - ts[:-1]))
-                changed = torch.cat((torch.tensor([False]), (self.pwm_raw[1:, :n] != self.pwm_raw[:-1, :n]).any(-1)))
-                u = torch.rand(len(ts), generator=jitter, dtype=ts.dtype) - 0.5
-                ts = torch.where(changed, ts + u * gap, ts)
-                ts = torch.cummax(ts, 0).values  # keep the samples in order
-            i = (torch.searchsorted(ts.contiguous(), self.t + lead_s, right=True) - 1).clamp(min=0)
-            p = self.pwm_raw[i, :n]
-        else:
+        ts = self.pwm_times
+        if ts is None:
             p = self.pwm[:, :n]
-        return torch.where(p > 0, (p - 1500.0) / 400.0, torch.zeros_like(p)).clamp(-1.0, 1.0)
+            return torch.where(p > 0, (p - 1500.0) / 400.0, torch.zeros_like(p)).clamp(-1.0, 1.0)
+        raw = self.pwm_raw[:, :n]
+        if jitter is not None:  # each sample that shows a change: anywhere within ± half its interval
+            gap = torch.cat((ts[:1] * 0, ts[1:] - ts[:-1]))
+            changed = torch.cat((torch.tensor([False]), (raw[1:] != raw[:-1]).any(-1)))
+            u = torch.rand(len(ts), generator=jitter, dtype=ts.dtype) - 0.5
+            ts = torch.where(changed, ts + u * gap, ts)
+            ts = torch.cummax(ts, 0).values  # keep the samples in order
+        u = torch.where(raw > 0, (raw - 1500.0) / 400.0, torch.zeros_like(raw)).clamp(-1.0, 1.0)
+        return held_outputs(ts.contiguous(), u, self.t, lead_s, self.dt if mean else None)
+
+
+def held_outputs(ts: torch.Tensor, values: torch.Tensor, t: torch.Tensor, lead_s: float = 0.0,
+                 mean_over: float | None = None) -> torch.Tensor:
+    """Samples ``values [M, C]`` at sorted times ``ts [M]``, zero-order held, read at ``t [N] + lead_s``.
+
+    ``mean_over``: the hold's time average over ``[t + lead_s, t + lead_s + mean_over)`` instead (exact: the
+    hold's integral at both ends); before the first sample the first value holds. Returns ``[N, C]``.
+    """
+    def at(tau):
+        return (torch.searchsorted(ts, tau, right=True) - 1).clamp(min=0)
+
+    a = t + lead_s
+    if mean_over is None:
+        return values[at(a)]
+    steps = (ts[1:] - ts[:-1]).unsqueeze(-1) * values[:-1]
+    area = torch.cat((torch.zeros_like(values[:1]), torch.cumsum(steps, 0)))  # the integral up to each sample
+
+    def integral(tau):
+        i = at(tau)
+        return area[i] + values[i] * (tau - ts[i]).unsqueeze(-1)
+
+    return (integral(a + mean_over) - integral(a)) / mean_over
+
+
+def split_log_arg(arg) -> tuple[Path, Path | None]:
+    """``DIVE.bin+DIVE.tlog`` -> the two paths; a single log (or an existing file whose name has a ``+``) -> ``(path, None)``."""
+    text = str(arg)
+    if "+" not in text or Path(text).is_file():
+        return Path(text), None
+    first, second = text.rsplit("+", 1)
+    return Path(first), Path(second)
 
 
 def _euler_to_quat(roll, pitch, yaw):
@@ -125,6 +171,7 @@ def _read_messages(path: Path, kind: str) -> tuple[dict[str, list], dict]:
         raise LogError(f"{path}: not a readable {'DataFlash' if kind == 'bin' else 'telemetry'} log ({exc})") from None
     rows: dict[str, list] = {t: [] for t in types}
     counts: dict[str, int] = {}
+    wraps: dict[str, list] = {}  # per type: [last raw µs, offset] (SERVO_OUTPUT_RAW's time_usec is uint32 µs)
     while True:
         try:
             msg = m.recv_match(type=types)
@@ -145,7 +192,15 @@ def _read_messages(path: Path, kind: str) -> tuple[dict[str, list], dict]:
             if msg.get_srcSystem() != 1:
                 continue  # the vehicle's own messages only (a GCS's echo, a camera, ...)
             tb = d.get("time_boot_ms")
-            ts = tb * 1e-3 if tb is not None else d.get("time_usec", 0) * 1e-6
+            if tb is not None:
+                ts = tb * 1e-3
+            else:
+                us = d.get("time_usec", 0)
+                w = wraps.setdefault(name, [us, 0])
+                if us < w[0] - 2**31:  # wrapped after 71.6 min of boot time
+                    w[1] += 2**32
+                w[0] = us
+                ts = (us + w[1]) * 1e-6
             rows[name].append((ts, d))
     m.close()
     if not counts:
@@ -198,14 +253,53 @@ def _covered(t_src: torch.Tensor, t: torch.Tensor, max_gap: float) -> torch.Tens
     return exact | ((before <= max_gap) & (after <= max_gap))
 
 
+#: a ``.tlog``'s outputs belong to a ``.bin``'s flight if at least this fraction of its ``RCOU`` samples equal
+#: (within :data:`MATCH_US`) the telemetry's output just before or just after them
+MATCH_FRACTION = 0.9
+MATCH_US = 2.0
+
+
+def _servo_table(rows: dict, path: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    return _table(rows["SERVO_OUTPUT_RAW"], [f"servo{i}_raw" for i in range(1, 17)], path, "SERVO_OUTPUT_RAW")
+
+
+def _merge_outputs(t_rc, pwm_rc, bin_path: Path, tlog: Path) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """The ``.tlog``'s ``SERVO_OUTPUT_RAW`` as the motor outputs, checked against the ``.bin``'s ``RCOU``."""
+    if not tlog.is_file():
+        raise LogError(f"telemetry log {tlog} does not exist")
+    if tlog.suffix.lower() != ".tlog":
+        raise LogError(f"{bin_path}+{tlog}: the motor outputs come from a telemetry .tlog, got {tlog.suffix!r}")
+    rows, counts = _read_messages(tlog, "tlog")
+    if len(rows["SERVO_OUTPUT_RAW"]) < 2:
+        raise LogError(f"{tlog}: no SERVO_OUTPUT_RAW (motor outputs) to merge with {bin_path}; record telemetry with "
+                       f"that stream on (SET_MESSAGE_INTERVAL, `torchsub fly-plan --record`)")
+    t_s, pwm_s = _servo_table(rows, tlog)
+    inside = (t_rc >= t_s[0]) & (t_rc <= t_s[-1])
+    if int(inside.sum()) < 10:
+        raise LogError(f"{tlog}: its SERVO_OUTPUT_RAW ({float(t_s[0]):.1f}-{float(t_s[-1]):.1f} s of boot time) does "
+                       f"not overlap {bin_path}'s RCOU ({float(t_rc[0]):.1f}-{float(t_rc[-1]):.1f} s): another flight?")
+    tr, pr = t_rc[inside], pwm_rc[inside, :8]
+    i = (torch.searchsorted(t_s, tr, right=True) - 1).clamp(min=0)
+    near = lambda j: ((pwm_s[j, :8] - pr).abs() <= MATCH_US).all(-1)  # noqa: E731
+    match = float((near(i) | near((i + 1).clamp(max=len(t_s) - 1))).double().mean())
+    if match < MATCH_FRACTION:
+        raise LogError(f"{tlog}: its SERVO_OUTPUT_RAW matches {bin_path}'s RCOU at only {match:.0%} of the samples "
+                       f"(needs {MATCH_FRACTION:.0%}): not the same flight, or not the same boot")
+    interval = float((t_s[1:] - t_s[:-1]).median())
+    return t_s, pwm_s, {"SERVO_OUTPUT_RAW": counts.get("SERVO_OUTPUT_RAW", 0), "outputs_match_RCOU": round(match, 4),
+                        "outputs_interval_s": round(interval, 4)}
+
+
 def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: float = 5.0) -> DiveLog:
-    """Read one ``.bin`` or ``.tlog`` dive log onto a grid of step ``dt`` (module docstring)."""
-    path = Path(path)
+    """Read one ``.bin``, ``.tlog`` or ``.bin+.tlog`` dive log onto a grid of step ``dt`` (module docstring)."""
+    path, tlog = split_log_arg(path)
     if not path.is_file():
         raise LogError(f"log {path} does not exist")
     suffix = path.suffix.lower()
     if suffix not in (".bin", ".tlog"):
         raise LogError(f"log {path}: unknown kind {path.suffix!r}; give a DataFlash .bin or a telemetry .tlog")
+    if tlog is not None and suffix != ".bin":
+        raise LogError(f"{path}+{tlog}: a merged log is DIVE.bin+DIVE.tlog (the states from the DataFlash log)")
     if not (0.005 <= dt <= 1.0):
         raise LogError(f"dt must be in [0.005, 1] s, got {dt}")
     kind = suffix[1:]
@@ -214,6 +308,10 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
     if kind == "bin":
         t_out, pwm = _table(rows["RCOU"], [f"C{i}" for i in range(1, 15)], path, "RCOU")
         pwm = torch.cat((pwm, torch.zeros(len(pwm), 2, dtype=torch.float64)), 1)
+        if tlog is not None:
+            t_out, pwm, merged = _merge_outputs(t_out, pwm, path, tlog)
+            counts.update(merged)
+            kind = "bin+tlog"
         kf = chosen["EKF velocity and position"]
         t_v, nav = _table(rows[kf], ["VN", "VE", "VD", "PN", "PE", "PD"], path, kf)
         att = chosen["attitude"]
@@ -225,7 +323,7 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
         t_g, gyro = _table(rows["IMU"], ["GyrX", "GyrY", "GyrZ"], path, "IMU")
         arm_events = sorted([(r[0], bool(r[1]["ArmState"])) for r in rows.get("ARM", [])])
     else:
-        t_out, pwm = _table(rows["SERVO_OUTPUT_RAW"], [f"servo{i}_raw" for i in range(1, 17)], path, "SERVO_OUTPUT_RAW")
+        t_out, pwm = _servo_table(rows, path)
         t_v, nav = _table(rows["LOCAL_POSITION_NED"], ["vx", "vy", "vz", "x", "y", "z"], path, "LOCAL_POSITION_NED")
         t_q, a = _table(rows["ATTITUDE"], ["roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"], path, "ATTITUDE")
         q = _euler_to_quat(*a[:, :3].unbind(-1))
@@ -261,12 +359,16 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
         armed = torch.where(j >= 0, ev_a[j.clamp(min=0)], torch.tensor(True))  # logs start at arming by default
         valid &= armed
     return DiveLog(t=t - start, pwm=pwm[i_out], quat=quat, vel_ned=nav_g[:, 0:3], pos_ned=nav_g[:, 3:6],
-                   gyro=_interp(t_g, gyro, t), valid=valid, dt=float(dt), path=str(path), kind=kind,
+                   gyro=_interp(t_g, gyro, t), valid=valid, dt=float(dt),
+                   path=str(path) if tlog is None else f"{path}+{tlog}", kind=kind,
                    counts={k: counts[k] for k in sorted(counts)}, pwm_times=t_out - start, pwm_raw=pwm)
 
 
-def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator | None = None):
+def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator | None = None, mean: bool = True):
     """The :class:`envs.sysid.Record` of a dive for ``model`` (its state layout and action space).
+
+    Each step's input is the logged outputs' mean over the step (``mean``, what the model's zero-order hold
+    integrates), or the output at its start (:meth:`DiveLog.outputs`).
 
     ``bluerov2_6dof`` (``action_mode="thrusters"``): the motor outputs of the frame's thrusters, the state from
     the EKF's position, velocity (rotated into the body frame) and attitude and the gyro. ``bluerov2_4dof``: the
@@ -279,13 +381,13 @@ def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator 
     if model.name == "bluerov2_6dof":
         n = model.frame_spec.n_thrusters
         state = body_state_6dof(log.pos_ned, log.quat, log.vel_ned, log.gyro)
-        return Record(state=state, inputs=log.outputs(n, lead_s, jitter), valid=log.valid, dt=log.dt, name=log.path)
+        return Record(state=state, inputs=log.outputs(n, lead_s, jitter, mean), valid=log.valid, dt=log.dt, name=log.path)
     if model.name == "bluerov2_4dof":
         from envs.vehicles.thrusters import FRAMES
 
         frame = FRAMES["vectored"]
         A = frame.axis_matrix().to(torch.float64)  # [4 axes, 6 motors]: outputs = axes @ A
-        axes = log.outputs(frame.n_thrusters, lead_s, jitter) @ torch.linalg.pinv(A)
+        axes = log.outputs(frame.n_thrusters, lead_s, jitter, mean) @ torch.linalg.pinv(A)
         order = [frame.axes.index(a) for a in ("forward", "lateral", "throttle", "yaw")]  # the 4-DOF action order
         state = model.state_from_navigation(log.pos_ned, log.vel_ned, quat_to_euler(log.quat), log.gyro)
         return Record(state=state, inputs=axes[:, order].clamp(-1, 1), valid=log.valid, dt=log.dt, name=log.path)

@@ -39,7 +39,7 @@ from . import DeployError
 from .ardusub import PILOT_AXES, encode_manual_control
 
 __all__ = ["dive_plan", "plan_duration", "plan_json", "read_plan", "fly_plan", "fly_plan_sitl",
-           "record_dive_sitl", "PLAN_HZ", "AMPLITUDES"]
+           "record_dive_sitl", "start_tlog", "PLAN_HZ", "AMPLITUDES"]
 
 PLAN_HZ = 10.0
 #: step amplitudes per axis (pilot-axis units)
@@ -112,37 +112,62 @@ def _set_mode_and_arm(m, mode: int = 19) -> None:
     m.mav.command_long_send(m.target_system or 1, 1, L.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
 
 
-#: the telemetry a .tlog of the dive needs for ``torchsub fit`` (deploy.ardulog.NEEDS), requested at this rate (Hz)
+#: the telemetry a .tlog of the dive needs for ``torchsub fit`` (deploy.ardulog.NEEDS): message id per type
 TLOG_STREAMS = {"SERVO_OUTPUT_RAW": 36, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32}
-TLOG_HZ = 20.0
+#: their requested rate (Hz): the motor outputs at 5x the DataFlash log's ``RCOU`` (ArduSub writes it in its
+#: 10 Hz loop), which is what ``torchsub fit BIN+TLOG`` takes them from (deploy.ardulog)
+TLOG_HZ = 50.0
 
 
-def fly_plan(url: str, plan, telemetry_timeout_s: float = 1.0, connect_timeout_s: float = 30.0,
-             record=None) -> dict:
-    """Fly ``plan`` in MANUAL through ``url`` (pymavlink) on the wall clock; neutral and disarm at the end.
+def start_tlog(m, path, hz: float = TLOG_HZ):
+    """Record everything ``m`` receives from now on to the ``.tlog`` ``path``, ask for :data:`TLOG_STREAMS`.
 
-    ``record``: also write every message received to this ``.tlog`` (the ground-station format: an 8-byte
-    big-endian µs time stamp before each raw message), after asking for :data:`TLOG_STREAMS` at
-    :data:`TLOG_HZ` (``MAV_CMD_SET_MESSAGE_INTERVAL``). A lost downlink (no message for
-    ``telemetry_timeout_s``) stops the plan: neutral sticks, a disarm command, and a :class:`DeployError`
-    saying when. Returns counts.
+    The file is the ground-station format (an 8-byte big-endian µs wall-clock stamp before each message, as
+    pymavlink's ``mavlogfile`` reads it back). Written from a message hook, by hand: pymavlink's own
+    ``mavfile.setup_logfile`` is written only on its stream links' receive path, never by its UDP links
+    (``mavudp.recv_msg``), while every link posts each message to ``message_hooks``. The streams are requested
+    with ``MAV_CMD_SET_MESSAGE_INTERVAL``. Returns the open file; the caller closes it.
     """
     import struct
     from pathlib import Path
 
     from pymavlink import mavutil
 
+    if not (1.0 <= hz <= 400.0):
+        raise DeployError(f"telemetry rate must be in [1, 400] Hz, got {hz}")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    f = open(path, "wb")
+
+    def write(_, msg):
+        if msg.get_type() != "BAD_DATA" and not f.closed:
+            f.write(struct.pack(">Q", int(time.time() * 1e6)) + msg.get_msgbuf())
+
+    m.message_hooks.append(write)
+    for msg_id in TLOG_STREAMS.values():
+        m.mav.command_long_send(m.target_system or 1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                msg_id, int(1e6 / hz), 0, 0, 0, 0, 0)
+    return f
+
+
+def fly_plan(url: str, plan, telemetry_timeout_s: float = 1.0, connect_timeout_s: float = 30.0,
+             record=None) -> dict:
+    """Fly ``plan`` in MANUAL through ``url`` (pymavlink) on the wall clock; neutral and disarm at the end.
+
+    ``record``: also write every message received to this ``.tlog`` (:func:`start_tlog`). A lost downlink (no
+    message for ``telemetry_timeout_s``) stops the plan: neutral sticks, a disarm command, and a :class:`DeployError`
+    saying when. Returns counts.
+    """
+    from pymavlink import mavutil
+
     m = mavutil.mavlink_connection(url, source_system=255, source_component=191, dialect="ardupilotmega")
-    tlog = None
     received = 0
+    tlog = None
 
     def recv():
         nonlocal received
         msg = m.recv_match(blocking=True, timeout=0.01)
         if msg is not None and msg.get_type() != "BAD_DATA":
             received += 1
-            if tlog is not None:
-                tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + msg.get_msgbuf())
         return msg
 
     connected = False
@@ -155,11 +180,7 @@ def fly_plan(url: str, plan, telemetry_timeout_s: float = 1.0, connect_timeout_s
             hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
             connected = hb is not None and hb.get_srcSystem() != 255
         if record is not None:
-            Path(record).parent.mkdir(parents=True, exist_ok=True)
-            tlog = open(record, "wb")
-            for msg_id in TLOG_STREAMS.values():
-                m.mav.command_long_send(m.target_system or 1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                        msg_id, int(1e6 / TLOG_HZ), 0, 0, 0, 0, 0)
+            tlog = start_tlog(m, record)
         _set_mode_and_arm(m)
         sent, t0, last_rx = 0, time.monotonic(), time.monotonic()
         neutral = dict.fromkeys(plan[0][1], 0.0)
@@ -190,12 +211,12 @@ def fly_plan(url: str, plan, telemetry_timeout_s: float = 1.0, connect_timeout_s
             m.close()
 
 
-def fly_plan_sitl(sitl, plan, settle_s: float = 20.0, progress: bool = True) -> dict:
+def fly_plan_sitl(sitl, plan, settle_s: float = 20.0, progress: bool = True, record=None) -> dict:
     """Fly ``plan`` in MANUAL on a running :class:`deploy.sitl.ArduSubSitl`, timed on SITL's clock.
 
     Waits ``settle_s`` of SITL time for the EKF, sets MANUAL, arms, flies each row with ``MANUAL_CONTROL``
-    (``JS_GAIN_DEFAULT`` should be 1: the harness's ``params``), disarms. Returns the SITL times of the start
-    and end of the plan.
+    (``JS_GAIN_DEFAULT`` should be 1: the harness's ``params``), disarms. ``record``: also keep a ``.tlog`` of
+    the pilot's link there (:func:`start_tlog`). Returns the SITL times of the start and end of the plan.
     """
     import sys
 
@@ -203,7 +224,10 @@ def fly_plan_sitl(sitl, plan, settle_s: float = 20.0, progress: bool = True) -> 
 
     pilot = SitlPilot(sitl, "manual_control")
     neutral = dict.fromkeys(plan[0][1], 0.0)
+    tlog = None
     try:
+        if record is not None:
+            tlog = start_tlog(pilot.m, record)
         if progress:
             print(f"dive plan: waiting {settle_s:g} s of SITL time for the EKF ...", file=sys.stderr, flush=True)
         pilot.pump(settle_s, neutral)
@@ -225,17 +249,21 @@ def fly_plan_sitl(sitl, plan, settle_s: float = 20.0, progress: bool = True) -> 
         pilot.m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
         pilot.pump(1.0, neutral)
     finally:
+        if tlog is not None:
+            tlog.close()
         pilot.close()
     return {"t_start_s": round(t_start, 3), "t_end_s": round(t_end, 3)}
 
 
 def record_dive_sitl(out, frame: str = "vectored_6dof", seed: int = 0, parameters: str = "von_benzon_2022",
                      start_depth: float = 15.0, settle_s: float = 20.0, sitl_options: dict | None = None,
-                     random_s: float = RANDOM_S, progress: bool = True) -> dict:
+                     random_s: float = RANDOM_S, progress: bool = True, tlog: bool = True) -> dict:
     """Fly :func:`dive_plan` on ArduSub SITL (our bridge running ``parameters``) and keep ArduSub's own ``.bin`` log.
 
     The log is SITL's DataFlash file (``logs/*.BIN`` in its scratch directory: it logs while armed), copied to
-    ``out``. ``JS_GAIN_DEFAULT`` is set to 1 so the plan's ``MANUAL_CONTROL`` reaches full authority.
+    ``out``. ``tlog``: also record the pilot link's telemetry beside it (``out`` with suffix ``.tlog``;
+    :func:`start_tlog`), whose ``SERVO_OUTPUT_RAW`` at 50 Hz ``torchsub fit OUT+TLOG`` takes the motor outputs
+    from. ``JS_GAIN_DEFAULT`` is set to 1 so the plan's ``MANUAL_CONTROL`` reaches full authority.
     Returns where, how long, and the plan's SITL times.
     """
     import shutil
@@ -251,13 +279,15 @@ def record_dive_sitl(out, frame: str = "vectored_6dof", seed: int = 0, parameter
     with tempfile.TemporaryDirectory(prefix="torchsub-dive-") as tmp:
         with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth), params=params, workdir=Path(tmp),
                          bridge_options={"parameters": parameters}, **opts) as sitl:
-            times = fly_plan_sitl(sitl, plan, settle_s=settle_s, progress=progress)
+            times = fly_plan_sitl(sitl, plan, settle_s=settle_s, progress=progress,
+                                  record=out.with_suffix(".tlog") if tlog else None)
         logs = sorted((Path(tmp) / "logs").glob("*.BIN"))
         if not logs:
             raise DeployError(f"ArduSub SITL wrote no DataFlash log in {tmp}/logs (LOG_BACKEND_TYPE 0?)")
         out.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(logs[-1], out)
-    return {"log": str(out), "bytes": out.stat().st_size, "frame": frame, "seed": seed, "parameters": parameters,
+    return {"log": str(out), "bytes": out.stat().st_size, **({"tlog": str(out.with_suffix(".tlog"))} if tlog else {}),
+            "frame": frame, "seed": seed, "parameters": parameters,
             "plan_s": round(plan_duration(plan), 1), **times}
 
 

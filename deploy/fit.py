@@ -31,18 +31,25 @@ def _model(model: str, frame: str, prior: str | None, dt: float):
     return envs.make_model(model, **opts)
 
 
-#: input leads tried (s): the log's outputs are moved this much earlier (:meth:`deploy.ardulog.DiveLog.outputs`)
-LEADS = (0.0, 0.05, 0.1, 0.15, 0.2)
+#: input leads tried (s): the log's outputs are moved this much earlier (:meth:`deploy.ardulog.DiveLog.outputs`;
+#: negative: later, as a thruster that spins up behind its command)
+LEADS = (-0.05, 0.0, 0.05, 0.1, 0.2)
 
 
 def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", prior: str | None = None,
              out: Path | None = Path("fitted.json"), validate=(), horizon: int | None = None, stride: int | None = None,
              iters: int = 200, blocks: int = 5, dt: float = 0.1, predict_s: float = 5.0, plot: Path | None = None,
-             leads=LEADS, timing_variants: int = 3, progress: bool = True) -> dict:
+             leads=LEADS, refine_rounds: int = 2, timing_variants: int = 3, inputs: str = "mean",
+             progress: bool = True) -> dict:
     """Read ``logs``, fit, write ``out`` (a parameter file with the fit's report), check on ``validate`` logs.
 
-    The input lead (how much the logged outputs trail the motion they cause) is chosen from ``leads`` by the
-    loss of a short fit (a quarter of ``iters``) at each; the full fit runs at the best one.
+    A log is a ``.bin``, a ``.tlog``, or ``DIVE.bin+DIVE.tlog`` (the motor outputs from the telemetry's faster
+    stream, :mod:`deploy.ardulog`). ``inputs``: each model step's input is the logged outputs' ``mean`` over the
+    step, or their ``sample`` at its start.
+
+    The input lead (how much the logged outputs trail the motion they cause) is chosen from ``leads``, then
+    ``refine_rounds`` times halfway to the best one's neighbours, then at the vertex of the parabola through the
+    best three, by the loss of a short fit (a quarter of ``iters``) at each; the full fit runs at the best one.
     ``timing_variants`` refits with the logged output changes moved within their sampling interval give the
     input-timing uncertainty (:func:`envs.sysid.fit`; 0: none).
     """
@@ -59,6 +66,9 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
         raise DeployError("no dive logs given")
     if not (0.5 <= predict_s <= 60.0):
         raise DeployError(f"predict_s must be in [0.5, 60] s, got {predict_s}")
+    if inputs not in ("mean", "sample"):
+        raise DeployError(f"inputs must be 'mean' or 'sample', got {inputs!r}")
+    mean = inputs == "mean"
     m = _model(model, frame, prior, dt)
     dives = []
     for p in logs:
@@ -66,7 +76,7 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
         say(f"{p}: {log.duration_s:.1f} s, {float(log.valid.double().mean()):.1%} valid ({log.kind}: "
             + ", ".join(f"{k} {v}" for k, v in log.counts.items()) + ")")
         dives.append(log)
-    records = [to_record(log, m) for log in dives]
+    records = [to_record(log, m, mean=mean) for log in dives]
     try:
         exc = sysid.excitation(m, records)
     except ValueError as e:
@@ -74,32 +84,54 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
     if exc["not_excited"]:
         say(f"not excited: {', '.join(exc['not_excited'])} (their parameters stay near the prior)")
     leads = tuple(float(x) for x in leads)
-    if not leads or any(not (0.0 <= x <= 1.0) for x in leads):
-        raise DeployError(f"leads must be in [0, 1] s, got {leads}")
+    if not leads or any(not (-0.5 <= x <= 1.0) for x in leads):
+        raise DeployError(f"leads must be in [-0.5, 1] s, got {leads}")
     lead_losses = {}
+
+    def try_lead(lead):
+        short = sysid.fit(m, [to_record(log, m, lead, mean=mean) for log in dives], horizon=horizon, stride=stride,
+                          iters=max(iters // 4, 10), blocks=0)
+        lead_losses[lead] = round(short.loss, 2)
+        say(f"input lead {lead:.3f} s: loss {short.loss:.1f}")
+
     if len(leads) > 1:
         for lead in leads:
-            short = sysid.fit(m, [to_record(log, m, lead) for log in dives], horizon=horizon, stride=stride,
-                              iters=max(iters // 4, 10), blocks=0)
-            lead_losses[lead] = round(short.loss, 2)
-            say(f"input lead {lead:.2f} s: loss {short.loss:.1f}")
+            try_lead(lead)
+        # the loss is steep in the lead, and the added masses follow it (on SITL with 50 Hz outputs, README
+        # "System identification on ArduSub SITL": 0.025 s off the best nearly doubled the loss): twice halfway
+        # to each neighbour of the best, then the vertex of the parabola through the best and its two neighbours
+        for _ in range(refine_rounds):
+            ordered = sorted(lead_losses)
+            k = ordered.index(min(lead_losses, key=lead_losses.get))
+            for j in (k - 1, k + 1):
+                if 0 <= j < len(ordered):
+                    try_lead(round((ordered[k] + ordered[j]) / 2, 5))
+        ordered = sorted(lead_losses)
+        k = ordered.index(min(lead_losses, key=lead_losses.get))
+        if refine_rounds and 0 < k < len(ordered) - 1:
+            (x0, x1, x2), (f0, f1, f2) = ordered[k - 1:k + 2], [lead_losses[x] for x in ordered[k - 1:k + 2]]
+            den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
+            if den != 0:
+                vertex = x1 - 0.5 * ((x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)) / den
+                if x0 < vertex < x2 and round(vertex, 5) not in lead_losses:
+                    try_lead(round(vertex, 5))
     lead = min(lead_losses, key=lead_losses.get) if lead_losses else leads[0]
-    records = [to_record(log, m, lead) for log in dives]
+    records = [to_record(log, m, lead, mean=mean) for log in dives]
     gen = torch.Generator().manual_seed(0)
-    variants = [[to_record(log, m, lead, jitter=gen).inputs for log in dives] for _ in range(timing_variants)]
-    say(f"fitting {model} ({frame if model == 'bluerov2_6dof' else 'report model'}), input lead {lead:.2f} s ...")
+    variants = [[to_record(log, m, lead, jitter=gen, mean=mean).inputs for log in dives] for _ in range(timing_variants)]
+    say(f"fitting {model} ({frame if model == 'bluerov2_6dof' else 'report model'}), input lead {lead:.3f} s ...")
     res = sysid.fit(m, records, horizon=horizon, stride=stride, iters=iters, blocks=blocks, progress=say,
                     input_variants=variants)
     say(f"{res.segments} segments of {res.horizon} steps, {res.iterations} evaluations, {res.seconds:.1f} s, "
         f"reduced chi2 {res.chi2_reduced:.3g}")
     prior_name = prior or m.parameters
     result = {"model": model, "frame": frame if model == "bluerov2_6dof" else None, "prior": prior_name,
-              "logs": [str(p) for p in logs], "excitation": exc, "input_lead_s": lead,
+              "logs": [str(p) for p in logs], "excitation": exc, "inputs": inputs, "input_lead_s": lead,
               "input_lead_losses": {str(k): v for k, v in lead_losses.items()}, **res.as_dict(),
               "not_pinned": [r["name"] for r in res.report if not r["pinned"]]}
     if validate:
         n = int(round(predict_s / dt))
-        held = [to_record(read_log(p, dt=dt), m, lead) for p in validate]
+        held = [to_record(read_log(p, dt=dt), m, lead, mean=mean) for p in validate]
         prior_vals = m.parameter_values()
         result["validation"] = {"logs": [str(p) for p in validate],
                                 "fitted": sysid.prediction_errors(m, res.values, held, n, max(n // 5, 1)),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import time
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,7 @@ import torch
 
 import envs
 from deploy import DeployError
-from deploy.ardulog import LogError, read_log, to_record
+from deploy.ardulog import LogError, held_outputs, read_log, to_record
 from deploy.diveplan import AMPLITUDES, dive_plan, plan_duration, plan_json, read_plan
 from envs import sysid
 from envs.vehicles.parameter_file import ParameterFileError, load_parameter_file, save_parameter_file
@@ -142,6 +143,69 @@ def test_read_dataflash_log_of_ardusub_sitl():
     jittered = log.outputs(8, lead_s=0.05, jitter=torch.Generator().manual_seed(1))
     moved = (jittered != log.outputs(8, lead_s=0.05)).any(-1)
     assert 0 < int(moved.sum()) < len(moved) // 2  # only around the changes
+
+
+def _tlog_of_rcou(path, bin_path, hz: float = 50.0, shift_s: float = 0.0, offset_s: float = 0.0):
+    """A .tlog whose SERVO_OUTPUT_RAW is the .bin's RCOU held and streamed at ``hz`` on the same boot clock (plus
+    ``offset_s``), with its values taken ``shift_s`` later (``shift_s`` != 0: another flight's outputs)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from deploy import ardulog
+
+    rows, _ = ardulog._read_messages(bin_path, "bin")
+    t_rc, pwm = ardulog._table(rows["RCOU"], [f"C{i}" for i in range(1, 15)], bin_path, "RCOU")
+    ts = torch.arange(float(t_rc[0]), float(t_rc[-1]), 1.0 / hz, dtype=torch.float64)
+    vals = held_outputs(t_rc, pwm, ts + shift_s)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    with open(path, "wb") as f:
+        for k in range(len(ts)):
+            us = int(round((float(ts[k]) + offset_s) * 1e6)) + 3  # sent just after the output was computed
+            msg = mav.servo_output_raw_encode(us % 2**32, 0, *[int(v) for v in vals[k, :14]], 0, 0)
+            f.write(struct.pack(">Q", int(1.7e15) + us) + msg.pack(mav))
+
+
+def test_merged_bin_and_tlog_take_the_outputs_from_the_telemetry(tmp_path):
+    """`DIVE.bin+DIVE.tlog`: states from the DataFlash log, the motor outputs at the telemetry's 50 Hz."""
+    head = DATA / "sitl_dive_head.bin"
+    tl = tmp_path / "dive.tlog"
+    _tlog_of_rcou(tl, head)
+    alone, merged = read_log(head), read_log(f"{head}+{tl}")
+    assert merged.kind == "bin+tlog" and merged.counts["outputs_match_RCOU"] == 1.0
+    assert merged.counts["outputs_interval_s"] == pytest.approx(0.02, abs=1e-3)
+    assert float((merged.pwm_times[1:] - merged.pwm_times[:-1]).median()) < 0.03  # RCOU's is ~0.1 s
+    n = min(len(merged.t), len(alone.t))  # the same grid where both cover it (its start moves by the 3 µs)
+    assert n > len(alone.t) - 3 and torch.allclose(merged.quat[:n], alone.quat[:n], atol=1e-4)
+    assert torch.equal(merged.valid[:n], alone.valid[:n])
+    same = (merged.outputs(8)[:n] == alone.outputs(8)[:n]).all(-1)  # the same outputs, only finer in time
+    assert float(same.double().mean()) > 0.99
+    assert merged.path.endswith("dive.tlog") and to_record(merged, envs.make_model(
+        "bluerov2_6dof", frame="vectored_6dof", action_mode="thrusters")).inputs.shape == (len(merged.t), 8)
+    # another flight's telemetry (its outputs 3 s off), a clock that does not overlap, missing or wrong files
+    other = tmp_path / "other.tlog"
+    _tlog_of_rcou(other, head, shift_s=3.0)
+    with pytest.raises(LogError, match=r"matches .* only .* not the same flight"):
+        read_log(f"{head}+{other}")
+    later = tmp_path / "later.tlog"
+    _tlog_of_rcou(later, head, offset_s=1000.0)
+    with pytest.raises(LogError, match="does not overlap"):
+        read_log(f"{head}+{later}")
+    with pytest.raises(LogError, match="does not exist"):
+        read_log(f"{head}+{tmp_path / 'none.tlog'}")
+    with pytest.raises(LogError, match="from a telemetry .tlog"):
+        read_log(f"{head}+{head}")
+    with pytest.raises(LogError, match="DIVE.bin[+]DIVE.tlog"):
+        read_log(f"{tl}+{tl}")
+
+
+def test_held_outputs_mean_is_the_hold_s_average():
+    ts = torch.tensor([0.0, 0.05, 0.12], dtype=torch.float64)
+    v = torch.tensor([[0.0], [1.0], [-1.0]], dtype=torch.float64)
+    t = torch.tensor([-0.1, 0.0, 0.04, 0.1], dtype=torch.float64)
+    assert held_outputs(ts, v, t).flatten().tolist() == [0.0, 0.0, 0.0, 1.0]
+    assert held_outputs(ts, v, t, lead_s=0.01).flatten().tolist() == [0.0, 0.0, 1.0, 1.0]
+    mean = held_outputs(ts, v, t, mean_over=0.1).flatten()
+    # [0, .1): half 0, half 1; [.04, .14): .01 of 0, .07 of 1, .02 of -1; [.1, .2): .02 of 1, .08 of -1
+    assert torch.allclose(mean, torch.tensor([0.0, 0.5, 0.5, -0.6], dtype=torch.float64))
 
 
 def test_read_log_bad_input(tmp_path):
@@ -292,3 +356,31 @@ def test_cli_fit_plan_prints_the_plan(capsys):
     with pytest.raises(SystemExit):
         main(["fit"])  # no logs: a clear error, exit 2
     assert "give one or more dive logs" in capsys.readouterr().err
+
+
+def test_fly_plan_records_a_tlog_over_udp_and_stops_on_a_lost_downlink(tmp_path):
+    """`torchsub fly-plan --record` against the MAVLink test vehicle (NOT ArduSub) over UDP: the .tlog carries the
+    fit's streams at the asked 50 Hz and reads back; a downlink cut mid-plan stops it with neutral and a disarm."""
+    import threading
+
+    from deploy.diveplan import fly_plan
+    from deploy.loopback import LoopbackVehicle
+
+    plan = [(round(0.1 * k, 3), {"forward": 0.3 if 10 <= k < 40 else 0.0, "lateral": 0.0, "throttle": 0.0,
+                                 "yaw": 0.2 if k >= 40 else 0.0}) for k in range(70)]
+    tl = tmp_path / "dive.tlog"
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False},
+                         params={"JS_GAIN_DEFAULT": 1.0}) as vehicle:
+        out = fly_plan(f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", plan, record=tl)
+    assert out["rows"] == 71 and out["tlog"] == str(tl)  # the plan and the spool-up row before it
+    log = read_log(tl)
+    assert log.kind == "tlog" and log.duration_s > 5.0
+    rate = log.counts["SERVO_OUTPUT_RAW"] / log.duration_s
+    assert rate > 35, log.counts  # asked for 50 Hz
+    assert float(log.outputs(6).abs().max()) > 0.2  # the forward step reached the motors
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
+        threading.Timer(3.0, lambda: setattr(vehicle, "downlink", False)).start()
+        with pytest.raises(DeployError, match="telemetry lost"):
+            fly_plan(f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", plan, telemetry_timeout_s=0.5)
+        time.sleep(0.3)
+        assert not vehicle.armed  # the plan's disarm reached it (the uplink still works)
