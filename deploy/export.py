@@ -57,8 +57,14 @@ UNITS = {
     "off_x": "m", "off_y": "m", "off_z": "m", "off_yaw": "rad",
     "vx": "m/s", "vy": "m/s", "vz": "m/s", "omega": "rad/s",
     "u": "m/s", "v": "m/s", "w": "m/s", "p": "rad/s", "q": "rad/s", "r": "rad/s",
-    "gx": "1", "gy": "1", "gz": "1",
+    "gx": "1", "gy": "1", "gz": "1", "heading_error": "rad",
 }
+
+def _unit(name: str) -> str:
+    if name.startswith("ref") and name[-2:] in ("_x", "_y", "_z"):  # a tracking look-ahead point
+        return "m"
+    return UNITS.get(name, "?")
+
 
 class PolicyFileError(ValueError):
     """A file that is missing, not a torchsub policy, or does not fit its use."""
@@ -171,15 +177,19 @@ def export_run(run_dir: Path, out: Path, onnx: bool = True, check_samples: int =
     max_diff = float((scripted_out - ref).abs().max())
 
     names = list(env.observation_names)
+    tracking = cfg.env.task == "tracking"
     manifest = {
         "format": MANIFEST_FORMAT, "format_version": MANIFEST_VERSION,
         "task": cfg.env.task, "model": model.name, "model_options": cfg.env.model_options(),
         "env_config": dataclasses.asdict(cfg.env),
         "action_mode": getattr(model, "action_mode", "pilot"),
-        "preset": cfg.env.preset, "offset_frame": env.offset_frame,
-        "success_distance_m": env.success_distance, "success_heading_rad": env.success_heading,
+        "preset": cfg.env.preset, "offset_frame": "heading" if tracking else env.offset_frame,
+        # tracking: completion within complete_distance of the path's end, no heading condition
+        "success_distance_m": env.complete_distance if tracking else env.success_distance,
+        "success_heading_rad": None if tracking else env.success_heading,
+        **({"tracking": env.spec()} if tracking else {}),
         "vertical": model.vertical, "heave_sign": model.heave_sign,
-        "observation": {"size": len(names), "names": names, "units": [UNITS.get(n, "?") for n in names],
+        "observation": {"size": len(names), "names": names, "units": [_unit(n) for n in names],
                         "raw": True, "note": "unnormalised, as the env emits it (normalisation is inside the policy)"},
         "action": {"size": act_dim, "axes": list(model.action_names),
                    "pilot_axes": [PILOT_AXIS.get(a) for a in model.action_names], "range": [-1.0, 1.0]},

@@ -131,6 +131,9 @@ class RunnerConfig:
     """give up a goal not reached after this long (s, on the loop's clock) and go on to the next; default never"""
     log: Path | None = None
     """CSV flight log (every cycle); default none"""
+    track: str | None = None
+    """tracking policies: the reference shape to fly from the start pose (default: the first it trained on;
+    deploy.pathtrack)"""
 
     def validate(self) -> "RunnerConfig":
         for name, lo, hi in (("telemetry_hz", 0.2, 400.0), ("telemetry_timeout_s", 0.01, 60.0),
@@ -217,8 +220,13 @@ class Runner:
         except PolicyFileError as exc:
             raise DeployError(str(exc)) from None
         man = self.manifest
-        if man.get("task") != "waypoint":
-            raise DeployError(f"policy was trained for task {man.get('task')!r}; the runner flies 'waypoint' policies")
+        self.task = man.get("task")
+        if self.task not in ("waypoint", "tracking"):
+            raise DeployError(f"policy was trained for task {self.task!r}; the runner flies 'waypoint' and 'tracking' "
+                              f"policies")
+        if self.cfg.track is not None and self.task != "tracking":
+            raise DeployError(f"--track flies a tracking policy's reference path; this is a {self.task!r} policy "
+                              f"(give it goals, or --trajectory to chain a path's points as goals)")
         if man.get("action_mode", "pilot") != "pilot":
             raise DeployError("policy commands raw thrusters (action_mode 'thrusters'); MANUAL_CONTROL carries pilot "
                               "axes only: fly it through the SITL bridge's servo path instead")
@@ -245,12 +253,23 @@ class Runner:
             raise DeployError("a policy with roll/pitch axes needs MANUAL mode (in STABILIZE those sticks are attitude targets)")
         self._observe = observe
         self.offset_frame = man.get("offset_frame", "body")
-        probe = self.model.initial_state(torch.zeros(1, 3), torch.zeros(1))
-        n_obs = observe(self.model, probe, torch.zeros(1, 4), self.offset_frame)[0].shape[-1]
-        if n_obs != man["observation"]["size"]:
-            raise DeployError(f"policy expects {man['observation']['size']} observations, the task gives {n_obs} for {self.model.name}")
-        if not goals:
-            raise DeployError("no goals: pass --goal N E D YAW or --waypoints FILE")
+        self.tracker = None
+        if self.task == "tracking":
+            from .pathtrack import PathTracker
+
+            if goals:
+                raise DeployError("a tracking policy follows its reference path (--track SHAPE), not goals")
+            self.tracker = PathTracker(self.model, man, self.cfg.track)
+            goals = []
+        else:
+            probe = self.model.initial_state(torch.zeros(1, 3), torch.zeros(1))
+            n_obs = observe(self.model, probe, torch.zeros(1, 4), self.offset_frame)[0].shape[-1]
+            if n_obs != man["observation"]["size"]:
+                raise DeployError(f"policy expects {man['observation']['size']} observations, the task gives {n_obs} "
+                                  f"for {self.model.name}")
+            if not goals:
+                raise DeployError("no goals: pass one of --goal N E D YAW, --waypoints FILE or --trajectory SHAPE "
+                                  "(a waypoint policy)")
         self.goal_offsets = [tuple(float(v) for v in g) for g in goals]
         for g in self.goal_offsets:
             if len(g) != 4 or not all(math.isfinite(v) for v in g):
@@ -258,7 +277,7 @@ class Runner:
         self.goals_ned = list(self.goal_offsets)  # absolute once the start is known (_fly)
         self.rate_hz = self.cfg.rate_hz or float(man["control_rate_hz"])
         self.success_distance = float(man["success_distance_m"])
-        self.success_heading = float(man["success_heading_rad"])
+        self.success_heading = float(man["success_heading_rad"]) if self.tracker is None else math.inf
         preset = PRESETS.get(man.get("preset", ""))
         self.max_goal_step = preset.goal_radius[1] if preset else math.inf
         self._stop = threading.Event()
@@ -581,6 +600,13 @@ class Runner:
         self.goals = [self.model.pose_from_ned(torch.tensor([g[:3]]), torch.tensor([g[3]])) for g in self.goals_ned]
         if self.log is not None:
             self.log.event(time.monotonic() - self.t0, "origin", " ".join(f"{v:.4f}" for v in pos0))
+        if self.tracker is not None:
+            self.tracker.anchor(pos0, self.tel["euler"][2])
+            if self.tracker.warning:
+                self._warn(self.tracker.warning)
+            if self.log is not None:
+                self.log.event(time.monotonic() - self.t0, "anchor", f"{self.tracker.shape} rotated "
+                               f"{self.tracker.alpha:.4f} rad")
         for i, g in enumerate(self.goal_offsets):
             step = math.dist(g[:3], (0.0, 0.0, 0.0) if i == 0 else self.goal_offsets[i - 1][:3])
             if step > self.max_goal_step + 1e-9:
@@ -643,10 +669,14 @@ class Runner:
             else:
                 stale_since = None
                 tilt_max = [max(tilt_max[0], abs(t["euler"][0])), max(tilt_max[1], abs(t["euler"][1]))]
-                state = self._state()
                 self.trace.append((t["t_vehicle_ms"], goal_i, list(t["position"]), list(t["euler"])))
-                goal = self.goals[goal_i]
-                obs, heading_err = self._observe(self.model, state, goal, self.offset_frame)
+                if self.tracker is not None:
+                    state = self.tracker.state(t["position"], t["velocity"], t["euler"], t["rates"])
+                    obs = self.tracker.step(state)
+                else:
+                    state = self._state()
+                    goal = self.goals[goal_i]
+                    obs, heading_err = self._observe(self.model, state, goal, self.offset_frame)
                 with torch.no_grad():
                     raw = self.policy(obs)
                 action, flag = safe_action(raw)
@@ -656,10 +686,19 @@ class Runner:
                     self.counts["clamped_action"] += 1
                 axes = dict(self.neutral)
                 axes.update(zip(self.pilot_axes, action))
-                d = float((goal[0, :3] - self.model.position(state)[0]).norm())
-                timed_out = (not finished and self.cfg.goal_timeout_s is not None
-                             and clock_s - leg_start >= self.cfg.goal_timeout_s)
-                if finished:  # the last goal was reached (exit_on_arrival off): hold it, count nothing more
+                if self.tracker is not None:  # the path's end, or an episode's failure: neutral and stop
+                    d = timed_out = None
+                    if self.tracker.end is not None:
+                        axes, flag, done = dict(self.neutral), self.tracker.end, True
+                        if self.log is not None:
+                            self.log.event(now - self.t0, "track_end", self.tracker.end)
+                else:
+                    d = float((goal[0, :3] - self.model.position(state)[0]).norm())
+                    timed_out = (not finished and self.cfg.goal_timeout_s is not None
+                                 and clock_s - leg_start >= self.cfg.goal_timeout_s)
+                if d is None:
+                    pass
+                elif finished:  # the last goal was reached (exit_on_arrival off): hold it, count nothing more
                     pass
                 elif d < self.success_distance and abs(float(ssa(heading_err))) < self.success_heading:
                     arrived_at = clock_s if arrived_at is None else arrived_at
@@ -700,6 +739,8 @@ class Runner:
         out = {"cycles": cycle, "goals": len(self.goals), "goals_reached": reached, "origin_ned": pos0,
                "goals_ned": [list(g) for g in self.goals_ned], "final_position_ned": self.tel.get("position"),
                "max_roll_deg": round(math.degrees(tilt_max[0]), 2), "max_pitch_deg": round(math.degrees(tilt_max[1]), 2)}
+        if self.tracker is not None:
+            out["tracking"] = self.tracker.summary()
         out["period_ms"] = _period_stats([b - a for a, b in zip(starts, starts[1:])], period, scale=1e3)
         out["vehicle_period_ms"] = _period_stats([b - a for a, b in zip(vehicle_starts, vehicle_starts[1:])], period * 1e3)
         if compute:

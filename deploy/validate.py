@@ -48,7 +48,8 @@ import torch
 
 from . import DeployError
 
-__all__ = ["validation_goals", "sitl_validate", "plot_validation", "STEP_AXES", "SitlPilot"]
+__all__ = ["validation_goals", "sitl_validate", "plot_validation", "sitl_track", "plot_tracking_validation", "STEP_AXES",
+           "SitlPilot"]
 
 STEP_AXES = ("forward", "lateral", "throttle", "yaw")
 _RESPONSE = {"forward": ("u", 0), "lateral": ("v", 1), "throttle": ("w", 2), "yaw": ("r", 5)}  # body ν index
@@ -237,6 +238,20 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
     return out
 
 
+def _load_6dof_policy(policy, task: str, command: str):
+    """``(module, manifest)`` of an exported 6-DOF ``task`` policy (the bridge's model), else one clear error."""
+    from .export import PolicyFileError, load_policy
+
+    try:
+        pol, man = load_policy(Path(policy))
+    except PolicyFileError as exc:
+        raise DeployError(str(exc)) from None
+    if man.get("model") != "bluerov2_6dof" or man.get("task") != task:
+        raise DeployError(f"{command} flies 6-DOF {task} policies (the bridge's model); this one is "
+                          f"{man.get('task')!r} on {man.get('model')!r}")
+    return pol, man
+
+
 def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: float = 3.0, hold_s: float = 1.0,
                   goal_timeout_s: float = 6.0, steps: bool = True, sitl_options: dict | None = None,
                   runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
@@ -245,17 +260,10 @@ def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: f
     ``bridge_parameters``: the SITL vehicle's physical parameters (a set name or a parameter file); default the
     policy's model's (its manifest's ``parameters``). The sim side always flies the policy's own model.
     """
-    from .export import PolicyFileError, load_policy
     from .runner import Runner, RunnerConfig
     from .sitl import ArduSubSitl
 
-    try:
-        pol, man = load_policy(Path(policy))
-    except PolicyFileError as exc:
-        raise DeployError(str(exc)) from None
-    if man.get("model") != "bluerov2_6dof" or man.get("task") != "waypoint":
-        raise DeployError(f"sitl-validate flies 6-DOF waypoint policies (the bridge's model); this one is "
-                          f"{man.get('task')!r} on {man.get('model')!r}")
+    pol, man = _load_6dof_policy(policy, "waypoint", "sitl-validate")
     if not (1 <= n_goals <= 200):
         raise DeployError(f"n_goals must be in [1, 200], got {n_goals}")
     frame = man.get("model_options", {}).get("frame", "vectored")
@@ -400,5 +408,123 @@ def plot_validation(result: dict, path: Path) -> Path:
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options: dict | None = None,
+               runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
+    """Fly a 6-DOF tracking policy along each of ``shapes`` on ArduSub SITL, and the same flight in the sim.
+
+    One SITL session (the bridge running the policy's physical parameters, or ``bridge_parameters``; no
+    current), one :class:`deploy.runner.Runner` flight per shape (``--track``: the path laid from where the
+    vehicle is, :mod:`deploy.pathtrack`), flown on the autopilot's ``LOCAL_POSITION_NED`` in the policy's
+    flight mode, each ending as an episode ends (completion, off track, tilt, step limit) with a disarm. The sim
+    flies the same policy along the same anchored path from the bridge's true state at the flight's first
+    decision, through the same :class:`~deploy.pathtrack.PathTracker` (its observation, progress and end
+    test), on the true state. Per shape: both sides' tracking figures (completion, cross-track RMS and max,
+    heading RMS, time), their relative differences, and the largest |roll| and |pitch| on SITL.
+    """
+    from .pathtrack import PathTracker
+    from .runner import Runner, RunnerConfig
+    from .sitl import ArduSubSitl
+
+    pol, man = _load_6dof_policy(policy, "tracking", "sitl-track")
+    shapes = list(shapes or man.get("tracking", {}).get("shapes", []))
+    import envs
+
+    model = envs.make_model(man["model"], **man.get("model_options", {}))
+    for shape in shapes:
+        PathTracker(model, man, shape)  # a bad shape or manifest: refused before SITL starts
+    frame = man.get("model_options", {}).get("frame", "vectored")
+    vehicle = bridge_parameters or man.get("model_options", {}).get("parameters", "von_benzon_2022")
+    flights = []
+    with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth),
+                     bridge_options={"record_hz": 50, "parameters": vehicle}, **(sitl_options or {})) as sitl:
+        for k, shape in enumerate(shapes):
+            cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, "exit_on_arrival": True,
+                                  **(runner_options or {}), "connect": sitl.url, "track": shape})
+            if progress:
+                print(f"sitl-track: {shape} ({k + 1}/{len(shapes)})" + (", waiting for the EKF (about 45 s)"
+                      if k == 0 else "") + " ...", file=sys.stderr, flush=True)
+            runner = Runner(policy, [], cfg)
+            summary = runner.run()
+            if "tracking" not in summary:
+                raise DeployError(f"the {shape} flight did not start: {summary.get('warnings')} | {sitl.log_tail()}")
+            flights.append((shape, runner, summary))
+        truth = torch.tensor(sitl.bridge.truth, dtype=torch.float64)
+    out = {"policy": str(policy), "frame": frame, "mode": getattr(model, "mode", "manual"), "vehicle": vehicle,
+           "shapes": {}}
+    params = model.default_params([1])
+    for shape, runner, summary in flights:
+        ours = runner.tracker
+        sim = PathTracker(model, man, shape)
+        start = _interp(truth, torch.tensor([runner.trace[0][0] / 1e3], dtype=torch.float64))
+        # the same path, laid in the bridge's frame from the true start (the EKF's origin is elsewhere)
+        sim.anchor(start[0, :3].tolist(), ours.alpha + float(sim.env.ref_yaw[0, 0]))
+        state = _state_from_truth(model, start)
+        tilt = [0.0, 0.0]
+        while sim.end is None:
+            nav = model.navigation(state)
+            obs = sim.step(sim.state(*(nav[k][0].tolist() for k in ("position_ned", "velocity_ned", "euler",
+                                                                    "body_rates"))))
+            if sim.end is not None:
+                break
+            with torch.no_grad():
+                action = pol(obs).clamp(-1, 1)
+            state = model.step(state, torch.where(torch.isfinite(action), action, torch.zeros_like(action)), params)
+            e = model.navigation(state)["euler"][0]
+            tilt = [max(tilt[0], abs(float(e[0]))), max(tilt[1], abs(float(e[1])))]
+        s, m = summary["tracking"], sim.summary()
+
+        def rel(key):
+            return round(s[key] / m[key] - 1, 4) if s.get(key) is not None and m.get(key) else None
+
+        out["shapes"][shape] = {"sitl": s, "sim": m, "completion_rel_diff": rel("completion"),
+                                "cross_track_rms_rel_diff": rel("cross_track_rms_m"), "time_rel_diff": rel("time_s"),
+                                "sitl_max_roll_deg": summary["max_roll_deg"], "sitl_max_pitch_deg": summary["max_pitch_deg"],
+                                "sim_max_roll_deg": round(math.degrees(tilt[0]), 2),
+                                "sim_max_pitch_deg": round(math.degrees(tilt[1]), 2),
+                                "reference_ned": [r[:3] for r in ours.reference_ned()],
+                                "sitl_path_ned": [p for _, _, p, _ in runner.trace]}
+    return out
+
+
+def plot_tracking_validation(result: dict, path: Path) -> Path:
+    """Each shape's anchored reference and the SITL flight (the autopilot's position), top view and depth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shapes = list(result["shapes"])
+    fig, axes = plt.subplots(2, len(shapes), figsize=(4.0 * len(shapes), 7.0), squeeze=False)
+    for c, shape in enumerate(shapes):
+        r = result["shapes"][shape]
+        ref, fly = torch.tensor(r["reference_ned"]), torch.tensor(r["sitl_path_ned"])
+        ax = axes[0, c]
+        ax.plot(ref[:, 1], ref[:, 0], "k--", lw=1.2, label="reference")
+        ax.plot(fly[:, 1], fly[:, 0], "C0", lw=1.2, label="SITL (EKF)")
+        ax.set_aspect("equal")
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+        s = r["sitl"]
+        ax.set_title(f"{shape}: {s['end']}, completion {s['completion']:.2f}\ncross-track RMS SITL "
+                     f"{s['cross_track_rms_m']} / sim {r['sim']['cross_track_rms_m']} m", fontsize=9)
+        ax.grid(alpha=0.3)
+        if c == 0:
+            ax.legend(fontsize=8)
+        ax = axes[1, c]
+        ax.plot(torch.arange(len(ref)) / max(len(ref) - 1, 1), ref[:, 2], "k--", lw=1.2)
+        ax.plot(torch.arange(len(fly)) / max(len(fly) - 1, 1), fly[:, 2], "C0", lw=1.2)
+        ax.invert_yaxis()
+        ax.set_xlabel("fraction of the path / of the flight")
+        ax.set_ylabel("down (m)")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"tracking on ArduSub SITL ({result['frame']}, {result['mode']})")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

@@ -102,8 +102,7 @@ TASKS: dict[str, TaskEntry] = {
         env_options=lambda cfg: {"shapes": _names(cfg.shapes, "line"), "current_max": cfg.current_max,
                                  "sensor_noise": cfg.sensor_noise, "randomise": cfg.randomise, **_tilt(cfg)},
         baselines=("report_pid", "los"), metrics=_tracking_metrics, plot=reports.plot_tracking_run,
-        eval_options=("shapes", "current_max", "sensor_noise"),
-        export_refusal="tracking policies do not fly through the MAVLink runner yet (it flies waypoint policies)"),
+        eval_options=("shapes", "current_max", "sensor_noise"), export_refusal=None),
     "hydrobatics": TaskEntry(
         name="hydrobatics", options=("manoeuvres", "rate_range", "current_max", "randomise"),
         env_options=lambda cfg: {"current_max": cfg.current_max, "randomise": cfg.randomise,

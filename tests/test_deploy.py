@@ -144,7 +144,8 @@ def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
     pol = torch.jit.load(str(out))
     for change, match in (
         ({"action_mode": "thrusters"}, "raw thrusters"),
-        ({"task": "tracking"}, "task 'tracking'"),
+        ({"task": "hydrobatics"}, "task 'hydrobatics'"),
+        ({"task": "tracking"}, "follows its reference path .* not goals"),
         ({"model": "bluerov2_6dof", "model_options": {"frame": "vectored"}}, "action axes"),
     ):
         path = tmp_path / f"p{len(change)}{list(change)[0]}.pt"
@@ -153,6 +154,12 @@ def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
             Runner(path, [GOAL], RunnerConfig())
     with pytest.raises(DeployError, match="no goals"):
         Runner(out, [], RunnerConfig())
+    with pytest.raises(DeployError, match="--track flies a tracking policy"):
+        Runner(out, [GOAL], RunnerConfig(track="line"))
+    path = tmp_path / "tracking.pt"  # a tracking manifest without its reference
+    torch.jit.save(pol, str(path), _extra_files={"manifest.json": json.dumps({**manifest, "task": "tracking"})})
+    with pytest.raises(DeployError, match="no 'tracking' block"):
+        Runner(path, [], RunnerConfig())
     with pytest.raises(DeployError, match="pilot_input"):
         Runner(out, [GOAL], RunnerConfig(pilot_input="joystick"))
     with pytest.raises(DeployError, match="clock"):
@@ -420,10 +427,12 @@ def test_runner_refuses_a_vehicle_that_is_not_a_submarine(exported):
 def test_deploy_cli_errors_are_one_line(tmp_path, exported):
     _, out, _ = exported
     proc = subprocess.run([EXE, "deploy", str(out)], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "exactly one of --goal" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "no goals: pass one of --goal" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([EXE, "deploy", str(out), "--trajectory", "square", "--goal", "1", "0", "0", "0"],
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "exactly one of" in proc.stderr
+    assert proc.returncode == 2 and "give one of --goal" in proc.stderr
+    proc = subprocess.run([EXE, "deploy", str(out), "--track", "line"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--track flies a tracking policy" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([EXE, "deploy", str(tmp_path / "none.pt"), "--goal", "1", "0", "0", "0"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([EXE, "export", str(tmp_path / "norun"), "--out", str(tmp_path / "p.pt")], capture_output=True, text=True, timeout=120)

@@ -266,7 +266,8 @@ def test_assisted_modes_layer_matches_ardusub_stabilize_and_alt_hold(tmp_path):
 @needs_sitl
 def test_fit_from_ardusub_own_dataflash_log(tmp_path):
     """The dive plan flown on SITL with the bridge running another vehicle (von Benzon ±30 %, thrust ×1.3),
-    ArduSub's own .bin read back, and the fit from the default prior finds the thrust and the translational drag."""
+    ArduSub's own .bin read back, merged with the pilot link's .tlog (its motor outputs at 50 Hz, the same as RCOU
+    where both have them), and the fit from the default prior finds the thrust and the translational drag."""
     from pathlib import Path
 
     from deploy.ardulog import read_log
@@ -279,7 +280,11 @@ def test_fit_from_ardusub_own_dataflash_log(tmp_path):
     log = read_log(dive["log"])
     assert {"RCOU", "XKF1", "XKQ", "IMU"} <= set(log.counts) and log.duration_s > 140
     assert float(log.valid.double().mean()) > 0.95
-    res = fit_logs([dive["log"]], out=tmp_path / "fit.json", leads=(0.05,), iters=60, blocks=0, progress=False)
+    merged = read_log(f"{dive['log']}+{dive['tlog']}")
+    assert merged.counts["outputs_match_RCOU"] >= 0.9 and merged.counts["outputs_interval_s"] <= 0.025
+    assert float(merged.valid.double().mean()) > 0.95 and abs(merged.duration_s - log.duration_s) < 0.5
+    res = fit_logs([f"{dive['log']}+{dive['tlog']}"], out=tmp_path / "fit.json", leads=(0.0,), iters=60, blocks=0,
+                   progress=False)
     fitted, tv = load_parameter_file(tmp_path / "fit.json", "bluerov2_6dof"), load_parameter_file(truth, "bluerov2_6dof")
     assert fitted["thrust_scale"] == pytest.approx(tv["thrust_scale"], rel=0.10)
     for j in (0, 1, 2):  # surge, sway, heave quadratic drag: the prior is 30 % off on each
@@ -324,6 +329,29 @@ def test_sitl_validate_sim_and_firmware_agree_at_half_speed(policies, tmp_path):
     assert f["gain_in_effect"]["gain"] == 1.0 and f["gain_in_effect"]["rms_us"] <= 2.0
     assert f["counts"]["bad_data"] == 0  # a clean loopback link counts no bad data
     assert plot_validation(result, tmp_path / "v.png").stat().st_size > 20_000
+
+
+@needs_sitl
+def test_a_tracking_policy_flies_its_path_on_the_firmware_as_in_the_sim(tmp_path):
+    """A Heavy-frame line-tracking policy (1 M frames, about 30 s), exported and flown by the runner (`--track`)
+    on SITL: it completes the line as the same flight in the sim does, cross-track RMS and time within 25 %."""
+    from deploy.export import export_run
+    from deploy.validate import plot_tracking_validation, sitl_track
+    from policies.configs import EnvConfig, TrainConfig
+    from policies.train import train
+
+    run = tmp_path / "run"
+    train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=32, seed=0,
+                      env=EnvConfig(task="tracking", model="bluerov2_6dof", frame="vectored_6dof", shapes="line")),
+          run, progress=False)
+    export_run(run, tmp_path / "track.pt", onnx=False)
+    result = sitl_track(tmp_path / "track.pt", progress=False)
+    r = result["shapes"]["line"]
+    assert r["sitl"]["end"] == r["sim"]["end"] == "complete", r
+    assert r["sitl"]["completion"] == 1.0 and r["sitl"]["decisions"] > 20
+    assert abs(r["time_rel_diff"]) <= 0.25, r
+    assert r["sitl"]["cross_track_rms_m"] <= max(1.25 * r["sim"]["cross_track_rms_m"], r["sim"]["cross_track_rms_m"] + 0.03), r
+    assert plot_tracking_validation(result, tmp_path / "t.png").stat().st_size > 10_000
 
 
 class _Proxy:

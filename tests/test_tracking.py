@@ -1,5 +1,7 @@
 """The trajectory-tracking env (issue 4 foundation): specs, the classic trackers, randomisation, bad input."""
 
+import math
+
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
@@ -84,6 +86,23 @@ def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
     for d in ev["controllers"].values():
         assert {"completion", "cross_track_rms_m", "cross_track_max_m", "heading_rms_rad", "time_s"} <= set(d)
     assert ev["controllers"]["policy"]["completion"] >= 0.9
+    # exported (export refused tracking runs before) and flown through the MAVLink runner on the test vehicle
+    from deploy.export import export_run
+    from deploy.loopback import LoopbackVehicle
+    from deploy.runner import Runner, RunnerConfig
+
+    man = export_run(tmp_path / "run", tmp_path / "track.pt", onnx=False)
+    assert man["task"] == "tracking" and man["tracking"]["shapes"] == ["line"] and man["offset_frame"] == "heading"
+    assert man["observation"]["names"][:3] == ["ref1_x", "ref1_y", "ref1_z"] and man["observation"]["units"][0] == "m"
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
+        host, port = vehicle.address
+        result = Runner(tmp_path / "track.pt", [], RunnerConfig(connect=f"udpout:{host}:{port}", arm=True,
+                                                                 connect_timeout_s=10, duration_s=60)).run()
+    tr = result["tracking"]
+    assert tr["end"] == "complete" and tr["success"] and tr["completion"] == 1.0, tr
+    sim = ev["controllers"]["policy"]
+    assert tr["cross_track_rms_m"] <= max(2 * sim["cross_track_rms_m"], 0.05), (tr, sim)
+    assert abs(tr["time_s"] - sim["time_s"]) <= 0.25 * sim["time_s"], (tr, sim)
 
 
 @pytest.mark.slow
@@ -135,3 +154,60 @@ def test_noise_at_a_step_does_not_depend_on_other_elements_resetting():
         return torch.stack(out)
 
     assert torch.equal(first_episode_obs(False), first_episode_obs(True))
+
+
+# ------------------------------------------------------------------ the reference on the vehicle (deploy.pathtrack)
+def _tracker(shape="lemniscate", model="bluerov2_6dof", **opts):
+    from deploy.pathtrack import PathTracker
+
+    env = envs.make("tracking", model=model, batch_size=[1], shapes=shape, seed=0, **opts)
+    manifest = {"tracking": env.spec(), "observation": {"size": env.observation_dim, "names": list(env.observation_names)}}
+    return env, manifest, PathTracker(env.model, manifest, shape)
+
+
+def test_path_tracker_observes_as_the_env_does_wherever_the_path_is_laid():
+    """A path laid from (5, −3, 2) m at 1 rad from its own heading: the vehicle on its 10th point, as NED telemetry,
+    gives the env's own progress, cross-track and observation for the same point in the path's frame."""
+    env, manifest, tr = _tracker()
+    psi0 = float(env.ref_yaw[0, 0])
+    tr.anchor([5.0, -3.0, 2.0], psi0 + 1.0)
+    ref = tr.reference_ned()
+    assert len(ref) == int(env.ref_len[0]) and ref[0][:3] == pytest.approx([5.0, -3.0, 2.0])
+    k, a = 10, 1.0
+    n, e, d, yaw = ref[k]
+    v_path = [0.3, 0.1, -0.05]  # NED velocity in the path's frame, rotated by α for the telemetry
+    v_ned = [v_path[0] * math.cos(a) - v_path[1] * math.sin(a), v_path[0] * math.sin(a) + v_path[1] * math.cos(a), v_path[2]]
+    euler, rates = [0.05, -0.02, yaw], [0.01, 0.02, -0.1]
+    obs = tr.step(tr.state([n, e, d], v_ned, euler, rates))
+    assert int(tr.progress[0, 0]) == k and tr.end is None
+    truth = env.model.state_from_navigation(env.ref_ned[:, k], torch.tensor([v_path]),
+                                            torch.tensor([[0.05, -0.02, float(env.ref_yaw[0, k])]]), torch.tensor([rates]))
+    want, _ = env._observe(truth, torch.tensor([[k]]), {})
+    assert torch.allclose(obs, want, atol=1e-4), (obs - want).abs().max()
+    # the path's end completes it; 3 m off it is off track
+    n, e, d, yaw = ref[-1]
+    for j in range(k + 8, len(ref), 8):  # progress moves at most a window per decision
+        tr.step(tr.state(ref[j][:3], [0, 0, 0], [0, 0, ref[j][3]], [0, 0, 0]))
+    tr.step(tr.state([n, e, d], [0, 0, 0], [0, 0, yaw], [0, 0, 0]))
+    assert tr.end == "complete" and tr.summary()["completion"] == 1.0 and tr.summary()["success"]
+    tr.anchor([0.0, 0.0, 0.0], psi0)
+    tr.step(tr.state([0.0, 0.0, 3.0], [0, 0, 0], [0, 0, psi0], [0, 0, 0]))  # 3 m below its start
+    assert tr.end == "off_track" and not tr.summary()["success"]
+
+
+def test_path_tracker_bad_input():
+    from deploy import DeployError
+    from deploy.pathtrack import PathTracker
+
+    env, manifest, tr = _tracker("line")
+    with pytest.raises(DeployError, match="no 'tracking' block"):
+        PathTracker(env.model, {"observation": manifest["observation"]})
+    with pytest.raises(DeployError, match="unknown trajectory 'spiral'"):
+        PathTracker(env.model, manifest, "spiral")
+    assert "trained on line, not helix" in PathTracker(env.model, manifest, "helix").warning
+    with pytest.raises(DeployError, match="expects observations"):
+        PathTracker(envs.make_model("bluerov2_4dof"), manifest)  # another model's features
+    with pytest.raises(DeployError, match="cannot rebuild"):
+        PathTracker(env.model, {**manifest, "tracking": {**manifest["tracking"], "spacing": -1}})
+    with pytest.raises(DeployError, match="non-finite"):
+        tr.anchor([0.0, float("nan"), 0.0], 0.0)

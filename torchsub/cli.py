@@ -241,6 +241,9 @@ def deploy_cmd(
 ) -> None:
     """Fly an exported policy on ArduSub (or the test vehicle) over MAVLink; print the run summary JSON.
 
+    A waypoint policy flies goals (--goal, --waypoints, or a path's points with --trajectory); a tracking policy
+    flies its reference path from where the vehicle starts (--track SHAPE, default the first it trained on).
+
     Args:
         policy: an exported policy (.pt, or its .json manifest).
         cfg: connection, rates, mode, arming, failsafe timeouts, log.
@@ -258,13 +261,15 @@ def deploy_cmd(
     from deploy.runner import Runner, read_goals
 
     torch.set_num_threads(1)
-    if sum(x is not None for x in (goal, waypoints, trajectory)) != 1:
-        raise DeployError("give exactly one of --goal N E D YAW, --waypoints FILE or --trajectory SHAPE")
+    if sum(x is not None for x in (goal, waypoints, trajectory)) > 1:
+        raise DeployError("give one of --goal N E D YAW, --waypoints FILE or --trajectory SHAPE (a tracking policy: "
+                          "none, it follows its reference path, --track SHAPE)")
+    goals = []  # none: a tracking policy's own path (the runner refuses a waypoint policy without goals)
     if goal is not None:
         goals = [goal]
     elif waypoints is not None:
         goals = read_goals(waypoints)
-    else:
+    elif trajectory is not None:
         from envs.trajectories import trajectory as make_trajectory
 
         key = {"helix": "radius", "line": "length"}.get(trajectory, "size")
@@ -376,6 +381,50 @@ def sitl_validate_cmd(
     print(json.dumps(brief, indent=2))
 
 
+def sitl_track_cmd(
+    policy: tyro.conf.Positional[Path],
+    shapes: Optional[str] = None,
+    start_depth: float = 4.0,
+    sitl: Optional[Path] = None,
+    instance: int = 0,
+    speedup: float = 1.0,
+    pilot_input: Literal["rc_override", "manual_control"] = "rc_override",
+    bridge_parameters: Optional[str] = None,
+    plot: Optional[Path] = None,
+    json_out: Optional[Path] = None,
+) -> None:
+    """Fly an exported 6-DOF tracking policy along each shape on ArduSub SITL and the same flights in the sim; print JSON.
+
+    Run inside a network namespace (netns-run), as the other sitl-* commands.
+
+    Args:
+        policy: an exported tracking policy (.pt) trained on bluerov2_6dof.
+        shapes: comma-separated shapes to fly, in order (default: those it trained on).
+        start_depth: the bridge's start depth (m, down +); each flight starts where the last ended.
+        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL).
+        instance: SITL instance (-I): MAVLink TCP 5760+10*i, physics UDP 9002+10*i.
+        speedup: SITL --speedup (lockstep: the bridge's speed caps it).
+        pilot_input: how the runner sends the pilot axes.
+        bridge_parameters: the SITL vehicle's physics (a parameter set or file; default: the policy's own model's).
+        plot: write the reference-vs-flight plot here (default: beside the policy, <name>.sitl-track.png).
+        json_out: also write the full result (paths included) to this file.
+    """
+    import torch
+
+    from deploy.validate import plot_tracking_validation, sitl_track
+
+    torch.set_num_threads(1)
+    result = sitl_track(policy, shapes=shapes.split(",") if shapes else None, start_depth=start_depth,
+                        sitl_options={"binary": sitl, "instance": instance, "speedup": speedup},
+                        runner_options={"pilot_input": pilot_input}, bridge_parameters=bridge_parameters)
+    png = plot_tracking_validation(result, plot or Path(policy).with_suffix(".sitl-track.png"))
+    if json_out is not None:
+        json_out.write_text(json.dumps(result))
+    brief = {**{k: v for k, v in result.items() if k != "shapes"}, "plot": str(png),
+             "shapes": {n: {k: v for k, v in r.items() if not k.endswith("_ned")} for n, r in result["shapes"].items()}}
+    print(json.dumps(brief, indent=2))
+
+
 def sitl_modes_cmd(
     frame: Literal["vectored", "vectored_6dof"] = "vectored_6dof",
     rates: tuple[float, ...] = (40.0, 400.0),
@@ -433,15 +482,18 @@ def fit_cmd(
     plan: bool = False,
     plan_seed: int = 0,
     plot: Optional[Path] = None,
+    inputs: Literal["mean", "sample"] = "mean",
+    leads: Optional[tuple[float, ...]] = None,
     threads: int = 1,
 ) -> None:
-    """Fit the vehicle model to ArduSub dive logs (.bin DataFlash or .tlog telemetry); write a parameter file; print JSON.
+    """Fit the vehicle model to ArduSub dive logs (.bin DataFlash, .tlog telemetry, or both); write a parameter file; print JSON.
 
     With --plan: print the excitation dive plan (MANUAL_CONTROL sticks at 10 Hz) instead, to fly first
     (`torchsub fly-plan`, or `torchsub sitl-dive` on SITL).
 
     Args:
-        logs: dive logs to fit (.bin or .tlog; several are fitted together).
+        logs: dive logs to fit (.bin, .tlog, or DIVE.bin+DIVE.tlog: the states from the DataFlash log, the motor
+            outputs from the same flight's telemetry at its faster rate; several are fitted together).
         model: the model to fit: bluerov2_6dof (from motor outputs) or bluerov2_4dof (the report's model, from pilot axes).
         frame: 6-DOF thruster frame of the vehicle that flew the logs (and of --plan).
         prior: start and prior values: a parameter set or file (default the model's own).
@@ -456,6 +508,9 @@ def fit_cmd(
         plan: print the dive plan and exit.
         plan_seed: seed of the plan's random section (another seed: a held-out dive).
         plot: also plot the held-out predictions against the log here (PNG; needs --validate).
+        inputs: each model step's input: the logged outputs' mean over the step, or their sample at its start.
+        leads: input leads to scan (s; the logged outputs moved this much earlier, negative later; default
+            deploy.fit.LEADS); the fit uses the one with the least loss.
         threads: torch CPU threads.
     """
     _threads(threads)
@@ -469,7 +524,8 @@ def fit_cmd(
     if not logs:
         raise ValueError("give one or more dive logs (.bin or .tlog) to fit, or --plan for the dive to fly first")
     result = fit_logs(list(logs), model=model, frame=frame, prior=prior, out=out, validate=list(validate),
-                      horizon=horizon, stride=stride, iters=iters, blocks=blocks, dt=dt, predict_s=predict_s, plot=plot)
+                      horizon=horizon, stride=stride, iters=iters, blocks=blocks, dt=dt, predict_s=predict_s, plot=plot,
+                      inputs=inputs, **({"leads": leads} if leads is not None else {}))
     print(json.dumps(result, indent=2))
 
 
@@ -488,7 +544,8 @@ def fly_plan_cmd(
         plan: the plan JSON printed by `torchsub fit --plan`.
         connect: pymavlink URL of the vehicle.
         telemetry_timeout: stop (neutral, disarm) when nothing arrives for this long (s).
-        record: also record the telemetry as a .tlog here (the streams the fit needs are requested at 20 Hz).
+        record: also record the telemetry as a .tlog here (the streams the fit needs are requested at 50 Hz; fit it
+            as DIVE.bin+THIS.tlog with the vehicle's DataFlash log).
     """
     from deploy.diveplan import fly_plan, read_plan
 
@@ -504,12 +561,12 @@ def sitl_dive_cmd(
     sitl: Optional[Path] = None,
     instance: int = 0,
 ) -> None:
-    """Fly the dive plan on ArduSub SITL (the bridge running --parameters) and keep ArduSub's own .bin log at OUT.
+    """Fly the dive plan on ArduSub SITL (the bridge running --parameters); keep ArduSub's own .bin log at OUT, the telemetry beside it.
 
     Run inside a network namespace (netns-run), as the other sitl-* commands.
 
     Args:
-        out: where to copy SITL's DataFlash log.
+        out: where to copy SITL's DataFlash log (the pilot link's .tlog goes beside it, OUT with suffix .tlog).
         frame: ArduSub frame.
         seed: the plan's seed (another seed: a held-out dive).
         parameters: the SITL vehicle's physics: a parameter set or file.
@@ -697,6 +754,7 @@ def main(argv: list[str] | None = None) -> None:
         "deploy": deploy_cmd,
         "sitl-bridge": sitl_bridge_cmd,
         "sitl-validate": sitl_validate_cmd,
+        "sitl-track": sitl_track_cmd,
         "sitl-modes": sitl_modes_cmd,
         "sitl-dive": sitl_dive_cmd,
         "fit": fit_cmd,

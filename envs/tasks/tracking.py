@@ -28,7 +28,7 @@ Reward (per decision)
     default 20 per metre; ``c_t = time_penalty``, default 0.05 per decision).
 
 Termination / truncation
-    ``terminated``: completion (the last point reached within 0.3 m),
+    ``terminated``: completion (the last point reached within 0.3 m, ``complete_distance``),
     ``success`` True; or failure (cross-track error above
     ``fail_distance``, or |roll| or |pitch| above ``max_tilt``: 20° by
     default in ArduSub's assisted modes, off in MANUAL). ``truncated``: ``max_steps`` (default: the longest
@@ -124,6 +124,7 @@ class TrackingEnv(TaskEnv):
         self.sensor_noise = float(sensor_noise)
         self.feature_sigma = torch.tensor([SENSOR_SIGMA[n] for n in model.motion_feature_names], device=self.device, dtype=dtype)
         self.lookahead = torch.tensor([int(k) for k in lookahead], device=self.device)
+        self.shapes = tuple(names)  # the shapes asked for (a batch smaller than them holds only the first ones)
         self.shape_names = [names[i % len(names)] for i in range(batch_size[0])]
         key = {"helix": "radius", "line": "length"}
         paths = [trajectory(n, spacing=spacing, **{key.get(n, "size"): size}) for n in self.shape_names]
@@ -135,13 +136,27 @@ class TrackingEnv(TaskEnv):
         self.ref_ned = padded[..., 0:3]  # the same reference in NED (for plots and logs)
         self.ref_yaw = padded[..., 3]
         self.max_steps = int(max_steps) if max_steps is not None else int(math.ceil(float(self.ref_len.max()) * spacing / 0.1 / model.dt))
+        self.size = float(size)
         self.window = 16
         self.goal_ahead = 4  # points: 1 m at the default spacing
+        self.complete_distance = 0.3  # m from the last point that completes the path
         self._ready(seed)
 
     @property
     def observation_dim(self) -> int:
         return 3 * len(self.lookahead) + 1 + len(self.model.motion_feature_names)
+
+    @property
+    def observation_names(self) -> tuple[str, ...]:
+        refs = tuple(f"ref{int(k)}_{a}" for k in self.lookahead.tolist() for a in "xyz")
+        return refs + ("heading_error",) + tuple(self.model.motion_feature_names)
+
+    def spec(self) -> dict:
+        """What rebuilds this reference and its observation elsewhere (an exported policy's manifest)."""
+        return {"shapes": list(self.shapes), "size": self.size, "spacing": self.spacing,
+                "lookahead": [int(k) for k in self.lookahead.tolist()], "window": self.window,
+                "fail_distance": self.fail_distance, "complete_distance": self.complete_distance,
+                "max_steps": self.max_steps}
 
     def _carry_specs(self) -> dict:
         u = self._unbounded
@@ -225,7 +240,7 @@ class TrackingEnv(TaskEnv):
         progress_old = carry["progress"]
         progress, e = self._progress(m.position(state), progress_old)
         obs, heading_err = self._observe(state, progress, draws)
-        complete = (progress.squeeze(-1) >= self.ref_len - 1) & (e < 0.3)
+        complete = (progress.squeeze(-1) >= self.ref_len - 1) & (e < self.complete_distance)
         failed = ~torch.isfinite(e) | (e > self.fail_distance)
         tilted = self._over_tilt(state)
         if tilted is not None:
