@@ -19,7 +19,8 @@ Two kinds of log, chosen by the file's suffix:
   of the same flight, whose stream can run at 50 Hz (``torchsub fly-plan
   --record``, ``torchsub sitl-dive``) where the DataFlash log has ``RCOU``
   only at ~10 Hz (ArduSub's ``Sub::ten_hz_logging_loop``). Both carry the
-  autopilot's boot clock (``TimeUS``; ``time_usec``, unwrapped at 2³² µs), so
+  autopilot's boot clock (``TimeUS``; ``time_usec``, uint32 µs, unwrapped at
+  2³² µs and placed in its period by the link's ``time_boot_ms``), so
   they merge without a fitted offset; a ``.tlog`` of another flight, whose
   outputs do not match the ``.bin``'s ``RCOU``, is refused.
 
@@ -172,6 +173,7 @@ def _read_messages(path: Path, kind: str) -> tuple[dict[str, list], dict]:
     rows: dict[str, list] = {t: [] for t in types}
     counts: dict[str, int] = {}
     wraps: dict[str, list] = {}  # per type: [last raw µs, offset] (SERVO_OUTPUT_RAW's time_usec is uint32 µs)
+    boot_ms = None  # the latest time_boot_ms heard: which 2³² µs period a type's first time_usec falls in
     while True:
         try:
             msg = m.recv_match(type=types)
@@ -194,9 +196,12 @@ def _read_messages(path: Path, kind: str) -> tuple[dict[str, list], dict]:
             tb = d.get("time_boot_ms")
             if tb is not None:
                 ts = tb * 1e-3
+                boot_ms = tb
             else:
                 us = d.get("time_usec", 0)
-                w = wraps.setdefault(name, [us, 0])
+                if name not in wraps:  # a recording begun after the first wrap: the period boot time says
+                    wraps[name] = [us, 0 if boot_ms is None else round((boot_ms * 1e3 - us) / 2**32) * 2**32]
+                w = wraps[name]
                 if us < w[0] - 2**31:  # wrapped after 71.6 min of boot time
                     w[1] += 2**32
                 w[0] = us

@@ -140,7 +140,8 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
             result["plot"] = str(plot_predictions(m, {"fitted": res.values, f"prior ({prior_name})": prior_vals},
                                                   held[0], n, Path(plot)))
     if out is not None:
-        src = (f"torchsub fit of {model} to {', '.join(Path(p).name for p in logs)} (prior {prior_name}); "
+        names = ["+".join(Path(x).name for x in str(p).split("+")) for p in logs]  # DIVE.bin+DIVE.tlog: both
+        src = (f"torchsub fit of {model} to {', '.join(names)} (prior {prior_name}); "
                f"fitted: {', '.join(sysid.FIT_KEYS[model])}")
         result["parameter_file"] = str(save_parameter_file(out, model, res.values, src, fit=result))
     return result

@@ -54,10 +54,13 @@ class PathTracker:
         if shape not in spec["shapes"]:
             self.warning = (f"the policy trained on {', '.join(spec['shapes'])}, not {shape}: its observation "
                             f"statistics and behaviour are those shapes'")
+        # the tilt limit it trained with (rad; None: off); a manifest without one: the mode's default
+        tilt = {"max_tilt": math.inf if spec["max_tilt"] is None else float(spec["max_tilt"])} if "max_tilt" in spec else {}
         try:
             self.env = TrackingEnv(model, batch_size=(1,), shapes=shape, size=float(spec["size"]),
                                    spacing=float(spec["spacing"]), lookahead=[int(k) for k in spec["lookahead"]],
-                                   fail_distance=float(spec["fail_distance"]), max_steps=int(spec["max_steps"]))
+                                   fail_distance=float(spec["fail_distance"]), max_steps=int(spec["max_steps"]),
+                                   **tilt)
         except (KeyError, TypeError, ValueError) as exc:
             raise DeployError(f"the manifest's tracking block cannot rebuild the reference: {exc}") from None
         env = self.env
@@ -129,7 +132,8 @@ class PathTracker:
         """The sim's tracking figures (:func:`policies.evaluate.tracking_metrics`) for this flight."""
         ct, he = self.cross_track, self.heading_error
         rms = (lambda v: round(math.sqrt(sum(x * x for x in v) / len(v)), 4) if v else None)
-        decisions = self.decisions - 1  # actions taken before the end was seen
+        # actions taken: each decision but the one that saw the end (a flight stopped otherwise: each)
+        decisions = max(self.decisions - (1 if self.end is not None else 0), 0)
         return {"shape": self.shape, "end": self.end, "success": self.end == "complete",
                 "completion": round(int(self.progress[0, 0]) / (self.ref_len - 1), 4),
                 "cross_track_rms_m": rms(ct), "cross_track_max_m": round(max(ct), 4) if ct else None,

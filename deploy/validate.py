@@ -430,7 +430,10 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
     from .sitl import ArduSubSitl
 
     pol, man = _load_6dof_policy(policy, "tracking", "sitl-track")
-    shapes = list(shapes or man.get("tracking", {}).get("shapes", []))
+    shapes = list(shapes or (man.get("tracking") or {}).get("shapes", []))
+    if not shapes:
+        raise DeployError(f"{policy}: no shapes to fly (give --shapes, or export the policy with this version: its "
+                          f"manifest lists the shapes it trained on)")
     import envs
 
     model = envs.make_model(man["model"], **man.get("model_options", {}))

@@ -227,6 +227,11 @@ def test_read_log_bad_input(tmp_path):
     _write_tlog(tl, *_sim_4dof(40), skip=("SERVO_OUTPUT_RAW",))
     with pytest.raises(LogError, match=r"motor outputs \(SERVO_OUTPUT_RAW\)"):
         read_log(tl)
+    # recorded 80 min after boot, and across the uint32 µs wrap at 71.6 min: outputs on the boot clock all the same
+    late = tmp_path / "late.tlog"
+    _write_tlog(late, *_sim_4dof(40), boot_s=4280.0)
+    log = read_log(late)
+    assert log.duration_s > 35 and float(log.valid.double().mean()) > 0.9
 
 
 def _sim_4dof(seconds: float, seed: int = 0, parameters: str = "report", idle: bool = False):
@@ -246,7 +251,7 @@ def _sim_4dof(seconds: float, seed: int = 0, parameters: str = "report", idle: b
     return torch.arange(len(plan), dtype=torch.float64) * 0.1, torch.stack(states), torch.stack(axes)
 
 
-def _write_tlog(path, t, states, axes, skip=()):
+def _write_tlog(path, t, states, axes, skip=(), boot_s: float = 5.0):
     """A ground station's .tlog of that flight: SERVO_OUTPUT_RAW (the standard frame's mix), ATTITUDE,
     LOCAL_POSITION_NED at 10 Hz from the vehicle (sysid 1), each after its 8-byte time stamp."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -260,10 +265,10 @@ def _write_tlog(path, t, states, axes, skip=()):
     out = mix(axes, frame, frame.axis_matrix().to(torch.float64))
     with open(path, "wb") as f:
         for k in range(len(t)):
-            ms = int(round(1000 * float(t[k]))) + 5000
+            ms = int(round(1000 * float(t[k]))) + int(round(1000 * boot_s))
             pwm = [int(round(1500 + 400 * float(o))) for o in out[k]] + [1500, 1500]
             msgs = {
-                "SERVO_OUTPUT_RAW": mav.servo_output_raw_encode(ms * 1000, 0, *pwm),
+                "SERVO_OUTPUT_RAW": mav.servo_output_raw_encode((ms * 1000) % 2**32, 0, *pwm),  # uint32 µs
                 "ATTITUDE": mav.attitude_encode(ms, 0.0, 0.0, float(nav["euler"][k, 2]), 0.0, 0.0,
                                                 float(nav["body_rates"][k, 2])),
                 "LOCAL_POSITION_NED": mav.local_position_ned_encode(ms, *[float(v) for v in nav["position_ned"][k]],

@@ -195,6 +195,18 @@ def test_path_tracker_observes_as_the_env_does_wherever_the_path_is_laid():
     assert tr.end == "off_track" and not tr.summary()["success"]
 
 
+def test_the_manifest_spec_gives_the_training_step_limit_and_tilt_limit():
+    """An export's one-element env holds only the first shape: its step limit is still the longest shape's, and
+    the tilt limit it trained with reaches the vehicle (ALT_HOLD's 20° default; MANUAL: none)."""
+    one = envs.make("tracking", model="bluerov2_6dof", batch_size=[1], shapes=["line", "helix"], seed=0)
+    two = envs.make("tracking", model="bluerov2_6dof", batch_size=[2], shapes=["line", "helix"], seed=0)
+    assert one.spec()["max_steps"] == two.max_steps and one.spec()["shapes"] == ["line", "helix"]
+    _, _, manual = _tracker("line")
+    assert manual.env.max_tilt is None
+    env, manifest, held = _tracker("line", mode="alt_hold", frame="vectored_6dof")
+    assert manifest["tracking"]["max_tilt"] == pytest.approx(math.radians(20)) and held.env.max_tilt == env.max_tilt
+
+
 def test_path_tracker_bad_input():
     from deploy import DeployError
     from deploy.pathtrack import PathTracker

@@ -135,7 +135,10 @@ class TrackingEnv(TaskEnv):
         self.ref_pos = model.pose_from_ned(padded[..., 0:3], padded[..., 3])[..., 0:3]
         self.ref_ned = padded[..., 0:3]  # the same reference in NED (for plots and logs)
         self.ref_yaw = padded[..., 3]
-        self.max_steps = int(max_steps) if max_steps is not None else int(math.ceil(float(self.ref_len.max()) * spacing / 0.1 / model.dt))
+        # the default limit from the longest of the shapes asked for, also in a batch too small to hold them all
+        # (an exported policy's one-element env must give the limit it trained with)
+        longest = max(len(trajectory(n, spacing=spacing, **{key.get(n, "size"): size})) for n in self.shapes)
+        self.max_steps = int(max_steps) if max_steps is not None else int(math.ceil(longest * spacing / 0.1 / model.dt))
         self.size = float(size)
         self.window = 16
         self.goal_ahead = 4  # points: 1 m at the default spacing
@@ -156,7 +159,7 @@ class TrackingEnv(TaskEnv):
         return {"shapes": list(self.shapes), "size": self.size, "spacing": self.spacing,
                 "lookahead": [int(k) for k in self.lookahead.tolist()], "window": self.window,
                 "fail_distance": self.fail_distance, "complete_distance": self.complete_distance,
-                "max_steps": self.max_steps}
+                "max_steps": self.max_steps, "max_tilt": self.max_tilt}  # max_tilt: rad, None = off
 
     def _carry_specs(self) -> dict:
         u = self._unbounded
