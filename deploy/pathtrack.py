@@ -73,7 +73,6 @@ class PathTracker:
         env.complete_distance = float(spec.get("complete_distance", env.complete_distance))
         self.shape = shape
         self.ref_len = int(env.ref_len[0])
-        self.anchored = False
 
     def anchor(self, position_ned, yaw: float) -> None:
         """Lay the path from ``position_ned`` (3 floats, m) facing ``yaw`` (rad): module docstring."""
@@ -86,7 +85,6 @@ class PathTracker:
         self.heading_error: list[float] = []
         self.decisions = 0
         self.end: str | None = None
-        self.anchored = True
 
     def reference_ned(self) -> list[list[float]]:
         """The anchored path in NED: ``[north, east, down, yaw]`` per point (m, rad)."""
