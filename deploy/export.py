@@ -58,11 +58,15 @@ UNITS = {
     "vx": "m/s", "vy": "m/s", "vz": "m/s", "omega": "rad/s",
     "u": "m/s", "v": "m/s", "w": "m/s", "p": "rad/s", "q": "rad/s", "r": "rad/s",
     "gx": "1", "gy": "1", "gz": "1", "heading_error": "rad",
+    "rate_ref_x": "rad/s", "rate_ref_y": "rad/s", "rate_ref_z": "rad/s", "hold_x": "m", "hold_y": "m", "hold_z": "m",
+    "to_go": "1",
 }
 
 def _unit(name: str) -> str:
     if name.startswith("ref") and name[-2:] in ("_x", "_y", "_z"):  # a tracking look-ahead point
         return "m"
+    if name.startswith("err") and name[-2:] in ("_x", "_y", "_z"):  # a hydrobatics attitude error (rotation vector)
+        return "rad"
     return UNITS.get(name, "?")
 
 
@@ -177,17 +181,23 @@ def export_run(run_dir: Path, out: Path, onnx: bool = True, check_samples: int =
     max_diff = float((scripted_out - ref).abs().max())
 
     names = list(env.observation_names)
-    tracking = cfg.env.task == "tracking"
+    task = cfg.env.task
+    # the success test's figures: tracking, completion within complete_distance of the path's end (no heading);
+    # hydrobatics, the drift bound and the 10° attitude tolerance (envs.tasks.hydrobatics); waypoint, the goal's
+    if task == "tracking":
+        offset_frame, success = "heading", (env.complete_distance, None)
+    elif task == "hydrobatics":
+        offset_frame, success = "body", (env.drift_limit, env.spec()["tolerance_rad"])
+    else:
+        offset_frame, success = env.offset_frame, (env.success_distance, env.success_heading)
     manifest = {
         "format": MANIFEST_FORMAT, "format_version": MANIFEST_VERSION,
         "task": cfg.env.task, "model": model.name, "model_options": cfg.env.model_options(),
         "env_config": dataclasses.asdict(cfg.env),
         "action_mode": getattr(model, "action_mode", "pilot"),
-        "preset": cfg.env.preset, "offset_frame": "heading" if tracking else env.offset_frame,
-        # tracking: completion within complete_distance of the path's end, no heading condition
-        "success_distance_m": env.complete_distance if tracking else env.success_distance,
-        "success_heading_rad": None if tracking else env.success_heading,
-        **({"tracking": env.spec()} if tracking else {}),
+        "preset": cfg.env.preset, "offset_frame": offset_frame,
+        "success_distance_m": success[0], "success_heading_rad": success[1],
+        **({task: env.spec()} if task in ("tracking", "hydrobatics") else {}),
         "vertical": model.vertical, "heave_sign": model.heave_sign,
         "observation": {"size": len(names), "names": names, "units": [_unit(n) for n in names],
                         "raw": True, "note": "unnormalised, as the env emits it (normalisation is inside the policy)"},

@@ -39,6 +39,8 @@ __all__ = ["PathTracker"]
 class PathTracker:
     """The reference of a tracking policy's ``manifest`` for ``model``; ``shape`` default its first trained one."""
 
+    kind = "tracking"
+
     def __init__(self, model, manifest: dict, shape: str | None = None):
         from envs.tasks.tracking import TrackingEnv
         from envs.trajectories import SHAPES
@@ -79,6 +81,7 @@ class PathTracker:
         if not (len(position_ned) == 3 and all(math.isfinite(v) for v in position_ned) and math.isfinite(yaw)):
             raise DeployError(f"cannot anchor the path at a non-finite pose {position_ned}, {yaw}")
         self.pos0 = [float(v) for v in position_ned]
+        self.anchor_yaw = float(yaw)
         self.alpha = float(yaw) - float(self.env.ref_yaw[0, 0])
         self.progress = torch.zeros(1, 1, dtype=torch.int64)
         self.cross_track: list[float] = []

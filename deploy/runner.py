@@ -134,6 +134,13 @@ class RunnerConfig:
     track: str | None = None
     """tracking policies: the reference shape to fly from the start pose (default: the first it trained on;
     deploy.pathtrack)"""
+    manoeuvre: str | None = None
+    """hydrobatics policies: roll (barrel roll), pitch (loop) or yaw (spin), from the start pose (default: the first
+    it trained on; deploy.manoeuvre)"""
+    manoeuvre_rate: float | None = None
+    """hydrobatics policies: the manoeuvre's peak rate (rad/s; default: the middle of its trained range)"""
+    manoeuvre_direction: int = 1
+    """hydrobatics policies: +1 or -1, the revolution's sign about the body axis"""
 
     def validate(self) -> "RunnerConfig":
         for name, lo, hi in (("telemetry_hz", 0.2, 400.0), ("telemetry_timeout_s", 0.01, 60.0),
@@ -155,6 +162,8 @@ class RunnerConfig:
         if self.telemetry_timeout_s < 2.0 / self.telemetry_hz:
             raise DeployError(f"telemetry_timeout_s {self.telemetry_timeout_s} is shorter than two telemetry periods at "
                               f"{self.telemetry_hz} Hz: every gap would read as stale (raise it or the rate)")
+        if self.manoeuvre_direction not in (1, -1):
+            raise DeployError(f"manoeuvre_direction must be 1 or -1, got {self.manoeuvre_direction!r}")
         if self.mode is not None and self.mode.upper() not in MODES:
             raise DeployError(f"unknown mode {self.mode!r}; ArduSub modes: {sorted(MODES)}")
         return self
@@ -221,12 +230,14 @@ class Runner:
             raise DeployError(str(exc)) from None
         man = self.manifest
         self.task = man.get("task")
-        if self.task not in ("waypoint", "tracking"):
-            raise DeployError(f"policy was trained for task {self.task!r}; the runner flies 'waypoint' and 'tracking' "
-                              f"policies")
+        if self.task not in ("waypoint", "tracking", "hydrobatics"):
+            raise DeployError(f"policy was trained for task {self.task!r}; the runner flies 'waypoint', 'tracking' and "
+                              f"'hydrobatics' policies")
         if self.cfg.track is not None and self.task != "tracking":
             raise DeployError(f"--track flies a tracking policy's reference path; this is a {self.task!r} policy "
                               f"(give it goals, or --trajectory to chain a path's points as goals)")
+        if (self.cfg.manoeuvre is not None or self.cfg.manoeuvre_rate is not None) and self.task != "hydrobatics":
+            raise DeployError(f"--manoeuvre and --manoeuvre-rate fly a hydrobatics policy; this is a {self.task!r} policy")
         if man.get("action_mode", "pilot") != "pilot":
             raise DeployError("policy commands raw thrusters (action_mode 'thrusters'); MANUAL_CONTROL carries pilot "
                               "axes only: fly it through the SITL bridge's servo path instead")
@@ -253,13 +264,22 @@ class Runner:
             raise DeployError("a policy with roll/pitch axes needs MANUAL mode (in STABILIZE those sticks are attitude targets)")
         self._observe = observe
         self.offset_frame = man.get("offset_frame", "body")
-        self.tracker = None
+        # a tracking or hydrobatics policy flies one episode of its task (deploy.pathtrack, deploy.manoeuvre)
+        self.episode = None
         if self.task == "tracking":
             from .pathtrack import PathTracker
 
             if goals:
                 raise DeployError("a tracking policy follows its reference path (--track SHAPE), not goals")
-            self.tracker = PathTracker(self.model, man, self.cfg.track)
+            self.episode = PathTracker(self.model, man, self.cfg.track)
+        elif self.task == "hydrobatics":
+            from .manoeuvre import ManoeuvreFlight
+
+            if goals:
+                raise DeployError("a hydrobatics policy flies a manoeuvre where it starts (--manoeuvre NAME), not goals")
+            self.episode = ManoeuvreFlight(self.model, man, self.cfg.manoeuvre, self.cfg.manoeuvre_rate,
+                                           self.cfg.manoeuvre_direction)
+        if self.episode is not None:
             goals = []
         else:
             probe = self.model.initial_state(torch.zeros(1, 3), torch.zeros(1))
@@ -277,7 +297,7 @@ class Runner:
         self.goals_ned = list(self.goal_offsets)  # absolute once the start is known (_fly)
         self.rate_hz = self.cfg.rate_hz or float(man["control_rate_hz"])
         self.success_distance = float(man["success_distance_m"])
-        self.success_heading = float(man["success_heading_rad"]) if self.tracker is None else math.inf
+        self.success_heading = float(man["success_heading_rad"]) if self.episode is None else math.inf
         preset = PRESETS.get(man.get("preset", ""))
         self.max_goal_step = preset.goal_radius[1] if preset else math.inf
         self._stop = threading.Event()
@@ -600,13 +620,13 @@ class Runner:
         self.goals = [self.model.pose_from_ned(torch.tensor([g[:3]]), torch.tensor([g[3]])) for g in self.goals_ned]
         if self.log is not None:
             self.log.event(time.monotonic() - self.t0, "origin", " ".join(f"{v:.4f}" for v in pos0))
-        if self.tracker is not None:
-            self.tracker.anchor(pos0, self.tel["euler"][2])
-            if self.tracker.warning:
-                self._warn(self.tracker.warning)
+        if self.episode is not None:
+            self.episode.anchor(pos0, self.tel["euler"][2])
+            if self.episode.warning:
+                self._warn(self.episode.warning)
             if self.log is not None:
-                self.log.event(time.monotonic() - self.t0, "anchor", f"{self.tracker.shape} rotated "
-                               f"{self.tracker.alpha:.4f} rad")
+                self.log.event(time.monotonic() - self.t0, "anchor", f"{self.episode.kind} from "
+                               f"{' '.join(f'{v:.4f}' for v in pos0)}, heading {self.episode.anchor_yaw:.4f} rad")
         for i, g in enumerate(self.goal_offsets):
             step = math.dist(g[:3], (0.0, 0.0, 0.0) if i == 0 else self.goal_offsets[i - 1][:3])
             if step > self.max_goal_step + 1e-9:
@@ -670,9 +690,9 @@ class Runner:
                 stale_since = None
                 tilt_max = [max(tilt_max[0], abs(t["euler"][0])), max(tilt_max[1], abs(t["euler"][1]))]
                 self.trace.append((t["t_vehicle_ms"], goal_i, list(t["position"]), list(t["euler"])))
-                if self.tracker is not None:
-                    state = self.tracker.state(t["position"], t["velocity"], t["euler"], t["rates"])
-                    obs = self.tracker.step(state)
+                if self.episode is not None:
+                    state = self.episode.state(t["position"], t["velocity"], t["euler"], t["rates"])
+                    obs = self.episode.step(state)
                 else:
                     state = self._state()
                     goal = self.goals[goal_i]
@@ -686,12 +706,12 @@ class Runner:
                     self.counts["clamped_action"] += 1
                 axes = dict(self.neutral)
                 axes.update(zip(self.pilot_axes, action))
-                if self.tracker is not None:  # the path's end, or an episode's failure: neutral and stop
+                if self.episode is not None:  # the episode's end (success or failure): neutral and stop
                     d = timed_out = None
-                    if self.tracker.end is not None:
-                        axes, flag, done = dict(self.neutral), self.tracker.end, True
+                    if self.episode.end is not None:
+                        axes, flag, done = dict(self.neutral), self.episode.end, True
                         if self.log is not None:
-                            self.log.event(now - self.t0, "track_end", self.tracker.end)
+                            self.log.event(now - self.t0, f"{self.episode.kind}_end", self.episode.end)
                 else:
                     d = float((goal[0, :3] - self.model.position(state)[0]).norm())
                     timed_out = (not finished and self.cfg.goal_timeout_s is not None
@@ -739,8 +759,8 @@ class Runner:
         out = {"cycles": cycle, "goals": len(self.goals), "goals_reached": reached, "origin_ned": pos0,
                "goals_ned": [list(g) for g in self.goals_ned], "final_position_ned": self.tel.get("position"),
                "max_roll_deg": round(math.degrees(tilt_max[0]), 2), "max_pitch_deg": round(math.degrees(tilt_max[1]), 2)}
-        if self.tracker is not None:
-            out["tracking"] = self.tracker.summary()
+        if self.episode is not None:
+            out[self.episode.kind] = self.episode.summary()
         out["period_ms"] = _period_stats([b - a for a, b in zip(starts, starts[1:])], period, scale=1e3)
         out["vehicle_period_ms"] = _period_stats([b - a for a, b in zip(vehicle_starts, vehicle_starts[1:])], period * 1e3)
         if compute:

@@ -48,8 +48,8 @@ import torch
 
 from . import DeployError
 
-__all__ = ["validation_goals", "sitl_validate", "plot_validation", "sitl_track", "plot_tracking_validation", "STEP_AXES",
-           "SitlPilot"]
+__all__ = ["validation_goals", "sitl_validate", "plot_validation", "sitl_track", "plot_tracking_validation", "sitl_hydro",
+           "plot_hydro_validation", "STEP_AXES", "SitlPilot"]
 
 STEP_AXES = ("forward", "lateral", "throttle", "yaw")
 _RESPONSE = {"forward": ("u", 0), "lateral": ("v", 1), "throttle": ("w", 2), "yaw": ("r", 5)}  # body ν index
@@ -412,59 +412,50 @@ def plot_validation(result: dict, path: Path) -> Path:
     return path
 
 
-def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options: dict | None = None,
-               runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
-    """Fly a 6-DOF tracking policy along each of ``shapes`` on ArduSub SITL, and the same flight in the sim.
+def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_options, runner_options, progress: bool,
+                   bridge_parameters, command: str) -> tuple[dict, list]:
+    """Fly one runner episode per ``flights`` item on ArduSub SITL, then each again in the sim.
 
-    One SITL session (the bridge running the policy's physical parameters, or ``bridge_parameters``; no
-    current), one :class:`deploy.runner.Runner` flight per shape (``--track``: the path laid from where the
-    vehicle is, :mod:`deploy.pathtrack`), flown on the autopilot's ``LOCAL_POSITION_NED`` in the policy's
-    flight mode, each ending as an episode ends (completion, off track, tilt, step limit) with a disarm. The sim
-    flies the same policy along the same anchored path from the bridge's true state at the flight's first
-    decision, through the same :class:`~deploy.pathtrack.PathTracker` (its observation, progress and end
-    test), on the true state. Per shape: both sides' tracking figures (completion, cross-track RMS and max,
-    heading RMS, time), their relative differences, and the largest |roll| and |pitch| on SITL.
+    ``flights``: ``(label, runner-config overrides, make_episode)`` with ``make_episode()`` a fresh
+    :class:`~deploy.pathtrack.PathTracker` or :class:`~deploy.manoeuvre.ManoeuvreFlight` (the runner builds its own
+    from the same overrides). One SITL session (the bridge running the policy's physical parameters, or
+    ``bridge_parameters``; no current); each flight arms, flies in the policy's mode until the episode ends, and
+    disarms. The sim flies the same episode from the bridge's true state at the flight's first decision,
+    started where the runner started it (the EKF's origin is elsewhere, so its position is the truth's and its
+    heading the runner's), through the same episode object (observation, measures, end test), on the true state.
+    Returns the run's facts and, per flight, ``(label, runner summary, sim episode, runner, sim max |roll|, |pitch|)``.
     """
-    from .pathtrack import PathTracker
     from .runner import Runner, RunnerConfig
     from .sitl import ArduSubSitl
 
-    pol, man = _load_6dof_policy(policy, "tracking", "sitl-track")
-    shapes = list(shapes or (man.get("tracking") or {}).get("shapes", []))
-    if not shapes:
-        raise DeployError(f"{policy}: no shapes to fly (give --shapes, or export the policy with this version: its "
-                          f"manifest lists the shapes it trained on)")
-    import envs
-
-    model = envs.make_model(man["model"], **man.get("model_options", {}))
-    for shape in shapes:
-        PathTracker(model, man, shape)  # a bad shape or manifest: refused before SITL starts
     frame = man.get("model_options", {}).get("frame", "vectored")
     vehicle = bridge_parameters or man.get("model_options", {}).get("parameters", "von_benzon_2022")
-    flights = []
+    sitl_options = dict(sitl_options or {})
+    if (runner_options or {}).get("pilot_input") == "manual_control":
+        # MANUAL_CONTROL's x, y, z, r are scaled by the joystick gain (0.5 at boot): boot at 1, the authority the
+        # policy trained with, as a pilot would raise it (s and t, pitch and roll, are never scaled)
+        sitl_options["params"] = {"JS_GAIN_DEFAULT": 1.0, **sitl_options.get("params", {})}
+    flown = []
     with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth),
-                     bridge_options={"record_hz": 50, "parameters": vehicle}, **(sitl_options or {})) as sitl:
-        for k, shape in enumerate(shapes):
+                     bridge_options={"record_hz": 50, "parameters": vehicle}, **sitl_options) as sitl:
+        for k, (label, overrides, _) in enumerate(flights):
             cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, "exit_on_arrival": True,
-                                  **(runner_options or {}), "connect": sitl.url, "track": shape})
+                                  **(runner_options or {}), "connect": sitl.url, **overrides})
             if progress:
-                print(f"sitl-track: {shape} ({k + 1}/{len(shapes)})" + (", waiting for the EKF (about 45 s)"
+                print(f"{command}: {label} ({k + 1}/{len(flights)})" + (", waiting for the EKF (about 45 s)"
                       if k == 0 else "") + " ...", file=sys.stderr, flush=True)
             runner = Runner(policy, [], cfg)
             summary = runner.run()
-            if "tracking" not in summary:
-                raise DeployError(f"the {shape} flight did not start: {summary.get('warnings')} | {sitl.log_tail()}")
-            flights.append((shape, runner, summary))
+            if runner.episode.kind not in summary:
+                raise DeployError(f"the {label} flight did not start: {summary.get('warnings')} | {sitl.log_tail()}")
+            flown.append((label, runner, summary))
         truth = torch.tensor(sitl.bridge.truth, dtype=torch.float64)
-    out = {"policy": str(policy), "frame": frame, "mode": getattr(model, "mode", "manual"), "vehicle": vehicle,
-           "shapes": {}}
     params = model.default_params([1])
-    for shape, runner, summary in flights:
-        ours = runner.tracker
-        sim = PathTracker(model, man, shape)
+    out = []
+    for (label, runner, summary), (_, _, make_episode) in zip(flown, flights):
+        sim = make_episode()
         start = _interp(truth, torch.tensor([runner.trace[0][0] / 1e3], dtype=torch.float64))
-        # the same path, laid in the bridge's frame from the true start (the EKF's origin is elsewhere)
-        sim.anchor(start[0, :3].tolist(), ours.alpha + float(sim.env.ref_yaw[0, 0]))
+        sim.anchor(start[0, :3].tolist(), runner.episode.anchor_yaw)
         state = _state_from_truth(model, start)
         tilt = [0.0, 0.0]
         while sim.end is None:
@@ -478,6 +469,38 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
             state = model.step(state, torch.where(torch.isfinite(action), action, torch.zeros_like(action)), params)
             e = model.navigation(state)["euler"][0]
             tilt = [max(tilt[0], abs(float(e[0]))), max(tilt[1], abs(float(e[1])))]
+        out.append((label, summary, sim, runner, [round(math.degrees(v), 2) for v in tilt]))
+    facts = {"policy": str(policy), "frame": frame, "mode": getattr(model, "mode", "manual"), "vehicle": vehicle}
+    return facts, out
+
+
+def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options: dict | None = None,
+               runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
+    """Fly a 6-DOF tracking policy along each of ``shapes`` on ArduSub SITL, and the same flight in the sim.
+
+    One :class:`deploy.runner.Runner` flight per shape (``--track``: the path laid from where the vehicle is,
+    :mod:`deploy.pathtrack`), flown on the autopilot's ``LOCAL_POSITION_NED`` in the policy's flight mode, each
+    ending as an episode ends (completion, off track, tilt, step limit); the sim flies the same anchored path
+    (:func:`_sitl_episodes`). Per shape: both sides' tracking figures (completion, cross-track RMS and max,
+    heading RMS, time), their relative differences, and the largest |roll| and |pitch| on SITL and in the sim.
+    """
+    from .pathtrack import PathTracker
+
+    pol, man = _load_6dof_policy(policy, "tracking", "sitl-track")
+    shapes = list(shapes or (man.get("tracking") or {}).get("shapes", []))
+    if not shapes:
+        raise DeployError(f"{policy}: no shapes to fly (give --shapes, or export the policy with this version: its "
+                          f"manifest lists the shapes it trained on)")
+    import envs
+
+    model = envs.make_model(man["model"], **man.get("model_options", {}))
+    for shape in shapes:
+        PathTracker(model, man, shape)  # a bad shape or manifest: refused before SITL starts
+    flights = [(shape, {"track": shape}, lambda shape=shape: PathTracker(model, man, shape)) for shape in shapes]
+    facts, flown = _sitl_episodes(policy, pol, man, model, flights, start_depth, sitl_options, runner_options,
+                                  progress, bridge_parameters, "sitl-track")
+    out = {**facts, "shapes": {}}
+    for shape, summary, sim, runner, tilt in flown:
         s, m = summary["tracking"], sim.summary()
 
         def rel(key):
@@ -486,18 +509,97 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
         out["shapes"][shape] = {"sitl": s, "sim": m, "completion_rel_diff": rel("completion"),
                                 "cross_track_rms_rel_diff": rel("cross_track_rms_m"), "time_rel_diff": rel("time_s"),
                                 "sitl_max_roll_deg": summary["max_roll_deg"], "sitl_max_pitch_deg": summary["max_pitch_deg"],
-                                "sim_max_roll_deg": round(math.degrees(tilt[0]), 2),
-                                "sim_max_pitch_deg": round(math.degrees(tilt[1]), 2),
-                                "reference_ned": [r[:3] for r in ours.reference_ned()],
+                                "sim_max_roll_deg": tilt[0], "sim_max_pitch_deg": tilt[1],
+                                "reference_ned": [r[:3] for r in runner.episode.reference_ned()],
                                 "sitl_path_ned": [p for _, _, p, _ in runner.trace]}
     return out
 
 
+def sitl_hydro(policy: Path, manoeuvres=None, rate: float | None = None, direction: int = 1, start_depth: float = 4.0,
+               sitl_options: dict | None = None, runner_options: dict | None = None, progress: bool = True,
+               bridge_parameters: str | None = None) -> dict:
+    """Fly a Heavy-frame hydrobatics policy's manoeuvres on ArduSub SITL (MANUAL), and the same in the sim.
+
+    One :class:`deploy.runner.Runner` flight per manoeuvre (``--manoeuvre``, :mod:`deploy.manoeuvre`: started
+    level where the vehicle is, the roll and pitch axes sent as RC channels 1-2, or ``MANUAL_CONTROL``'s s/t
+    extensions), at peak ``rate`` (rad/s; default the middle of the trained range) in ``direction``, ending as
+    the episode ends; the sim flies the same manoeuvre (:func:`_sitl_episodes`). Per manoeuvre: both sides'
+    figures (success, final twist, tilt and heading, largest and final drift, time until the revolution is done)
+    and their differences (SITL minus sim; degrees, metres).
+    """
+    from .manoeuvre import ManoeuvreFlight
+
+    pol, man = _load_6dof_policy(policy, "hydrobatics", "sitl-hydro")
+    manoeuvres = list(manoeuvres or (man.get("hydrobatics") or {}).get("manoeuvres", []))
+    if not manoeuvres:
+        raise DeployError(f"{policy}: no manoeuvres to fly (give --manoeuvres, or export the policy with this "
+                          f"version: its manifest lists the manoeuvres it trained on)")
+    import envs
+
+    model = envs.make_model(man["model"], **man.get("model_options", {}))
+    for name in manoeuvres:
+        ManoeuvreFlight(model, man, name, rate, direction)  # a bad manoeuvre, rate or manifest: refused before SITL
+    flights = [(name, {"manoeuvre": name, "manoeuvre_rate": rate, "manoeuvre_direction": direction},
+                lambda name=name: ManoeuvreFlight(model, man, name, rate, direction)) for name in manoeuvres]
+    facts, flown = _sitl_episodes(policy, pol, man, model, flights, start_depth, sitl_options, runner_options,
+                                  progress, bridge_parameters, "sitl-hydro")
+    out = {**facts, "manoeuvres": {}}
+    for name, summary, sim, runner, _ in flown:
+        s, m = summary["hydrobatics"], sim.summary()
+
+        def diff(key):
+            return round(s[key] - m[key], 4) if s.get(key) is not None and m.get(key) is not None else None
+
+        out["manoeuvres"][name] = {
+            "sitl": s, "sim": m, **{f"{k}_diff": diff(k) for k in ("twist_end_deg", "tilt_end_deg", "heading_end_deg",
+                                                                  "drift_max_m", "drift_end_m", "time_done_s")},
+            "sitl_series": runner.episode.history, "sim_series": sim.history}
+    return out
+
+
+def plot_hydro_validation(result: dict, path: Path) -> Path:
+    """Each manoeuvre on SITL and in the sim: rotation about its axis against the reference, tilt, drift."""
+    from policies.plots import save_figure  # first: it selects the Agg backend
+
+    import matplotlib.pyplot as plt
+
+    names = list(result["manoeuvres"])
+    fig, axes = plt.subplots(3, len(names), figsize=(4.5 * len(names), 8.0), squeeze=False)
+    for c, name in enumerate(names):
+        r = result["manoeuvres"][name]
+        for key, style, label in (("sim_series", "k--", "sim"), ("sitl_series", "C0", "SITL (autopilot telemetry)")):
+            h = torch.tensor(r[key], dtype=torch.float64)
+            if not len(h):
+                continue
+            sign = r["sitl"]["direction"]
+            axes[0, c].plot(h[:, 0], torch.rad2deg(sign * h[:, 1]), style, lw=1.2, label=label)
+            axes[1, c].plot(h[:, 0], torch.rad2deg(h[:, 2]), style, lw=1.2)
+            axes[2, c].plot(h[:, 0], 100 * h[:, 4], style, lw=1.2)
+        h = torch.tensor(r["sim_series"], dtype=torch.float64)
+        if len(h):
+            axes[0, c].plot(h[:, 0], torch.rad2deg(r["sitl"]["direction"] * h[:, 6]), "C3:", lw=1.0, label="reference")
+        s, m = r["sitl"], r["sim"]
+        axes[0, c].set_title(f"{name} at {s['peak_rate_rad_s']:g} rad/s: SITL {s['end']}"
+                             f"{' (success)' if s['success'] else ''}\ntwist {s['twist_end_deg']:.1f}° / sim "
+                             f"{m['twist_end_deg']:.1f}°", fontsize=9)
+        axes[0, c].set_ylabel("rotation about the axis (deg)")
+        axes[1, c].set_ylabel("tilt from level (deg)")
+        axes[2, c].set_ylabel("drift from the start (cm)")
+        axes[2, c].axhline(100 * m.get("drift_limit_m", 0.5), color="C3", lw=0.8, ls=":")
+        axes[2, c].set_xlabel("time (s)")
+        for ax in axes[:, c]:
+            ax.grid(alpha=0.3)
+        if c == 0:
+            axes[0, c].legend(fontsize=8)
+    fig.suptitle(f"hydrobatics on ArduSub SITL ({result['frame']}, {result['mode']})")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def plot_tracking_validation(result: dict, path: Path) -> Path:
     """Each shape's anchored reference and the SITL flight (the autopilot's position), top view and depth."""
-    import matplotlib
+    from policies.plots import save_figure  # first: it selects the Agg backend
 
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     shapes = list(result["shapes"])
@@ -526,8 +628,4 @@ def plot_tracking_validation(result: dict, path: Path) -> Path:
         ax.grid(alpha=0.3)
     fig.suptitle(f"tracking on ArduSub SITL ({result['frame']}, {result['mode']})")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -15,14 +15,16 @@ from tensordict import TensorDictBase  # noqa: E402
 
 from .evaluate import episode_outcomes  # noqa: E402
 
-__all__ = ["plot_waypoint_trajectories", "plot_learning_curve", "plot_tracking", "plot_hydrobatics"]
+__all__ = ["plot_waypoint_trajectories", "plot_learning_curve", "plot_tracking", "plot_hydrobatics", "save_figure"]
 
 
 def _finite(v) -> bool:
     return isinstance(v, (int, float)) and math.isfinite(v)
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Write ``fig`` to ``path`` (PNG) atomically, creating its folder; close it."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=110)
@@ -47,7 +49,7 @@ def plot_learning_curve(rows: list[dict], path: str | os.PathLike, title: str = 
         ax.set_xlabel("frames"), ax.set_ylabel(label), ax.grid(alpha=0.3)
     fig.suptitle(title or "learning curve")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.PathLike, max_episodes: int = 12, title: str = "") -> Path:
@@ -85,7 +87,7 @@ def plot_waypoint_trajectories(rollout: TensorDictBase, model, path: str | os.Pa
     ax2.set_title("top view (solid: success, dashed: failure)\narrows: goal heading and final heading", fontsize=10)
     fig.suptitle(title or f"{n} evaluation episodes on {model.name}")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_tracking(shapes: dict, out: Path, title: str = "") -> Path:
@@ -178,4 +180,4 @@ def plot_hydrobatics(manoeuvres: dict, out: Path, title: str = "", limit_m: floa
         film.set_box_aspect((max(float(d["t"][-1]), 1.0), 0.8, 0.8), zoom=1.25)
     fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, Path(out))
+    return save_figure(fig, Path(out))

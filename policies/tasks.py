@@ -110,7 +110,7 @@ TASKS: dict[str, TaskEntry] = {
                                  **({"rate_range": tuple(cfg.rate_range)} if cfg.rate_range is not None else {})},
         baselines=("attitude_pd",), metrics=lambda rollout, env: {"manoeuvres": hydrobatics_metrics(rollout, env)},
         plot=reports.plot_hydrobatics_run, eval_options=("manoeuvres", "rate_range", "current_max"),
-        export_refusal="hydrobatics policies do not fly through the MAVLink runner yet (it flies waypoint policies)"),
+        export_refusal=None),
     "pipeline": TaskEntry(
         name="pipeline", options=("track",), env_options=lambda cfg: {"track": _names(cfg.track, "analysis")},
         baselines=(), metrics=None, plot=reports.plot_learning_curve_only, eval_options=(),

@@ -144,7 +144,8 @@ def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
     pol = torch.jit.load(str(out))
     for change, match in (
         ({"action_mode": "thrusters"}, "raw thrusters"),
-        ({"task": "hydrobatics"}, "task 'hydrobatics'"),
+        ({"task": "pipeline"}, "task 'pipeline'"),
+        ({"task": "hydrobatics"}, "flies a manoeuvre where it starts .* not goals"),
         ({"task": "tracking"}, "follows its reference path .* not goals"),
         ({"model": "bluerov2_6dof", "model_options": {"frame": "vectored"}}, "action axes"),
     ):
@@ -156,6 +157,14 @@ def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
         Runner(out, [], RunnerConfig())
     with pytest.raises(DeployError, match="--track flies a tracking policy"):
         Runner(out, [GOAL], RunnerConfig(track="line"))
+    with pytest.raises(DeployError, match="--manoeuvre and --manoeuvre-rate fly a hydrobatics policy"):
+        Runner(out, [GOAL], RunnerConfig(manoeuvre="roll"))
+    with pytest.raises(DeployError, match="manoeuvre_direction must be 1 or -1"):
+        Runner(out, [GOAL], RunnerConfig(manoeuvre_direction=0))
+    path = tmp_path / "hydro.pt"  # a hydrobatics manifest without its manoeuvres
+    torch.jit.save(pol, str(path), _extra_files={"manifest.json": json.dumps({**manifest, "task": "hydrobatics"})})
+    with pytest.raises(DeployError, match="no 'hydrobatics' block"):
+        Runner(path, [], RunnerConfig())
     path = tmp_path / "tracking.pt"  # a tracking manifest without its reference
     torch.jit.save(pol, str(path), _extra_files={"manifest.json": json.dumps({**manifest, "task": "tracking"})})
     with pytest.raises(DeployError, match="no 'tracking' block"):

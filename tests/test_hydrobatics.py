@@ -187,3 +187,97 @@ def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
     from pathlib import Path
 
     assert Path(out["hydrobatics"]).stat().st_size > 50_000
+    # exported and flown by the runner on the test vehicle (UDP, this project's physics): the roll, both ways
+    from deploy.export import export_run
+    from deploy.loopback import LoopbackVehicle
+    from deploy.runner import Runner, RunnerConfig
+
+    export_run(run, tmp_path / "hydro.pt", onnx=False)
+    for direction in (1, -1):
+        with LoopbackVehicle(model="bluerov2_6dof", model_options={"frame": "vectored_6dof"}) as vehicle:
+            cfg = RunnerConfig(connect=f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", arm=True,
+                               manoeuvre_rate=3.0, manoeuvre_direction=direction)
+            flight = Runner(tmp_path / "hydro.pt", [], cfg).run()
+        h = flight["hydrobatics"]
+        assert h["manoeuvre"] == "roll" and h["end"] == "done" and h["success"], h
+        assert abs(h["twist_end_deg"] - 360) <= 10 and h["drift_max_m"] <= 0.5 and not flight["warnings"], flight
+        assert flight["armed_at_end"] is False and flight["cycles"] == h["steps"] + 1
+
+
+# ------------------------------------------------------------------ the manoeuvre on the vehicle (deploy.manoeuvre)
+def _flight(manoeuvre="pitch", rate=3.0, **opts):
+    from deploy.manoeuvre import ManoeuvreFlight
+
+    env = envs.make("hydrobatics", batch_size=[1], manoeuvres=manoeuvre, rate_range=(rate, rate), directions=(-1,),
+                    seed=0, **HEAVY, **opts)
+    manifest = {"hydrobatics": env.spec(), "observation": {"size": env.observation_dim,
+                                                           "names": list(env.observation_names)}}
+    return env, manifest, ManoeuvreFlight(env.model, manifest, manoeuvre, rate, -1)
+
+
+def test_manoeuvre_flight_measures_as_the_env_does_from_telemetry():
+    """A loop flown by the attitude PD in the sim, handed to the flight decision by decision as NED telemetry
+    (position 4 m away, Euler angles through ±90° of pitch): the env's observation at every decision, and its end."""
+    env, manifest, flight = _flight()
+    with torch.no_grad():
+        r = env.rollout(env.max_steps, make_baseline("attitude_pd", env.model), break_when_any_done=False)
+    states = torch.cat((r["state"][0, :1], r["next", "state"][0]), 0)
+    obs_env = torch.cat((r["observation"][0, :1], r["next", "observation"][0]), 0)
+    done = int(r["next", "done"][0, :, 0].float().argmax())
+    offset = torch.tensor([4.0, -2.0, 1.5])
+    nav = env.model.navigation(states)
+    flight.anchor(offset.tolist(), float(nav["euler"][0, 2]))
+    pitches = []
+    for k in range(done + 2):
+        tel = [nav[key][k].tolist() for key in ("position_ned", "velocity_ned", "euler", "body_rates")]
+        tel[0] = (torch.tensor(tel[0]) + offset).tolist()
+        pitches.append(tel[2][1])
+        obs = flight.step(flight.state(*tel))
+        assert torch.allclose(obs[0], obs_env[k], atol=2e-4), (k, (obs[0] - obs_env[k]).abs().max())
+        if flight.end is not None:
+            break
+    assert k == done + 1 and max(abs(p) for p in pitches) > math.radians(75)  # near the loop's top (17° a decision)
+    s = flight.summary()
+    assert flight.end == "done" and s["success"] == bool(r["next", "success"][0, done, 0]) and s["success"]
+    assert s["twist_end_deg"] == pytest.approx(-math.degrees(float(r["next", "twist"][0, done, 0])), abs=0.05)
+    assert s["drift_max_m"] == pytest.approx(float(r["next", "drift_max"][0, done, 0]), abs=1e-4)
+    assert s["decisions"] == done + 1 and len(flight.history) == done + 2
+    # no action at all: the reference runs away, and the flight ends on the attitude failure, as the episode would
+    flight.anchor([0.0, 0.0, 0.0], 0.0)
+    for _ in range(40):
+        flight.step(flight.state([0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]))
+        if flight.end:
+            break
+    assert flight.end == "lost_attitude" and not flight.summary()["success"]
+
+
+def test_manoeuvre_flight_bad_input():
+    from deploy import DeployError
+    from deploy.manoeuvre import ManoeuvreFlight
+
+    env, manifest, flight = _flight("roll")
+    with pytest.raises(DeployError, match="no 'hydrobatics' block"):
+        ManoeuvreFlight(env.model, {"observation": manifest["observation"]})
+    with pytest.raises(DeployError, match="unknown manoeuvre 'flip'"):
+        ManoeuvreFlight(env.model, manifest, "flip")
+    for bad in (0.0, -2.0, float("nan")):
+        with pytest.raises(DeployError, match="positive"):
+            ManoeuvreFlight(env.model, manifest, "roll", bad)
+    with pytest.raises(DeployError, match="direction"):
+        ManoeuvreFlight(env.model, manifest, "roll", 3.0, 0)
+    warned = ManoeuvreFlight(env.model, manifest, "pitch", 4.0, 1).warning
+    assert "pitch manoeuvre" in warned and "4 rad/s" in warned and "direction +1" in warned
+    assert ManoeuvreFlight(env.model, manifest, "roll", 3.0, -1).warning is None
+    with pytest.raises(DeployError, match="cannot rebuild"):  # above 2π/ramp: the env's own check
+        ManoeuvreFlight(env.model, manifest, "roll", 30.0)
+    with pytest.raises(DeployError, match="expects observations"):
+        ManoeuvreFlight(env.model, {**manifest, "observation": {"size": 25, "names": ["x"] * 25}})
+    with pytest.raises(DeployError, match="non-finite"):
+        flight.anchor([0.0, 0.0, float("inf")], 0.0)
+
+
+def test_the_manifest_spec_lists_every_manoeuvre_asked_for():
+    """An export's one-element env holds only the first manoeuvre; its spec still lists all it trained on."""
+    one = envs.make("hydrobatics", batch_size=[1], manoeuvres=["roll", "pitch"], seed=0, **HEAVY)
+    assert one.manoeuvre_names == ["roll"] and one.spec()["manoeuvres"] == ["roll", "pitch"]
+    assert one.spec()["rate_range"] == [2.0, 3.5] and len(one.observation_names) == one.observation_dim

@@ -15,6 +15,7 @@ after 1 s).
 from __future__ import annotations
 
 
+import math
 import os
 import time
 
@@ -355,6 +356,32 @@ def test_a_tracking_policy_flies_its_path_on_the_firmware_as_in_the_sim(tmp_path
     assert abs(r["time_rel_diff"]) <= 0.25, r
     assert r["sitl"]["cross_track_rms_m"] <= max(1.25 * r["sim"]["cross_track_rms_m"], r["sim"]["cross_track_rms_m"] + 0.03), r
     assert plot_tracking_validation(result, tmp_path / "t.png").stat().st_size > 10_000
+
+
+@needs_sitl
+def test_a_hydrobatics_policy_barrel_rolls_on_the_firmware_as_in_the_sim(tmp_path):
+    """A Heavy-frame barrel-roll policy (1 M frames, about 40 s), exported and flown by the runner (`--manoeuvre`)
+    on SITL in MANUAL with roll on MANUAL_CONTROL's t extension: a full roll, ending level and in place, with twist
+    and end attitude within 10° and drift within 10 cm of the same manoeuvre in the sim (issue 14's bounds)."""
+    from deploy.export import export_run
+    from deploy.validate import plot_hydro_validation, sitl_hydro
+    from policies.configs import EnvConfig, TrainConfig
+    from policies.train import train
+
+    run = tmp_path / "run"
+    train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=32, seed=0,
+                      env=EnvConfig(task="hydrobatics", model="bluerov2_6dof", manoeuvres="roll")), run, progress=False)
+    export_run(run, tmp_path / "hydro.pt", onnx=False)
+    result = sitl_hydro(tmp_path / "hydro.pt", rate=3.0, runner_options={"pilot_input": "manual_control"},
+                        progress=False)
+    r = result["manoeuvres"]["roll"]
+    s, m = r["sitl"], r["sim"]
+    assert s["end"] == m["end"] == "done" and s["success"] and m["success"], r
+    assert abs(s["twist_end_deg"] - 360) <= 10 and s["tilt_end_deg"] <= 10 and s["drift_max_m"] <= 0.5, s
+    assert abs(r["twist_end_deg_diff"]) <= 10 and abs(r["tilt_end_deg_diff"]) <= 10, r
+    assert abs(r["heading_end_deg_diff"]) <= 10 and abs(r["drift_max_m_diff"]) <= 0.1, r
+    assert max(h[2] for h in r["sitl_series"]) > math.radians(150)  # it was upside down on the firmware
+    assert plot_hydro_validation(result, tmp_path / "h.png").stat().st_size > 10_000
 
 
 class _Proxy:

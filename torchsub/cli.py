@@ -242,7 +242,9 @@ def deploy_cmd(
     """Fly an exported policy on ArduSub (or the test vehicle) over MAVLink; print the run summary JSON.
 
     A waypoint policy flies goals (--goal, --waypoints, or a path's points with --trajectory); a tracking policy
-    flies its reference path from where the vehicle starts (--track SHAPE, default the first it trained on).
+    flies its reference path from where the vehicle starts (--track SHAPE, default the first it trained on); a
+    hydrobatics policy (Heavy frame, MANUAL) flies one manoeuvre where the vehicle starts (--manoeuvre roll|pitch|yaw,
+    --manoeuvre-rate RAD_S, --manoeuvre-direction 1|-1).
 
     Args:
         policy: an exported policy (.pt, or its .json manifest).
@@ -378,6 +380,58 @@ def sitl_validate_cmd(
              "legs": [{k: v for k, v in leg.items() if not k.endswith("_path")} for leg in result["legs"]],
              "steps": [{k: v for k, v in s.items() if k not in ("sitl", "model")} for s in result["steps"]],
              "wall_time_s": result["wall_time_s"]}
+    print(json.dumps(brief, indent=2))
+
+
+def sitl_hydro_cmd(
+    policy: tyro.conf.Positional[Path],
+    manoeuvres: Optional[str] = None,
+    rate: Optional[float] = None,
+    direction: Literal[1, -1] = 1,
+    start_depth: float = 4.0,
+    sitl: Optional[Path] = None,
+    instance: int = 0,
+    speedup: float = 1.0,
+    pilot_input: Literal["rc_override", "manual_control"] = "rc_override",
+    bridge_parameters: Optional[str] = None,
+    plot: Optional[Path] = None,
+    json_out: Optional[Path] = None,
+) -> None:
+    """Fly an exported hydrobatics policy's manoeuvres on ArduSub SITL (Heavy frame, MANUAL) and the same in the sim.
+
+    Run inside a network namespace (netns-run), as the other sitl-* commands. Prints JSON.
+
+    Args:
+        policy: an exported hydrobatics policy (.pt) trained on bluerov2_6dof, frame vectored_6dof.
+        manoeuvres: comma-separated manoeuvres to fly, in order: roll (barrel roll), pitch (loop), yaw (spin);
+            default those it trained on.
+        rate: the reference's peak rate (rad/s); default the middle of the trained range.
+        direction: the revolution's sign about the body axis.
+        start_depth: the bridge's start depth (m, down +); each flight starts where the last ended.
+        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL).
+        instance: SITL instance (-I): MAVLink TCP 5760+10*i, physics UDP 9002+10*i.
+        speedup: SITL --speedup (lockstep: the bridge's speed caps it).
+        pilot_input: how the runner sends the pilot axes (manual_control: roll and pitch in its s/t extensions; SITL
+            then boots at JS_GAIN_DEFAULT 1, the authority the policy trained with).
+        bridge_parameters: the SITL vehicle's physics (a parameter set or file; default: the policy's own model's).
+        plot: write the rotation/tilt/drift plot here (default: beside the policy, <name>.sitl-hydro.png).
+        json_out: also write the full result (time series included) to this file.
+    """
+    import torch
+
+    from deploy.validate import plot_hydro_validation, sitl_hydro
+
+    torch.set_num_threads(1)
+    result = sitl_hydro(policy, manoeuvres=manoeuvres.split(",") if manoeuvres else None, rate=rate,
+                        direction=direction, start_depth=start_depth,
+                        sitl_options={"binary": sitl, "instance": instance, "speedup": speedup},
+                        runner_options={"pilot_input": pilot_input}, bridge_parameters=bridge_parameters)
+    png = plot_hydro_validation(result, plot or Path(policy).with_suffix(".sitl-hydro.png"))
+    if json_out is not None:
+        json_out.write_text(json.dumps(result))
+    brief = {**{k: v for k, v in result.items() if k != "manoeuvres"}, "plot": str(png),
+             "manoeuvres": {n: {k: v for k, v in r.items() if not k.endswith("_series")}
+                            for n, r in result["manoeuvres"].items()}}
     print(json.dumps(brief, indent=2))
 
 
@@ -755,6 +809,7 @@ def main(argv: list[str] | None = None) -> None:
         "sitl-bridge": sitl_bridge_cmd,
         "sitl-validate": sitl_validate_cmd,
         "sitl-track": sitl_track_cmd,
+        "sitl-hydro": sitl_hydro_cmd,
         "sitl-modes": sitl_modes_cmd,
         "sitl-dive": sitl_dive_cmd,
         "fit": fit_cmd,

@@ -129,6 +129,7 @@ class HydrobaticsEnv(TaskEnv):
         self.ramp_s, self.hold_s = float(ramp_s), float(hold_s)
         self.fail_attitude, self.fail_drift, self.drift_limit = float(fail_attitude), float(fail_drift), float(drift_limit)
         self.init_tilt, self.init_speed = float(init_tilt), float(init_speed)
+        self.manoeuvres = tuple(dict.fromkeys(names))  # as asked (a one-element batch holds only the first)
         self.manoeuvre_names = [names[i % len(names)] for i in range(batch_size[0])]
         idx = torch.tensor([MANOEUVRES[n] for n in self.manoeuvre_names], device=self.device)
         self.axis = torch.nn.functional.one_hot(idx, 3).to(dtype)  # [B, 3], body frame of the start attitude
@@ -138,6 +139,19 @@ class HydrobaticsEnv(TaskEnv):
         self._ready(seed)
 
     observation_dim = 25
+
+    @property
+    def observation_names(self) -> tuple[str, ...]:
+        errors = tuple(f"err{k}_{a}" for k in (0, 1, 3) for a in "xyz")  # attitude error now, 1 and 3 decisions ahead
+        return (*errors, "rate_ref_x", "rate_ref_y", "rate_ref_z", "hold_x", "hold_y", "hold_z",
+                *self.model.motion_feature_names, "to_go")
+
+    def spec(self) -> dict:
+        """What rebuilds this reference and its end test elsewhere (an exported policy's manifest)."""
+        return {"manoeuvres": list(self.manoeuvres),
+                "rate_range": list(self.rate_range), "directions": list(self.directions), "ramp_s": self.ramp_s,
+                "hold_s": self.hold_s, "fail_attitude": self.fail_attitude, "fail_drift": self.fail_drift,
+                "drift_limit": self.drift_limit, "tolerance_rad": _TOL}
 
     def _steps(self, rate: torch.Tensor) -> torch.Tensor:
         """Decisions of an episode whose reference peaks at ``|rate|`` (rad/s)."""
@@ -221,19 +235,27 @@ class HydrobaticsEnv(TaskEnv):
         obs, out = self._measure(state, start, rate, torch.zeros(B, 1, dtype=torch.int64, device=dev))
         return {"state": state, "start": start, "rate": rate, **out, "drift_max": out["drift"].clone(), "observation": obs}
 
-    def _transition(self, carry, action, draws, params, flags):
-        state = self.model.advance(carry["state"], action, params, None, flags)
-        start, rate, step_count = carry["start"], carry["rate"], carry["step_count"]
-        obs, out = self._measure(state, start, rate, step_count, carry["twist"])
+    def _judge(self, state, out, drift_max, rate, step_count):
+        """The episode's end test after a step: ``(failed, truncated, success, held)``, each ``[B]`` bool.
+
+        ``out``: :meth:`_measure`'s outputs; ``drift_max``, ``rate``, ``step_count``: ``[B, 1]`` (module docstring).
+        """
         e, d = out["attitude_error"].squeeze(-1), out["drift"].squeeze(-1)
-        drift_max = torch.maximum(carry["drift_max"], out["drift"])
         failed = ~torch.isfinite(state).all(-1) | ~(e <= self.fail_attitude) | ~(d <= self.fail_drift)
         over = step_count.squeeze(-1) >= self._steps(rate.squeeze(-1))
         truncated = over & ~failed
         full_turn = (out["twist"].squeeze(-1) - torch.sign(rate.squeeze(-1)) * 2 * math.pi).abs() <= _TOL
         level = (out["tilt"].squeeze(-1) <= _TOL) & (out["heading"].squeeze(-1).abs() <= _TOL)
         held = drift_max.squeeze(-1) <= self.drift_limit
-        success = truncated & full_turn & level & held
+        return failed, truncated, truncated & full_turn & level & held, held
+
+    def _transition(self, carry, action, draws, params, flags):
+        state = self.model.advance(carry["state"], action, params, None, flags)
+        start, rate, step_count = carry["start"], carry["rate"], carry["step_count"]
+        obs, out = self._measure(state, start, rate, step_count, carry["twist"])
+        drift_max = torch.maximum(carry["drift_max"], out["drift"])
+        failed, truncated, success, held = self._judge(state, out, drift_max, rate, step_count)
+        e, d = out["attitude_error"].squeeze(-1), out["drift"].squeeze(-1)
         e = torch.nan_to_num(e, nan=math.pi, posinf=math.pi)
         d = torch.nan_to_num(d, nan=self.fail_drift, posinf=self.fail_drift)
         rate_error = state[:, 10:13] - obs[:, 9:12]  # body rates minus the reference rate
