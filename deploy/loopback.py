@@ -76,6 +76,7 @@ M = mavlink2
 DEFAULT_RATES_HZ = {
     M.MAVLINK_MSG_ID_ATTITUDE: 10.0, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 3.0, M.MAVLINK_MSG_ID_VFR_HUD: 10.0,
     M.MAVLINK_MSG_ID_SCALED_PRESSURE2: 2.0, M.MAVLINK_MSG_ID_SYS_STATUS: 2.0, M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 2.0,
+    M.MAVLINK_MSG_ID_SCALED_IMU: 0.0,  # off until asked for (MAV_CMD_SET_MESSAGE_INTERVAL)
 }
 #: parameters it answers for, with ArduSub 4.7's names and defaults (ArduSub/Parameters.cpp, GCS_MAVLink's
 #: MAV_* group; read back from the SITL binary by tests/test_sitl.py)
@@ -420,7 +421,9 @@ class LoopbackVehicle(BackgroundServer):
             noise = None
             if self.model.noise_dim:
                 noise = torch.randn((1, self.model.noise_dim), generator=self._gen, dtype=torch.float64)
+            v_old = self.model.navigation(self.state)["velocity_ned"][0]
             self.state = self.model.step(self.state, action, self._params_td, noise)
+            self.accel_ned = ((self.model.navigation(self.state)["velocity_ned"][0] - v_old) / self.model.dt).tolist()
             self.physics_steps += 1
 
     def _failsafes(self, now: float) -> None:
@@ -511,6 +514,15 @@ class LoopbackVehicle(BackgroundServer):
             return self._mav.vfr_hud_encode(math.hypot(vx, vy), math.hypot(vx, vy), heading, 0, -z, -vz)
         if msg_id == M.MAVLINK_MSG_ID_SCALED_PRESSURE2:
             return self._mav.scaled_pressure2_encode(t_ms, (SURFACE_PA + RHO_G * max(z, 0.0)) / 100.0, 0.0, 1500)
+        if msg_id == M.MAVLINK_MSG_ID_SCALED_IMU:
+            # the IMU's specific force R(φ,θ,ψ)ᵀ(a − g e₃) in mG and body rates in mrad/s (the step's mean acceleration)
+            from envs.gnc import euler_to_quat, quat_rotate_inverse
+
+            a = torch.tensor([getattr(self, "accel_ned", [0.0, 0.0, 0.0])], dtype=torch.float64)
+            a[0, 2] -= 9.80665
+            f = quat_rotate_inverse(euler_to_quat(torch.tensor([[roll, pitch, yaw]], dtype=torch.float64)), a)[0]
+            mg = [int(round(v / 9.80665e-3)) for v in f.tolist()]
+            return self._mav.scaled_imu_encode(t_ms, *mg, *(int(round(w * 1e3)) for w in (p, q, r)), 0, 0, 0)
         if msg_id == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             pwm = self.servo_pwm() + [0] * (8 - self.frame.n_thrusters)
             return self._mav.servo_output_raw_encode(int(now * 1e6) & 0xFFFFFFFF, 0, *pwm[:8])

@@ -141,6 +141,29 @@ class RunnerConfig:
     """hydrobatics policies: the manoeuvre's peak rate (rad/s; default: the middle of its trained range)"""
     manoeuvre_direction: int = 1
     """hydrobatics policies: +1 or -1, the revolution's sign about the body axis"""
+    navigation: str = "autopilot"
+    """position source: autopilot (its LOCAL_POSITION_NED: an EKF with a position source) or filter (this package's
+    navigation filter on the autopilot's IMU, depth and attitude plus USBL fixes over UDP; deploy.onboard_nav)"""
+    usbl: str = "0.0.0.0:27000"
+    """navigation filter: host:port the USBL's fixes arrive on (deploy.usbl's $PTSUB sentences)"""
+    depth_message: str = "SCALED_PRESSURE2"
+    """navigation filter: the depth sensor's message (a BlueROV2's Bar30 is the second barometer; SITL's water
+    pressure is SCALED_PRESSURE)"""
+    surface_pressure_pa: float = 101325.0
+    """navigation filter: absolute pressure at the surface (Pa): depth = (p - this) / (water_density g)"""
+    start_depth_m: float | None = None
+    """navigation filter: the vehicle's known depth at the first depth reading (m; 0 at the surface): the surface
+    pressure is calibrated from it, as ArduSub zeroes its depth at boot (default: surface_pressure_pa)"""
+    water_density: float = 1025.0
+    """navigation filter: kg/m³ (sea water 1025, fresh 997)"""
+    fix_timeout_s: float = 5.0
+    """navigation filter: no fused USBL fix this long (vehicle s) -> neutral sticks"""
+    accel_walk: float = 0.05
+    """navigation filter: acceleration random-walk density (m/s²/√Hz) for what the IMU path misses (the sim's filter's
+    value; deploy.onboard_nav)"""
+    nav_hold_after_s: float = 2.0
+    """navigation filter: still without a fix this long after going neutral -> ALT_HOLD (the autopilot holds depth
+    and heading) until fixes are fused again, then back to the policy's mode"""
 
     def validate(self) -> "RunnerConfig":
         for name, lo, hi in (("telemetry_hz", 0.2, 400.0), ("telemetry_timeout_s", 0.01, 60.0),
@@ -162,6 +185,21 @@ class RunnerConfig:
         if self.telemetry_timeout_s < 2.0 / self.telemetry_hz:
             raise DeployError(f"telemetry_timeout_s {self.telemetry_timeout_s} is shorter than two telemetry periods at "
                               f"{self.telemetry_hz} Hz: every gap would read as stale (raise it or the rate)")
+        if self.navigation not in ("autopilot", "filter"):
+            raise DeployError(f"navigation must be 'autopilot' or 'filter', got {self.navigation!r}")
+        if self.start_depth_m is not None and not (math.isfinite(self.start_depth_m) and 0 <= self.start_depth_m <= 1e4):
+            raise DeployError(f"start_depth_m must be a depth in [0, 10000] m, got {self.start_depth_m!r}")
+        for name, lo, hi in (("surface_pressure_pa", 5e4, 2e5), ("water_density", 900.0, 1100.0),
+                             ("fix_timeout_s", 0.5, 600.0), ("nav_hold_after_s", 0.0, 600.0), ("accel_walk", 1e-3, 10.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+                raise DeployError(f"{name} must be in [{lo}, {hi}], got {v!r}")
+        if self.depth_message not in ("SCALED_PRESSURE", "SCALED_PRESSURE2", "SCALED_PRESSURE3"):
+            raise DeployError(f"depth_message must be SCALED_PRESSURE, SCALED_PRESSURE2 or SCALED_PRESSURE3, got "
+                              f"{self.depth_message!r}")
+        host, _, port = self.usbl.rpartition(":")
+        if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise DeployError(f"usbl must be HOST:PORT, got {self.usbl!r}")
         if self.manoeuvre_direction not in (1, -1):
             raise DeployError(f"manoeuvre_direction must be 1 or -1, got {self.manoeuvre_direction!r}")
         if self.mode is not None and self.mode.upper() not in MODES:
@@ -335,7 +373,7 @@ class Runner:
         self._last_hb_sent = time.monotonic()
 
     def _recv_all(self) -> None:
-        """Drain every pending message into the telemetry state."""
+        """Drain every pending message into the telemetry state (and the USBL's fixes into the filter)."""
         for _ in range(1000):
             try:
                 msg = self.mav.recv_match(blocking=False)
@@ -343,8 +381,24 @@ class Runner:
                 self.counts["bad_data"] += 1
                 continue
             if msg is None:
-                return
+                break
             self._on_message(msg)
+        if self.nav is not None:
+            self._update_nav()
+
+    def _update_nav(self) -> None:
+        """Fuse the USBL fixes that arrived; publish the filter's position while it has fresh fixes."""
+        t_now = self.tel.get("t_vehicle_ms")
+        for t_meas, fix, sigma in self.usbl.poll():
+            if t_now is None:
+                self.nav.counts["usbl_early"] += 1
+                continue
+            self.nav.on_usbl(t_now / 1e3, t_meas, fix, sigma)
+        self.counts["usbl_bad"] = self.usbl.bad
+        if t_now is not None and self.nav.status(t_now / 1e3) == "ok":
+            est = self.nav.estimate()
+            self.tel["position"], self.tel["velocity"] = est["position_ned"], est["velocity_ned"]
+            self.tel["t_position"], self.tel["nav_sigma_m"] = time.monotonic(), est["sigma_horizontal_m"]
 
     def _on_message(self, msg) -> None:
         kind = msg.get_type()
@@ -384,8 +438,25 @@ class Runner:
             if kind == "ATTITUDE":
                 self.tel["euler"], self.tel["rates"], self.tel["t_attitude"] = list(fields[:3]), list(fields[3:]), now
                 self.tel["t_vehicle_ms"] = int(msg.time_boot_ms)
-            else:
+                if self.nav is not None:
+                    self.nav.on_attitude(msg.time_boot_ms / 1e3, *fields[:3])
+            elif self.nav is None:
                 self.tel["position"], self.tel["velocity"], self.tel["t_position"] = list(fields[:3]), list(fields[3:]), now
+            else:  # the autopilot's own estimate, kept beside the filter's for comparison
+                self.tel["autopilot_position"] = list(fields[:3])
+        elif kind == "SCALED_IMU" and self.nav is not None:
+            g = 9.80665e-3  # mG -> m/s²
+            self.nav.on_imu(msg.time_boot_ms / 1e3, [msg.xacc * g, msg.yacc * g, msg.zacc * g],
+                            [msg.xgyro * 1e-3, msg.ygyro * 1e-3, msg.zgyro * 1e-3])
+        elif kind == self.cfg.depth_message and self.nav is not None:
+            rho_g = self.cfg.water_density * 9.80665
+            if not math.isfinite(msg.press_abs):
+                self.counts["nonfinite_telemetry"] += 1
+                return
+            if self._surface_pa is None:  # calibrated at the first reading from the known start depth, or given
+                self._surface_pa = (self.cfg.surface_pressure_pa if self.cfg.start_depth_m is None
+                                    else msg.press_abs * 100.0 - rho_g * self.cfg.start_depth_m)
+            self.nav.on_depth(msg.time_boot_ms / 1e3, (msg.press_abs * 100.0 - self._surface_pa) / rho_g)
         elif kind == "SERVO_OUTPUT_RAW":
             # time_usec is uint32 (wraps every 71.6 min): unwrap it next to the latest ATTITUDE.time_boot_ms
             t_ms = msg.time_usec / 1e3
@@ -470,6 +541,21 @@ class Runner:
         self.mav.mav.command_long_send(self.target[0], self.target[1], mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
                                        0, 0, 0, 0, 0, 0, 0, 0)
 
+    def _set_mode(self, name: str, why: str) -> bool:
+        """Switch ArduSub to mode ``name`` mid-flight (``why`` logged); False, with a warning, if it refuses."""
+        from pymavlink import mavutil
+
+        L = mavutil.mavlink
+        try:
+            self._command(L.MAV_CMD_DO_SET_MODE, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[name], what=f"mode {name}")
+        except DeployError as exc:
+            self._warn(f"{why}: {exc}")
+            return False
+        if self.log is not None:
+            self.log.event(time.monotonic() - self.t0, "mode", f"{name}: {why}")
+        self.mode_changes.append({"t_vehicle_s": self.tel.get("t_vehicle_ms", 0) / 1e3, "mode": name, "why": why})
+        return True
+
     # ------------------------------------------------------------ set-up
     def _setup(self) -> None:
         from pymavlink import mavutil
@@ -485,10 +571,14 @@ class Runner:
         # on the vehicle clock a cycle starts at an ATTITUDE report: ask for a whole multiple of the control rate
         self.telemetry_hz = self.rate_hz * max(1, math.ceil(self.cfg.telemetry_hz / self.rate_hz - 1e-9))
         interval = int(round(1e6 / self.telemetry_hz))
-        for msg_id, name in ((L.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE"), (L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED"),
-                             (L.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "SERVO_OUTPUT_RAW")):
+        streams = [(L.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE", interval), (L.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "SERVO_OUTPUT_RAW", interval),
+                   (L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", interval)]
+        if self.nav is not None:  # the filter's inputs: the IMU at the filter's rate, the depth sensor at 10 Hz
+            streams += [(L.MAVLINK_MSG_ID_SCALED_IMU, "SCALED_IMU", int(round(1e6 / self.nav.spec.imu_hz))),
+                        (getattr(L, f"MAVLINK_MSG_ID_{self.cfg.depth_message}"), self.cfg.depth_message, 100_000)]
+        for msg_id, name, every_us in streams:
             try:
-                self._command(L.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"{name} at {self.telemetry_hz:g} Hz")
+                self._command(L.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, every_us, what=f"{name} at {1e6 / every_us:g} Hz")
             except DeployError as exc:
                 # ArduSub's default POSITION stream is 3 Hz: allow three of its periods before calling it stale
                 self.telemetry_timeout_s = max(self.telemetry_timeout_s, 1.0)
@@ -516,9 +606,13 @@ class Runner:
         if gcs is not None and int(gcs) != GCS_SYSID:
             raise DeployError(f"the vehicle takes pilot input only from GCS sysid {int(gcs)}, the runner is {GCS_SYSID}: "
                               f"set MAV_GCS_SYSID (SYSID_MYGCS before 4.7) to {GCS_SYSID}")
-        self._wait("ATTITUDE and LOCAL_POSITION_NED telemetry (LOCAL_POSITION_NED needs the vehicle's position "
-                   "estimate: an EKF origin and a position source such as USBL/UGPS)",
-                   lambda: "t_position" in self.tel and "t_attitude" in self.tel)
+        if self.nav is None:
+            self._wait("ATTITUDE and LOCAL_POSITION_NED telemetry (LOCAL_POSITION_NED needs the vehicle's position "
+                       "estimate: an EKF origin and a position source such as USBL/UGPS)",
+                       lambda: "t_position" in self.tel and "t_attitude" in self.tel)
+        else:
+            self._wait(f"ATTITUDE, SCALED_IMU and a first USBL fix on {self.cfg.usbl} (the navigation filter starts "
+                       f"at it)", lambda: "t_position" in self.tel and "t_attitude" in self.tel)
         # the mode after the position estimate: ArduSub refuses ALT_HOLD (MAV_RESULT_FAILED) until its EKF has a
         # height (measured on SITL: refused a few seconds after boot); one retry per second until connect_timeout_s
         mode = MODES[self.mode_name]
@@ -575,6 +669,21 @@ class Runner:
         self._commanded = False
         self.telemetry_timeout_s = self.cfg.telemetry_timeout_s
         self.log = None
+        self.nav = self.usbl = None
+        self.mode_changes: list[dict] = []
+        self._surface_pa = None
+        self.nav_trace: list = []  # filter navigation, per flying cycle: (vehicle ms, estimate NED, σ m, autopilot NED)
+        if self.cfg.navigation == "filter":
+            from .onboard_nav import OnboardNavigation
+            from .usbl import UsblReceiver
+
+            host, _, port = self.cfg.usbl.rpartition(":")
+            try:
+                self.usbl = UsblReceiver(host, int(port))
+            except OSError as exc:
+                raise DeployError(str(exc)) from None
+            self.nav = OnboardNavigation(fix_timeout_s=self.cfg.fix_timeout_s, accel_walk=self.cfg.accel_walk)
+            self.counts.update(usbl_bad=0, nav_stale_cycles=0, nav_holds=0)
         self._connect()
         interrupted = False
         try:
@@ -596,6 +705,8 @@ class Runner:
             finally:
                 if self.log is not None:
                     self.log.close()
+                if self.usbl is not None:
+                    self.usbl.close()
                 self.mav.close()
         summary.update(counts=self.counts, warnings=self.warnings, interrupted=interrupted, armed_at_end=self.tel.get("armed"),
                        gain_in_effect=self.gain_in_effect(), expected_gain=self.expected_gain,
@@ -639,14 +750,18 @@ class Runner:
         self.trace = []  # per flying cycle: (vehicle ms, goal, NED position, Euler) as received
         leg_start = None
         tilt_max = [0.0, 0.0]
+        nav_stale_since, holding = None, False
         while not self._stop.is_set():
             self._recv_all()
             now = time.monotonic()
             if self.cfg.duration_s is not None and now - start >= self.cfg.duration_s:
                 break
             t = self.tel
-            stale = (now - t["t_position"] > self.telemetry_timeout_s or now - t["t_attitude"] > self.telemetry_timeout_s
+            # the filter's position going stale is acoustic silence (neutral, then a hold), not a lost link
+            stale = ((self.nav is None and now - t["t_position"] > self.telemetry_timeout_s)
+                     or now - t["t_attitude"] > self.telemetry_timeout_s
                      or now - t.get("t_heartbeat", -math.inf) > self.cfg.heartbeat_timeout_s)
+            nav_stale = self.nav is not None and self.nav.status(t["t_vehicle_ms"] / 1e3) != "ok"
             if self.cfg.clock == "vehicle" and not stale:
                 tv = t["t_vehicle_ms"]
                 if next_tv is None or tv < next_tv - 10 * period * 1e3:  # first cycle, or the autopilot rebooted
@@ -686,10 +801,26 @@ class Runner:
                     self.counts["disarm_sent"] += 1
                     last_disarm = now
                     flag = "stale_disarm"
+            elif nav_stale:  # no USBL fix fused for fix_timeout_s: neutral; after nav_hold_after_s, ALT_HOLD
+                stale_since = None
+                self.counts["nav_stale_cycles"] += 1
+                nav_stale_since = clock_s if nav_stale_since is None else nav_stale_since
+                axes, flag = dict(self.neutral), "nav_stale"
+                if not holding and clock_s - nav_stale_since >= self.cfg.nav_hold_after_s:
+                    holding = self._set_mode("ALT_HOLD", "navigation lost: holding depth and heading")
+                    self.counts["nav_holds"] += int(holding)
+                if holding:
+                    flag = "nav_hold"
             else:
                 stale_since = None
+                if holding:  # fixes again: back to the policy's own mode
+                    holding = not self._set_mode(self.mode_name, "navigation back: flying the policy again")
+                nav_stale_since = None
                 tilt_max = [max(tilt_max[0], abs(t["euler"][0])), max(tilt_max[1], abs(t["euler"][1]))]
                 self.trace.append((t["t_vehicle_ms"], goal_i, list(t["position"]), list(t["euler"])))
+                if self.nav is not None:
+                    self.nav_trace.append((t["t_vehicle_ms"], list(t["position"]), t.get("nav_sigma_m"),
+                                           t.get("autopilot_position")))
                 if self.episode is not None:
                     state = self.episode.state(t["position"], t["velocity"], t["euler"], t["rates"])
                     obs = self.episode.step(state)
@@ -761,6 +892,13 @@ class Runner:
                "max_roll_deg": round(math.degrees(tilt_max[0]), 2), "max_pitch_deg": round(math.degrees(tilt_max[1]), 2)}
         if self.episode is not None:
             out[self.episode.kind] = self.episode.summary()
+        if self.nav is not None:
+            ekf = self.nav.ekf
+            out["navigation"] = {"source": "filter", "usbl": self.cfg.usbl, "inputs": dict(self.nav.counts),
+                                 "usbl_received": self.usbl.received, "usbl_bad": self.usbl.bad,
+                                 "usbl_last_error": self.usbl.last_error,
+                                 "usbl_rejected": ekf.rejected["usbl"] if ekf else None,
+                                 "resets": ekf.resets if ekf else None, "mode_changes": self.mode_changes}
         out["period_ms"] = _period_stats([b - a for a, b in zip(starts, starts[1:])], period, scale=1e3)
         out["vehicle_period_ms"] = _period_stats([b - a for a, b in zip(vehicle_starts, vehicle_starts[1:])], period * 1e3)
         if compute:

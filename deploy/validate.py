@@ -49,7 +49,7 @@ import torch
 from . import DeployError
 
 __all__ = ["validation_goals", "sitl_validate", "plot_validation", "sitl_track", "plot_tracking_validation", "sitl_hydro",
-           "plot_hydro_validation", "STEP_AXES", "SitlPilot"]
+           "plot_hydro_validation", "sitl_nav", "plot_nav_validation", "STEP_AXES", "SitlPilot"]
 
 STEP_AXES = ("forward", "lateral", "throttle", "yaw")
 _RESPONSE = {"forward": ("u", 0), "lateral": ("v", 1), "throttle": ("w", 2), "yaw": ("r", 5)}  # body ν index
@@ -423,7 +423,10 @@ def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_op
     disarms. The sim flies the same episode from the bridge's true state at the flight's first decision,
     started where the runner started it (the EKF's origin is elsewhere, so its position is the truth's and its
     heading the runner's), through the same episode object (observation, measures, end test), on the true state.
-    Returns the run's facts and, per flight, ``(label, runner summary, sim episode, runner, sim max |roll|, |pitch|)``.
+    The flight is also scored on the bridge's truth: a third episode object fed the true state at each of the
+    runner's decisions (the runner's own figures come from the autopilot's estimate).
+    Returns the run's facts and, per flight, ``(label, runner summary, sim episode, runner, sim max |roll|, |pitch|,
+    truth-scored episode)``.
     """
     from .runner import Runner, RunnerConfig
     from .sitl import ArduSubSitl
@@ -469,7 +472,17 @@ def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_op
             state = model.step(state, torch.where(torch.isfinite(action), action, torch.zeros_like(action)), params)
             e = model.navigation(state)["euler"][0]
             tilt = [max(tilt[0], abs(float(e[0]))), max(tilt[1], abs(float(e[1])))]
-        out.append((label, summary, sim, runner, [round(math.degrees(v), 2) for v in tilt]))
+        # the SITL flight itself seen from the bridge's truth: the same episode object fed the true state at each
+        # of the runner's decisions (the runner's figures come from the autopilot's estimate, whose EKF errs)
+        true = make_episode()
+        true.anchor(start[0, :3].tolist(), runner.episode.anchor_yaw)
+        rows = _interp(truth, torch.tensor([tv / 1e3 for tv, *_ in runner.trace], dtype=torch.float64))
+        for row in _state_from_truth(model, rows):
+            nav = model.navigation(row[None])
+            true.step(true.state(*(nav[k][0].tolist() for k in ("position_ned", "velocity_ned", "euler", "body_rates"))))
+            if true.end is not None:
+                break
+        out.append((label, summary, sim, runner, [round(math.degrees(v), 2) for v in tilt], true))
     facts = {"policy": str(policy), "frame": frame, "mode": getattr(model, "mode", "manual"), "vehicle": vehicle}
     return facts, out
 
@@ -482,7 +495,9 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
     :mod:`deploy.pathtrack`), flown on the autopilot's ``LOCAL_POSITION_NED`` in the policy's flight mode, each
     ending as an episode ends (completion, off track, tilt, step limit); the sim flies the same anchored path
     (:func:`_sitl_episodes`). Per shape: both sides' tracking figures (completion, cross-track RMS and max,
-    heading RMS, time), their relative differences, and the largest |roll| and |pitch| on SITL and in the sim.
+    heading RMS, time), their relative differences, the SITL flight's figures on the bridge's truth
+    (``sitl_truth``: the cross-track error the vehicle really flew, not the EKF's) and the largest |roll| and
+    |pitch| on SITL and in the sim.
     """
     from .pathtrack import PathTracker
 
@@ -500,14 +515,15 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
     facts, flown = _sitl_episodes(policy, pol, man, model, flights, start_depth, sitl_options, runner_options,
                                   progress, bridge_parameters, "sitl-track")
     out = {**facts, "shapes": {}}
-    for shape, summary, sim, runner, tilt in flown:
-        s, m = summary["tracking"], sim.summary()
+    for shape, summary, sim, runner, tilt, true in flown:
+        s, m, t = summary["tracking"], sim.summary(), true.summary()
 
-        def rel(key):
+        def rel(key, s=s):
             return round(s[key] / m[key] - 1, 4) if s.get(key) is not None and m.get(key) else None
 
-        out["shapes"][shape] = {"sitl": s, "sim": m, "completion_rel_diff": rel("completion"),
+        out["shapes"][shape] = {"sitl": s, "sim": m, "sitl_truth": t, "completion_rel_diff": rel("completion"),
                                 "cross_track_rms_rel_diff": rel("cross_track_rms_m"), "time_rel_diff": rel("time_s"),
+                                "truth_cross_track_rms_rel_diff": rel("cross_track_rms_m", t),
                                 "sitl_max_roll_deg": summary["max_roll_deg"], "sitl_max_pitch_deg": summary["max_pitch_deg"],
                                 "sim_max_roll_deg": tilt[0], "sim_max_pitch_deg": tilt[1],
                                 "reference_ned": [r[:3] for r in runner.episode.reference_ned()],
@@ -544,15 +560,16 @@ def sitl_hydro(policy: Path, manoeuvres=None, rate: float | None = None, directi
     facts, flown = _sitl_episodes(policy, pol, man, model, flights, start_depth, sitl_options, runner_options,
                                   progress, bridge_parameters, "sitl-hydro")
     out = {**facts, "manoeuvres": {}}
-    for name, summary, sim, runner, _ in flown:
+    for name, summary, sim, runner, _, true in flown:
         s, m = summary["hydrobatics"], sim.summary()
 
         def diff(key):
             return round(s[key] - m[key], 4) if s.get(key) is not None and m.get(key) is not None else None
 
         out["manoeuvres"][name] = {
-            "sitl": s, "sim": m, **{f"{k}_diff": diff(k) for k in ("twist_end_deg", "tilt_end_deg", "heading_end_deg",
-                                                                  "drift_max_m", "drift_end_m", "time_done_s")},
+            "sitl": s, "sim": m, "sitl_truth": true.summary(),
+            **{f"{k}_diff": diff(k) for k in ("twist_end_deg", "tilt_end_deg", "heading_end_deg", "drift_max_m",
+                                              "drift_end_m", "time_done_s")},
             "sitl_series": runner.episode.history, "sim_series": sim.history}
     return out
 
@@ -627,5 +644,200 @@ def plot_tracking_validation(result: dict, path: Path) -> Path:
         ax.set_ylabel("down (m)")
         ax.grid(alpha=0.3)
     fig.suptitle(f"tracking on ArduSub SITL ({result['frame']}, {result['mode']})")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _wait_for_ekf(sitl, timeout_s: float = 120.0) -> None:
+    """Wait until ArduSub's EKF reports a position (``LOCAL_POSITION_NED``): its attitude has converged too.
+
+    The navigation filter rotates the IMU with the autopilot's attitude; right after boot SITL's EKF has not
+    aligned (measured: 3.8° of roll and 14° of yaw off the bridge's truth when flying 2 s after boot). A real
+    vehicle waits for its AHRS the same way before diving.
+    """
+    from pymavlink import mavutil
+
+    m = mavutil.mavlink_connection(sitl.url, source_system=255, source_component=191, dialect="ardupilotmega")
+    m.robust_parsing = True
+    try:
+        deadline = time.monotonic() + timeout_s
+        next_hb = 0.0
+        while time.monotonic() < deadline:
+            if time.monotonic() >= next_hb:
+                m.mav.heartbeat_send(6, 8, 0, 0, 0)
+                next_hb = time.monotonic() + 1.0
+            msg = m.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.2)
+            if msg is not None:
+                return
+            if not sitl.alive():
+                break
+        raise DeployError(f"ArduSub's EKF gave no position within {timeout_s:g} s: {sitl.log_tail()}")
+    finally:
+        m.close()
+
+
+def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int = 0, start_depth: float = 4.0,
+             goal_timeout_s: float = 8.0, hold_s: float = 0.0, usbl_seed: int = 0, sitl_options: dict | None = None,
+             runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
+    """Fly a 6-DOF waypoint policy on ArduSub SITL for ``minutes`` on this package's navigation filter; score it.
+
+    The bridge's truth feeds a :class:`deploy.usbl.UsblSimulator` (the sim's USBL figures: 1 Hz, σ from the slant
+    range, 0.3 s latency, dropouts, 20 m jumps) sending ``$PTSUB`` fixes over UDP to the runner, which runs
+    :class:`deploy.onboard_nav.OnboardNavigation` on ArduSub's ``SCALED_IMU``, water pressure (SITL's is
+    ``SCALED_PRESSURE``, calibrated at the known start depth) and ``ATTITUDE``, and flies the policy on its
+    estimate (``navigation="filter"``) through a seeded chain of goals (:func:`validation_goals`, each given up
+    after ``goal_timeout_s``) until ``minutes`` are up. Scored at every decision against the bridge's truth: the
+    filter's horizontal and depth error (RMS, p95, max), its stated σ, the raw USBL fixes' error, and, for
+    comparison, ArduSub's own EKF (``LOCAL_POSITION_NED``, fed SITL's simulated GPS; its origin is elsewhere, so
+    its error is taken relative to its offset at the first decision), and the error of the AHRS attitude
+    (``ATTITUDE``) the filter rotates the IMU with (``ahrs_error_deg``: mean and std of roll, pitch, yaw). Per goal the runner counts reached (on
+    its estimate), the true distance at that moment is given too.
+    """
+    from .runner import Runner, RunnerConfig
+    from .sitl import ArduSubSitl
+    from .usbl import UsblSimulator
+
+    pol, man = _load_6dof_policy(policy, "waypoint", "sitl-nav")
+    if not (math.isfinite(minutes) and 0 < minutes <= 120):
+        raise DeployError(f"minutes must be in (0, 120], got {minutes!r}")
+    frame = man.get("model_options", {}).get("frame", "vectored")
+    vehicle = bridge_parameters or man.get("model_options", {}).get("parameters", "von_benzon_2022")
+    from envs.tasks.waypoint import PRESETS
+
+    preset = PRESETS.get(man.get("preset", ""), PRESETS["report_code"])
+    goals = validation_goals(n_goals, seed, goal_radius=preset.goal_radius[1])
+    sitl_options = dict(sitl_options or {})
+    port = 27000 + 10 * int(sitl_options.get("instance", 0))
+    with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth),
+                     bridge_options={"record_hz": 50, "parameters": vehicle}, **sitl_options) as sitl:
+        bridge = sitl.bridge
+
+        def truth():
+            rows = bridge.truth
+            return (rows[-1][0], list(rows[-1][1:4])) if rows else None
+
+        if progress:
+            print("sitl-nav: waiting for ArduSub's EKF to converge (about 45 s) ...", file=sys.stderr, flush=True)
+        _wait_for_ekf(sitl)
+        with UsblSimulator(truth, ("127.0.0.1", port), seed=usbl_seed) as usbl:
+            cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, **(runner_options or {}), "connect": sitl.url,
+                                  "navigation": "filter", "usbl": f"127.0.0.1:{port}", "depth_message": "SCALED_PRESSURE",
+                                  "start_depth_m": start_depth, "goal_timeout_s": goal_timeout_s, "hold_s": hold_s,
+                                  "exit_on_arrival": False, "duration_s": 180.0 * minutes + 60.0})  # a wall cap
+            if progress:
+                print(f"sitl-nav: {minutes:g} min (SITL's clock) on the navigation filter ...", file=sys.stderr, flush=True)
+            runner = Runner(policy, goals, cfg)
+
+            def stop_when_flown():  # minutes on SITL's clock (lockstep SITL can run slower than the wall)
+                while not done.is_set():
+                    tr = getattr(runner, "nav_trace", None)  # set once run() starts
+                    if tr and tr[-1][0] - tr[0][0] >= 60e3 * minutes:
+                        runner.stop()
+                        return
+                    time.sleep(0.05)
+
+            import threading
+
+            done = threading.Event()
+            watcher = threading.Thread(target=stop_when_flown, daemon=True)
+            watcher.start()
+            try:
+                summary = runner.run()
+            finally:
+                done.set()
+            fixes = list(usbl.sent)
+        truth_rows = torch.tensor(bridge.truth, dtype=torch.float64)
+    if not runner.nav_trace:
+        raise DeployError(f"the flight did not start: {summary.get('warnings')} | {sitl.log_tail()}")
+    tv = torch.tensor([r[0] / 1e3 for r in runner.nav_trace], dtype=torch.float64)
+    true = _interp(truth_rows, tv)[:, :3]
+    est = torch.tensor([r[1] for r in runner.nav_trace], dtype=torch.float64)
+    err = est - true
+    horiz, depth = err[:, :2].norm(dim=-1), err[:, 2].abs()
+    sigma = torch.tensor([r[2] for r in runner.nav_trace if r[2] is not None], dtype=torch.float64)
+    ap = [(i, r[3]) for i, r in enumerate(runner.nav_trace) if r[3] is not None]
+
+    def stats(v):
+        return {"rms": round(float(v.square().mean().sqrt()), 4), "p95": round(float(v.quantile(0.95)), 4),
+                "max": round(float(v.max()), 4)} if len(v) else None
+
+    out = {"policy": str(policy), "frame": frame, "vehicle": vehicle, "minutes": minutes,
+           "flown_s": round(float(tv[-1] - tv[0]), 1), "decisions": len(tv), "filter_horizontal_m": stats(horiz),
+           "filter_depth_m": stats(depth), "filter_sigma_m": {"mean": round(float(sigma.mean()), 4)} if len(sigma) else None,
+           # the fraction inside the filter's own 95 % circle (2.45 σ per axis: a 2-D Gaussian's 95 % radius)
+           "within_95pct_circle": round(float((horiz <= 2.4477 * sigma).double().mean()), 4)
+           if len(sigma) == len(horiz) else None}
+    # the AHRS the filter rotates the IMU with (ATTITUDE, at the same decisions) against the bridge's truth
+    rows_at = _interp(truth_rows, torch.tensor([r[0] / 1e3 for r in runner.trace], dtype=torch.float64))
+    att_err = torch.tensor([r[3] for r in runner.trace], dtype=torch.float64) - rows_at[:, 3:6]
+    att_err = torch.remainder(att_err + math.pi, 2 * math.pi) - math.pi
+    out["ahrs_error_deg"] = {name: {"mean": round(math.degrees(float(att_err[:, k].mean())), 2),
+                                    "std": round(math.degrees(float(att_err[:, k].std())), 2)}
+                             for k, name in enumerate(("roll", "pitch", "yaw"))}
+    if ap:
+        idx = torch.tensor([i for i, _ in ap])
+        a = torch.tensor([p for _, p in ap], dtype=torch.float64)
+        a_err = (a - a[0]) - (true[idx] - true[idx[0]])
+        out["autopilot_ekf_horizontal_m"] = stats(a_err[:, :2].norm(dim=-1))
+    if fixes:
+        fx = torch.tensor([f[2] for f in fixes], dtype=torch.float64)
+        ft = _interp(truth_rows, torch.tensor([f[1] for f in fixes], dtype=torch.float64))[:, :3]
+        jumps = torch.tensor([f[4] for f in fixes])
+        ferr = (fx - ft)[:, :2].norm(dim=-1)
+        out["usbl"] = {"fixes_sent": len(fixes), "jumps": int(jumps.sum()), "horizontal_m": stats(ferr),
+                       "horizontal_m_without_jumps": stats(ferr[~jumps])}
+    reached = summary.get("goals_reached", [])
+    true_at = []
+    for r in reached:
+        t_reach = tv[0] + r["t_vehicle_s"]
+        pos = _interp(truth_rows, t_reach.reshape(1))[0, :3]
+        g = torch.tensor(summary["goals_ned"][r["goal"]][:3], dtype=torch.float64)
+        # the goal is in the filter's (the USBL's) frame, the truth's frame: the true distance at that moment
+        true_at.append(round(float((pos - g).norm()), 4))
+    out.update(goals_reached=len(reached), goals_given_up=sum(not leg["reached"] for leg in runner.legs), true_distance_at_reached_m=true_at,
+               navigation=summary.get("navigation"), counts=summary.get("counts"), warnings=summary.get("warnings"),
+               trace={"t": tv.tolist(), "estimate": est.tolist(), "truth": true.tolist(),
+                      "sigma": [r[2] for r in runner.nav_trace]})
+    return out
+
+
+def plot_nav_validation(result: dict, path: Path) -> Path:
+    """The filter's estimate against the bridge's truth: top view, the horizontal error with its σ, depth."""
+    from policies.plots import save_figure  # first: it selects the Agg backend
+
+    import matplotlib.pyplot as plt
+
+    tr = result["trace"]
+    t = torch.tensor(tr["t"])
+    t = t - t[0]
+    est, true = torch.tensor(tr["estimate"]), torch.tensor(tr["truth"])
+    fig, axes = plt.subplots(1, 3, figsize=(15.0, 4.6))
+    ax = axes[0]
+    ax.plot(true[:, 1], true[:, 0], "k", lw=1.0, label="truth (bridge)")
+    ax.plot(est[:, 1], est[:, 0], "C0", lw=0.8, alpha=0.8, label="filter (IMU + depth + USBL)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    ax.plot(t, (est - true)[:, :2].norm(dim=-1), "C0", lw=0.8, label="horizontal error")
+    sig = [s if s is not None else float("nan") for s in tr["sigma"]]
+    ax.plot(t, torch.tensor(sig) * math.sqrt(2), "C3:", lw=1.0, label="stated σ (horizontal)")
+    h = result["filter_horizontal_m"]
+    ax.set_title(f"horizontal error: RMS {h['rms']:.2f} m, p95 {h['p95']:.2f} m, max {h['max']:.2f} m", fontsize=9)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("m")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axes[2]
+    ax.plot(t, true[:, 2], "k", lw=1.0, label="truth")
+    ax.plot(t, est[:, 2], "C0", lw=0.8, label="filter")
+    ax.invert_yaxis()
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("depth (m)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"navigation filter on ArduSub SITL ({result['frame']}, {result['flown_s']:.0f} s)")
     fig.tight_layout()
     return save_figure(fig, path)

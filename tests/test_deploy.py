@@ -497,3 +497,78 @@ def test_goals_are_offsets_from_the_start_with_hold_and_timeout(exported, tmp_pa
     origin = next(e for e in events if e["flag"] == "origin")
     assert [float(v) for v in origin["detail"].split()] == pytest.approx(list(start), abs=1e-3)
     assert meta["goals_relative_to_start"] and meta["goals_ned"][0] == list(GOAL)
+
+
+# ------------------------------------------------------------------ navigation filter on the vehicle (USBL over UDP)
+def test_usbl_sentences_round_trip_and_bad_ones_are_counted_not_raised():
+    from deploy.usbl import UsblReceiver, decode_fix, encode_fix
+
+    line = encode_fix(12.5, [1.25, -3.5, 4.0], 0.62)
+    assert line.startswith(b"$PTSUB,12.500,1.250,-3.500,4.000,0.620*") and line.endswith(b"\r\n")
+    assert decode_fix(line) == (12.5, [1.25, -3.5, 4.0], 0.62)
+    for bad, match in ((line.replace(b"1.250", b"1.350"), "checksum"), (b"$GPGGA,1,2*00", "checksum|PTSUB"),
+                       (b"hello", "not an NMEA"), (b"\xff\xfe", "ASCII")):
+        with pytest.raises(ValueError, match=match):
+            decode_fix(bad)
+    with pytest.raises(ValueError, match="sigma > 0"):
+        encode_fix(1.0, [0, 0, math.nan], 0.5)
+    rx = UsblReceiver()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for data in (b"garbage", line, b"$PTSUB,1,2,3,4,-1*" + b"00", line):
+        tx.sendto(data, ("127.0.0.1", rx.port))
+    time.sleep(0.05)
+    fixes = rx.poll()
+    assert len(fixes) == 2 and rx.bad == 2 and rx.received == 2 and rx.last_error
+    tx.close()
+    rx.close()
+
+
+def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(exported, tmp_path):
+    """navigation=filter: the filter (IMU, depth, heading from the vehicle; USBL fixes over UDP from its truth)
+    gives the position; the goal is reached on it. Acoustic silence: neutral after fix_timeout_s, ALT_HOLD after
+    nav_hold_after_s more, the policy's mode (MANUAL) again once fixes are fused; nothing crashes."""
+    from deploy.usbl import UsblSimulator
+
+    _, out, _ = exported
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}, start_position_ned=(0, 0, 3)) as vehicle:
+        truth = lambda: (vehicle.now(), vehicle.navigation()["position_ned"])  # noqa: E731
+        rx_port = _free_udp_port()
+        with UsblSimulator(truth, ("127.0.0.1", rx_port), seed=1) as usbl:
+            runner = _runner(out, vehicle, tmp_path, navigation="filter", usbl=f"127.0.0.1:{rx_port}",
+                             exit_on_arrival=False, duration_s=14, fix_timeout_s=1.5, nav_hold_after_s=0.5)
+            th, result = _in_thread(runner)
+            _wait(lambda: runner.reached, 10, "the goal reached on the filter's estimate")
+            t_silent = vehicle.now()
+            usbl.silent.set()
+            _wait(lambda: any(c["mode"] == "ALT_HOLD" for c in runner.mode_changes), 6, "the hold in ALT_HOLD")
+            assert vehicle.mode == 2  # ALT_HOLD
+            time.sleep(0.5)
+            t_clear = vehicle.now()
+            usbl.silent.clear()
+            _wait(lambda: len(runner.mode_changes) >= 2, 6, "the policy's mode again")
+            th.join(timeout=20)
+    assert [c["mode"] for c in runner.mode_changes] == ["ALT_HOLD", "MANUAL"]
+    nav = result["navigation"]
+    assert nav["source"] == "filter" and nav["inputs"]["imu"] > 100 and nav["inputs"]["usbl_fused"] >= 3, nav
+    assert result["counts"]["nav_stale_cycles"] >= 5 and result["counts"]["nav_holds"] == 1
+    # neutral from fix_timeout_s after the last fix (nav_hold_after_s before the hold), through the hold, until fixes
+    # came back
+    t_hold = runner.mode_changes[0]["t_vehicle_s"]  # the vehicle's clock, as its commands' times
+    assert t_hold - t_silent <= 1.5 + 1.0 + 0.3 + 0.5 + 0.3  # timeout + a fix period + latency + hold delay + slack
+    quiet = [c for c in vehicle.commands if c.accepted and t_hold - 0.35 < c.t < t_clear]
+    assert len(quiet) >= 5 and all(_neutral_axes(c.axes) for c in quiet)
+    assert runner.nav_trace and all(r[2] is not None for r in runner.nav_trace)
+    with pytest.raises(DeployError, match="navigation must be"):
+        RunnerConfig(navigation="gps").validate()
+    with pytest.raises(DeployError, match="usbl must be HOST:PORT"):
+        RunnerConfig(navigation="filter", usbl="27000").validate()
+    with pytest.raises(DeployError, match="depth_message"):
+        RunnerConfig(depth_message="VFR_HUD").validate()
+
+
+def _free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port

@@ -435,6 +435,55 @@ def sitl_hydro_cmd(
     print(json.dumps(brief, indent=2))
 
 
+def sitl_nav_cmd(
+    policy: tyro.conf.Positional[Path],
+    minutes: float = 5.0,
+    seed: int = 0,
+    usbl_seed: int = 0,
+    start_depth: float = 4.0,
+    goal_timeout_s: float = 8.0,
+    accel_walk: float = 0.05,
+    sitl: Optional[Path] = None,
+    instance: int = 0,
+    speedup: float = 1.0,
+    bridge_parameters: Optional[str] = None,
+    plot: Optional[Path] = None,
+    json_out: Optional[Path] = None,
+) -> None:
+    """Fly a 6-DOF waypoint policy on ArduSub SITL on this package's navigation filter (IMU, depth, USBL over UDP).
+
+    Run inside a network namespace (netns-run), as the other sitl-* commands. Prints JSON: the filter's error
+    against the bridge's truth, the raw USBL fixes' and the autopilot EKF's for comparison, the goals reached.
+
+    Args:
+        policy: an exported waypoint policy (.pt) trained on bluerov2_6dof.
+        minutes: how long to fly on the filter, on SITL's clock (after the EKF's ~45 s alignment).
+        seed: the goal chain's seed.
+        usbl_seed: the simulated USBL's noise seed.
+        start_depth: the bridge's start depth (m, down +); the depth sensor is calibrated at it.
+        goal_timeout_s: give up a goal not reached within this long and fly to the next.
+        accel_walk: the filter's acceleration random-walk density (m/s²/√Hz; the runner's --accel-walk).
+        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL).
+        instance: SITL instance (-I): MAVLink TCP 5760+10*i, physics UDP 9002+10*i, USBL UDP 27000+10*i.
+        speedup: SITL --speedup (lockstep: the bridge's speed caps it).
+        bridge_parameters: the SITL vehicle's physics (a parameter set or file; default: the policy's own model's).
+        plot: write the estimate-vs-truth plot here (default: beside the policy, <name>.sitl-nav.png).
+        json_out: also write the full result (the per-decision trace included) to this file.
+    """
+    import torch
+
+    from deploy.validate import plot_nav_validation, sitl_nav
+
+    torch.set_num_threads(1)
+    result = sitl_nav(policy, minutes=minutes, seed=seed, usbl_seed=usbl_seed, start_depth=start_depth,
+                      goal_timeout_s=goal_timeout_s, sitl_options={"binary": sitl, "instance": instance, "speedup": speedup},
+                      runner_options={"accel_walk": accel_walk}, bridge_parameters=bridge_parameters)
+    png = plot_nav_validation(result, plot or Path(policy).with_suffix(".sitl-nav.png"))
+    if json_out is not None:
+        json_out.write_text(json.dumps(result))
+    print(json.dumps({**{k: v for k, v in result.items() if k != "trace"}, "plot": str(png)}, indent=2))
+
+
 def sitl_track_cmd(
     policy: tyro.conf.Positional[Path],
     shapes: Optional[str] = None,
@@ -810,6 +859,7 @@ def main(argv: list[str] | None = None) -> None:
         "sitl-validate": sitl_validate_cmd,
         "sitl-track": sitl_track_cmd,
         "sitl-hydro": sitl_hydro_cmd,
+        "sitl-nav": sitl_nav_cmd,
         "sitl-modes": sitl_modes_cmd,
         "sitl-dive": sitl_dive_cmd,
         "fit": fit_cmd,
