@@ -59,7 +59,10 @@ class ManoeuvreFlight:
         manoeuvre = manoeuvre or spec["manoeuvres"][0]
         if manoeuvre not in MANOEUVRES:
             raise DeployError(f"unknown manoeuvre {manoeuvre!r}; manoeuvres: {sorted(MANOEUVRES)}")
-        lo, hi = (float(v) for v in spec["rate_range"])
+        try:
+            lo, hi = (float(v) for v in spec["rate_range"])
+        except (KeyError, TypeError, ValueError):
+            raise DeployError(f"the manifest's hydrobatics block has no valid rate_range: {spec.get('rate_range')!r}") from None
         rate = 0.5 * (lo + hi) if rate is None else rate
         if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
             raise DeployError(f"the manoeuvre's peak rate must be a positive number of rad/s, got {rate!r}")

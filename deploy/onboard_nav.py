@@ -8,8 +8,8 @@
   into the level heading frame the filter predicts in (it takes roll and pitch from the AHRS), and the
   yaw-rate input is the Euler rate ``ψ̇ = (q sin φ + r cos φ)/cos θ``;
 * depth (m, down +) from the depth sensor's ``SCALED_PRESSURE*`` message, as ArduSub computes it:
-  ``(p − p_surface)/(ρ g)`` with ``p_surface`` the pressure at boot plus the start depth's column
-  (``surface_pressure_pa``), ρ from ``water_density``;
+  ``(p − p_surface)/(ρ g)`` with ``p_surface`` given (``surface_pressure_pa``) or calibrated at the first
+  reading from a known start depth ``d₀``: ``p_first − ρ g d₀`` (``start_depth_m``), ρ from ``water_density``;
 * heading: ``ATTITUDE.yaw`` (the AHRS/compass), σ from the sensor figures;
 * USBL fixes (:mod:`deploy.usbl`), fused at their measurement time (the filter's delay buffer replays
   the IMU since then), gated by χ², with the filter's re-initialisation after repeated rejections.
@@ -21,10 +21,12 @@ gravity, the fixes were gated out and the filter re-initialised 8 times in 47 s;
 alignment the errors are 0.1° and 1° (``torchsub sitl-nav``, README).
 
 The estimate is in the USBL's frame (its transceiver's origin), the frame a topside positioning system
-gives. The filter starts at the first accepted fix (σ from the fix, at rest, heading from the AHRS).
-Until then, and when no fix has been fused for ``fix_timeout_s`` (acoustic silence), :meth:`status`
-says so: the runner then flies neutral and, after ``hold_after_s``, holds depth (module
-:mod:`deploy.runner`).
+gives. The filter starts at a fix that the next one confirms (within 3 σ plus 1 m/s of motion: a 20 m jump
+is never the start), at rest, heading from the AHRS. A fix stamped more than 1 s ahead of the vehicle's
+clock or older than the filter's 2 s history is dropped (counted). :meth:`status` is ``"stale"`` when
+no fix has been fused for ``fix_timeout_s`` (acoustic silence) or no IMU sample has come for 0.5 s;
+the runner then flies neutral and, after ``nav_hold_after_s``, holds depth (:mod:`deploy.runner`). The
+vehicle's clock going back by more than 1 s (an autopilot reboot) restarts the filter.
 """
 
 from __future__ import annotations
@@ -62,8 +64,9 @@ class OnboardNavigation:
         self.t_imu: float | None = None
         self.t_fix: float | None = None  # vehicle time (s) of the last fused fix's arrival
         self.pending_depth: float | None = None
+        self._candidate: tuple[float, list, float] | None = None  # (t_meas, fix, σ) awaiting confirmation
         self.counts = {"imu": 0, "depth": 0, "heading": 0, "usbl": 0, "usbl_fused": 0, "usbl_early": 0,
-                       "nonfinite": 0}
+                       "usbl_untimely": 0, "nonfinite": 0, "restarts": 0}
 
     # ------------------------------------------------------------------ inputs
     def on_attitude(self, t_s: float, roll: float, pitch: float, yaw: float) -> None:
@@ -82,7 +85,11 @@ class OnboardNavigation:
             self.counts["nonfinite"] += 1
             return
         self.counts["imu"] += 1
+        if self.t_imu is not None and t_s < self.t_imu - 1.0:  # the clock went back: an autopilot reboot
+            self.ekf, self.t_fix, self._candidate = None, None, None
+            self.counts["restarts"] += 1
         if self.attitude is None:
+            self.t_imu = float(t_s)
             return
         phi, theta, _ = self.attitude
         cp, sp, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
@@ -110,10 +117,17 @@ class OnboardNavigation:
         from perception.estimation import NavigationEKF
 
         self.counts["usbl"] += 1
+        if not (math.isfinite(t_now) and t_now - 2.0 <= t_meas <= t_now + 1.0):
+            self.counts["usbl_untimely"] += 1  # stamped on another clock, or too late for the delay buffer
+            return False
         if self.ekf is None:
             if self.attitude is None or self.t_imu is None:
                 self.counts["usbl_early"] += 1
                 return False
+            c = self._candidate
+            self._candidate = (float(t_meas), list(fix), float(sigma))
+            if c is None or math.dist(c[1], fix) > 3.0 * math.hypot(c[2], sigma) + 1.0 * abs(t_meas - c[0]):
+                return False  # the first fix, or one the next does not confirm: wait for a pair that agrees
             x0 = [*fix, 0.0, 0.0, 0.0, self.attitude[2]]
             P0 = np.diag([sigma**2, sigma**2, sigma**2, 0.05, 0.05, 0.05, self.spec.heading_sigma**2])
             self.ekf = NavigationEKF(self.spec, x0=x0, P0=P0, accel_walk=self.accel_walk)
@@ -133,7 +147,7 @@ class OnboardNavigation:
         """``"none"`` (no fix yet), ``"stale"`` (no fused fix for ``fix_timeout_s``) or ``"ok"``."""
         if self.ekf is None:
             return "none"
-        if self.t_fix is None or t_now - self.t_fix > self.fix_timeout_s:
+        if self.t_fix is None or t_now - self.t_fix > self.fix_timeout_s or t_now - self.ekf.t > 0.5:
             return "stale"
         return "ok"
 

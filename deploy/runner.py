@@ -313,6 +313,11 @@ class Runner:
         elif self.task == "hydrobatics":
             from .manoeuvre import ManoeuvreFlight
 
+            if self.cfg.navigation == "filter":
+                raise DeployError("a hydrobatics policy cannot fly on the navigation filter: it takes roll, pitch and "
+                                  "heading from ATTITUDE's Euler angles and holds the vehicle near level (use "
+                                  "--navigation autopilot)")
+
             if goals:
                 raise DeployError("a hydrobatics policy flies a manoeuvre where it starts (--manoeuvre NAME), not goals")
             self.episode = ManoeuvreFlight(self.model, man, self.cfg.manoeuvre, self.cfg.manoeuvre_rate,
@@ -549,7 +554,9 @@ class Runner:
         try:
             self._command(L.MAV_CMD_DO_SET_MODE, L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[name], what=f"mode {name}")
         except DeployError as exc:
-            self._warn(f"{why}: {exc}")
+            text = f"{why}: {exc}"
+            if text not in self.warnings:  # retried once a second: one warning
+                self._warn(text)
             return False
         if self.log is not None:
             self.log.event(time.monotonic() - self.t0, "mode", f"{name}: {why}")
@@ -684,7 +691,12 @@ class Runner:
                 raise DeployError(str(exc)) from None
             self.nav = OnboardNavigation(fix_timeout_s=self.cfg.fix_timeout_s, accel_walk=self.cfg.accel_walk)
             self.counts.update(usbl_bad=0, nav_stale_cycles=0, nav_holds=0)
-        self._connect()
+        try:
+            self._connect()
+        except DeployError:
+            if self.usbl is not None:
+                self.usbl.close()
+            raise
         interrupted = False
         try:
             if self.cfg.log:
@@ -750,7 +762,7 @@ class Runner:
         self.trace = []  # per flying cycle: (vehicle ms, goal, NED position, Euler) as received
         leg_start = None
         tilt_max = [0.0, 0.0]
-        nav_stale_since, holding = None, False
+        nav_stale_since, holding, last_mode_try = None, False, -math.inf
         while not self._stop.is_set():
             self._recv_all()
             now = time.monotonic()
@@ -801,21 +813,35 @@ class Runner:
                     self.counts["disarm_sent"] += 1
                     last_disarm = now
                     flag = "stale_disarm"
-            elif nav_stale:  # no USBL fix fused for fix_timeout_s: neutral; after nav_hold_after_s, ALT_HOLD
+            elif nav_stale or holding:
+                # no USBL fix fused for fix_timeout_s: neutral; after nav_hold_after_s, ALT_HOLD (the autopilot
+                # holds depth and heading); fixes again: neutral until the policy's own mode is back (a refused
+                # switch is retried once a second, never flown through)
                 stale_since = None
-                self.counts["nav_stale_cycles"] += 1
-                nav_stale_since = clock_s if nav_stale_since is None else nav_stale_since
                 axes, flag = dict(self.neutral), "nav_stale"
-                if not holding and clock_s - nav_stale_since >= self.cfg.nav_hold_after_s:
-                    holding = self._set_mode("ALT_HOLD", "navigation lost: holding depth and heading")
-                    self.counts["nav_holds"] += int(holding)
+                want = None
+                if nav_stale:
+                    self.counts["nav_stale_cycles"] += 1
+                    nav_stale_since = clock_s if nav_stale_since is None else nav_stale_since
+                    if not holding and clock_s - nav_stale_since >= self.cfg.nav_hold_after_s:
+                        want = "ALT_HOLD"
+                else:
+                    want = self.mode_name
+                if want is not None and clock_s - last_mode_try >= 1.0:
+                    last_mode_try = clock_s
+                    why = ("navigation lost: holding depth and heading" if want == "ALT_HOLD"
+                           else "navigation back: flying the policy again")
+                    if self._set_mode(want, why):
+                        holding = want == "ALT_HOLD"
+                        self.counts["nav_holds"] += int(holding)
                 if holding:
                     flag = "nav_hold"
+                if not nav_stale and not holding:
+                    nav_stale_since = None
+                if self.episode is not None and nav_stale:  # a path or manoeuvre does not wait for its navigation
+                    self.episode.end, done = "nav_lost", True
             else:
                 stale_since = None
-                if holding:  # fixes again: back to the policy's own mode
-                    holding = not self._set_mode(self.mode_name, "navigation back: flying the policy again")
-                nav_stale_since = None
                 tilt_max = [max(tilt_max[0], abs(t["euler"][0])), max(tilt_max[1], abs(t["euler"][1]))]
                 self.trace.append((t["t_vehicle_ms"], goal_i, list(t["position"]), list(t["euler"])))
                 if self.nav is not None:

@@ -17,7 +17,9 @@ the characters between ``$`` and ``*``, two hex digits). The fix arrives ``laten
 ``topside_depth`` down, 0.3 s latency, 10 % dropouts, 2 % jumps of 20 m): the same sensor model the
 sim's filtered navigation uses. :class:`UsblReceiver` listens on a UDP port and returns the fixes that
 parse; a malformed datagram (bad checksum, wrong field count, a non-finite or non-positive σ) is counted
-in :attr:`UsblReceiver.bad`, with the last reason, never raised: a noisy link must not stop the loop.
+in :attr:`UsblReceiver.bad`, with the last reason, never raised: a noisy link must not stop the loop; so is one
+with σ outside (0, 100] m or a coordinate beyond 10 km. The checksum guards against corruption, not against
+another sender: listen on the tether's own interface.
 The text format and its checksum are written here: NMEA's checksum is one line of XOR, and a parser
 package (pynmea2) knows no proprietary sentence's fields.
 """
@@ -71,8 +73,10 @@ def decode_fix(data: bytes) -> tuple[float, list[float], float]:
         t, n, e, d, sigma = (float(v) for v in fields[1:])
     except ValueError:
         raise ValueError(f"non-numeric field in {body!r}") from None
-    if not all(math.isfinite(v) for v in (t, n, e, d, sigma)) or not sigma > 0:
-        raise ValueError(f"non-finite value or sigma <= 0 in {body!r}")
+    if not all(math.isfinite(v) for v in (t, n, e, d, sigma)) or not 0 < sigma <= 100.0:
+        raise ValueError(f"non-finite value, or sigma outside (0, 100] m, in {body!r}")
+    if max(abs(n), abs(e), abs(d)) > 1e4:
+        raise ValueError(f"a coordinate beyond 10 km of the transceiver in {body!r}")
     return t, [n, e, d], sigma
 
 

@@ -457,6 +457,8 @@ def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_op
     out = []
     for (label, runner, summary), (_, _, make_episode) in zip(flown, flights):
         sim = make_episode()
+        if not runner.trace:
+            raise DeployError(f"the {label} flight made no decision on fresh telemetry: {summary.get('warnings')}")
         start = _interp(truth, torch.tensor([runner.trace[0][0] / 1e3], dtype=torch.float64))
         sim.anchor(start[0, :3].tolist(), runner.episode.anchor_yaw)
         state = _state_from_truth(model, start)
@@ -596,9 +598,10 @@ def plot_hydro_validation(result: dict, path: Path) -> Path:
         if len(h):
             axes[0, c].plot(h[:, 0], torch.rad2deg(r["sitl"]["direction"] * h[:, 6]), "C3:", lw=1.0, label="reference")
         s, m = r["sitl"], r["sim"]
+        deg = (lambda v: "none" if v is None else f"{v:.1f}°")
         axes[0, c].set_title(f"{name} at {s['peak_rate_rad_s']:g} rad/s: SITL {s['end']}"
-                             f"{' (success)' if s['success'] else ''}\ntwist {s['twist_end_deg']:.1f}° / sim "
-                             f"{m['twist_end_deg']:.1f}°", fontsize=9)
+                             f"{' (success)' if s['success'] else ''}\ntwist {deg(s['twist_end_deg'])} / sim "
+                             f"{deg(m['twist_end_deg'])}", fontsize=9)
         axes[0, c].set_ylabel("rotation about the axis (deg)")
         axes[1, c].set_ylabel("tilt from level (deg)")
         axes[2, c].set_ylabel("drift from the start (cm)")
@@ -723,7 +726,8 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
             cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, **(runner_options or {}), "connect": sitl.url,
                                   "navigation": "filter", "usbl": f"127.0.0.1:{port}", "depth_message": "SCALED_PRESSURE",
                                   "start_depth_m": start_depth, "goal_timeout_s": goal_timeout_s, "hold_s": hold_s,
-                                  "exit_on_arrival": False, "duration_s": 180.0 * minutes + 60.0})  # a wall cap
+                                  "exit_on_arrival": False, "duration_s": 180.0 * minutes + 60.0,  # a wall cap
+                                  "clock": "vehicle"})
             if progress:
                 print(f"sitl-nav: {minutes:g} min (SITL's clock) on the navigation filter ...", file=sys.stderr, flush=True)
             runner = Runner(policy, goals, cfg)

@@ -165,6 +165,8 @@ def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
     torch.jit.save(pol, str(path), _extra_files={"manifest.json": json.dumps({**manifest, "task": "hydrobatics"})})
     with pytest.raises(DeployError, match="no 'hydrobatics' block"):
         Runner(path, [], RunnerConfig())
+    with pytest.raises(DeployError, match="cannot fly on the navigation filter"):
+        Runner(path, [], RunnerConfig(navigation="filter"))
     path = tmp_path / "tracking.pt"  # a tracking manifest without its reference
     torch.jit.save(pol, str(path), _extra_files={"manifest.json": json.dumps({**manifest, "task": "tracking"})})
     with pytest.raises(DeployError, match="no 'tracking' block"):
@@ -533,11 +535,14 @@ def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(ex
     with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}, start_position_ned=(0, 0, 3)) as vehicle:
         truth = lambda: (vehicle.now(), vehicle.navigation()["position_ned"])  # noqa: E731
         rx_port = _free_udp_port()
-        with UsblSimulator(truth, ("127.0.0.1", rx_port), seed=1) as usbl:
+        from perception.estimation import SensorSpec
+
+        steady = SensorSpec(usbl_dropout=0.0, usbl_outlier=0.0)  # only the silence below interrupts the fixes
+        with UsblSimulator(truth, ("127.0.0.1", rx_port), spec=steady, seed=1) as usbl:
             runner = _runner(out, vehicle, tmp_path, navigation="filter", usbl=f"127.0.0.1:{rx_port}",
                              exit_on_arrival=False, duration_s=14, fix_timeout_s=1.5, nav_hold_after_s=0.5)
             th, result = _in_thread(runner)
-            _wait(lambda: runner.reached, 10, "the goal reached on the filter's estimate")
+            _wait(lambda: runner.reached, 12, "the goal reached on the filter's estimate")
             t_silent = vehicle.now()
             usbl.silent.set()
             _wait(lambda: any(c["mode"] == "ALT_HOLD" for c in runner.mode_changes), 6, "the hold in ALT_HOLD")
@@ -547,7 +552,7 @@ def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(ex
             usbl.silent.clear()
             _wait(lambda: len(runner.mode_changes) >= 2, 6, "the policy's mode again")
             th.join(timeout=20)
-    assert [c["mode"] for c in runner.mode_changes] == ["ALT_HOLD", "MANUAL"]
+    assert [c["mode"] for c in runner.mode_changes] == ["ALT_HOLD", "MANUAL"], (runner.mode_changes, t_silent, t_clear)
     nav = result["navigation"]
     assert nav["source"] == "filter" and nav["inputs"]["imu"] > 100 and nav["inputs"]["usbl_fused"] >= 3, nav
     assert result["counts"]["nav_stale_cycles"] >= 5 and result["counts"]["nav_holds"] == 1
@@ -572,3 +577,37 @@ def _free_udp_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def test_onboard_navigation_starts_on_agreeing_fixes_and_goes_stale_without_imu_or_fixes():
+    """A 20 m jump is never the filter's start; fixes on another clock are dropped; no IMU for 0.5 s, no fix for
+    fix_timeout_s, or the clock going back (a reboot) each leave no usable estimate."""
+    from deploy.onboard_nav import OnboardNavigation
+
+    nav = OnboardNavigation(fix_timeout_s=2.0)
+    t = 0.0
+
+    def rest(until):
+        nonlocal t
+        while t < until - 1e-9:
+            t = round(t + 0.02, 6)
+            nav.on_attitude(t, 0.0, 0.0, 0.5)
+            nav.on_imu(t, [0.0, 0.0, -9.80665], [0.0, 0.0, 0.0])
+
+    rest(1.0)
+    assert not nav.on_usbl(t, t - 0.3, [20.0, 0.0, 3.0], 0.5) and nav.status(t) == "none"  # a jump: a candidate only
+    rest(2.0)
+    assert not nav.on_usbl(t, t - 0.3, [0.1, -0.1, 3.0], 0.5)  # disagrees with the jump: the new candidate
+    rest(3.0)
+    assert nav.on_usbl(t, t - 0.3, [-0.1, 0.1, 3.0], 0.5) and nav.status(t) == "ok"  # confirmed: started here
+    assert math.dist(nav.estimate()["position_ned"], [-0.1, 0.1, 3.0]) < 0.05 and abs(nav.estimate()["yaw"] - 0.5) < 0.01
+    assert not nav.on_usbl(t, t + 5.0, [0.0, 0.0, 3.0], 0.5) and nav.counts["usbl_untimely"] == 1  # another clock
+    assert nav.status(t + 0.6) == "stale"  # no IMU sample for 0.6 s
+    rest(5.5)
+    assert nav.status(t) == "stale"  # no fix for more than 2 s
+    nav.on_usbl(t, t - 0.3, [0.0, 0.0, 3.0], 0.5)
+    assert nav.status(t) == "ok"
+    nav.on_imu(1.0, [0.0, 0.0, -9.80665], [0.0, 0.0, 0.0])  # the autopilot rebooted
+    assert nav.status(1.0) == "none" and nav.counts["restarts"] == 1
+    with pytest.raises(ValueError, match="accel_walk"):
+        OnboardNavigation(accel_walk=0.0)
