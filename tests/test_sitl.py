@@ -388,7 +388,7 @@ def test_a_hydrobatics_policy_barrel_rolls_on_the_firmware_as_in_the_sim(tmp_pat
 def test_the_navigation_filter_flies_on_the_firmware_within_its_usbl_error(tmp_path):
     """A Heavy ALT_HOLD waypoint policy (1 M frames, about 40 s) flown for 40 s of SITL time on the runner's
     navigation filter (ArduSub's IMU, pressure and attitude, USBL fixes over UDP from the bridge's truth): the
-    filter stays within its USBL's error (measured over 5 min: 0.68 m RMS against the raw fixes' 0.82 m without
+    filter stays within its USBL's error (measured over 5 min: 0.66 m RMS against the raw fixes' 0.82 m without
     their jumps), rejects the jumps, never re-initialises, and the goals are reached on its estimate."""
     from deploy.export import export_run
     from deploy.validate import plot_nav_validation, sitl_nav
