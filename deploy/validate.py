@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -739,8 +740,6 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
                         runner.stop()
                         return
                     time.sleep(0.05)
-
-            import threading
 
             done = threading.Event()
             watcher = threading.Thread(target=stop_when_flown, daemon=True)
