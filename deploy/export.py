@@ -197,7 +197,7 @@ def export_run(run_dir: Path, out: Path, onnx: bool = True, check_samples: int =
         "action_mode": getattr(model, "action_mode", "pilot"),
         "preset": cfg.env.preset, "offset_frame": offset_frame,
         "success_distance_m": success[0], "success_heading_rad": success[1],
-        **({task: env.spec()} if task in ("tracking", "hydrobatics") else {}),
+        task: env.spec(),
         "vertical": model.vertical, "heave_sign": model.heave_sign,
         "observation": {"size": len(names), "names": names, "units": [_unit(n) for n in names],
                         "raw": True, "note": "unnormalised, as the env emits it (normalisation is inside the policy)"},

@@ -129,6 +129,9 @@ class RunnerConfig:
     """stay at each goal this long (s, on the loop's clock) before advancing"""
     goal_timeout_s: float | None = None
     """give up a goal not reached after this long (s, on the loop's clock) and go on to the next; default never"""
+    fixed_legs: bool = False
+    """fly each goal for exactly ``goal_timeout_s``, then the next, never judging arrival on the position source:
+    the sim's episode, for a validator that scores the legs on the truth (``torchsub sitl-nav``)"""
     log: Path | None = None
     """CSV flight log (every cycle); default none"""
     track: str | None = None
@@ -180,6 +183,11 @@ class RunnerConfig:
             raise DeployError(f"clock must be 'vehicle' or 'wall', got {self.clock!r}")
         if self.goal_timeout_s is not None and not (math.isfinite(self.goal_timeout_s) and self.goal_timeout_s > 0):
             raise DeployError(f"goal_timeout_s must be positive, got {self.goal_timeout_s!r}")
+        if self.fixed_legs and self.goal_timeout_s is None:
+            raise DeployError("fixed_legs flies each goal for goal_timeout_s: give goal_timeout_s")
+        if self.fixed_legs and (self.track is not None or self.manoeuvre is not None or self.hold_s):
+            raise DeployError("fixed_legs applies to waypoint goals without hold_s (each goal is flown for "
+                              "goal_timeout_s), not to --track or --manoeuvre")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise DeployError(f"duration_s must be positive, got {self.duration_s!r}")
         if self.telemetry_timeout_s < 2.0 / self.telemetry_hz:
@@ -342,7 +350,7 @@ class Runner:
         self.success_distance = float(man["success_distance_m"])
         self.success_heading = float(man["success_heading_rad"]) if self.episode is None else math.inf
         preset = PRESETS.get(man.get("preset", ""))
-        self.max_goal_step = preset.goal_radius[1] if preset else math.inf
+        self.max_goal_step = preset.max_goal_distance if preset else math.inf
         self._stop = threading.Event()
         self.warnings: list[str] = []
         self.reached: list[dict] = []
@@ -829,10 +837,12 @@ class Runner:
                     want = self.mode_name
                 if want is not None and clock_s - last_mode_try >= 1.0:
                     last_mode_try = clock_s
-                    why = ("navigation lost: holding depth and heading" if want == "ALT_HOLD"
-                           else "navigation back: flying the policy again")
+                    # the hold or the way back, told apart by the navigation, not by the mode: a policy trained
+                    # through ALT_HOLD goes back to the hold's own mode
+                    back = not nav_stale
+                    why = "navigation back: flying the policy again" if back else "navigation lost: holding depth and heading"
                     if self._set_mode(want, why):
-                        holding = want == "ALT_HOLD"
+                        holding = not back
                         self.counts["nav_holds"] += int(holding)
                 if holding:
                     flag = "nav_hold"
@@ -875,8 +885,8 @@ class Runner:
                                  and clock_s - leg_start >= self.cfg.goal_timeout_s)
                 if d is None:
                     pass
-                elif finished:  # the last goal was reached (exit_on_arrival off): hold it, count nothing more
-                    pass
+                elif finished or self.cfg.fixed_legs:  # the last goal reached (exit_on_arrival off): hold it;
+                    pass                                   # fixed legs: every goal flown until its time is up
                 elif d < self.success_distance and abs(float(ssa(heading_err))) < self.success_heading:
                     arrived_at = clock_s if arrived_at is None else arrived_at
                     if clock_s - arrived_at >= self.cfg.hold_s:
@@ -897,7 +907,8 @@ class Runner:
                     arrived_at = None
                 if timed_out:
                     legs.append({"goal": goal_i, "start_s": leg_start, "arrived_s": None, "reached": False})
-                    self._warn(f"goal {goal_i} not reached within {self.cfg.goal_timeout_s:g} s: going on")
+                    if not self.cfg.fixed_legs:
+                        self._warn(f"goal {goal_i} not reached within {self.cfg.goal_timeout_s:g} s: going on")
                     arrived_at = None
                     if goal_i + 1 < len(self.goals):
                         goal_i, leg_start = goal_i + 1, clock_s

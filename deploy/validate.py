@@ -57,19 +57,38 @@ _RESPONSE = {"forward": ("u", 0), "lateral": ("v", 1), "throttle": ("w", 2), "ya
 
 
 def validation_goals(n: int, seed: int, goal_radius: float = 1.0, yaw_change: float = math.pi / 2,
-                     box=(2.0, 2.0, 1.2)) -> list[tuple[float, float, float, float]]:
+                     box=(2.0, 2.0, 1.2), depth_change: tuple[float, float] | None = None,
+                     min_distance: float = 0.2) -> list[tuple[float, float, float, float]]:
     """A seeded chain of ``n`` goals ``(north, east, down, yaw)`` from the start (m, m, m, rad).
 
-    Each leg is uniform in the ball of ``goal_radius`` (rejection-sampled so
-    the chain stays within ``±box`` of the start) with a heading change uniform
-    in ``±yaw_change``.
+    Each leg is uniform in the ball of ``goal_radius`` and at least ``min_distance`` long; with
+    ``depth_change`` (a waypoint preset's ``goal_depth``, e.g. ``usbl``'s) it is instead ``min_distance`` to
+    ``goal_radius`` horizontally (uniform distance and azimuth, as the preset draws it) with a depth change
+    uniform in ``depth_change``. Legs are rejection-sampled so the chain stays within ``±box`` of the start;
+    the heading changes uniformly in ``±yaw_change``.
     """
+    if not (0.0 <= min_distance < goal_radius):
+        raise DeployError(f"validation goals need 0 <= min_distance < goal_radius, got {min_distance!r}, {goal_radius!r}")
+    if depth_change is not None and not (depth_change[0] < depth_change[1] and depth_change[0] < 0 < depth_change[1]
+                                         and max(map(abs, depth_change)) <= box[2]):
+        raise DeployError(f"depth_change must be a range (lo < 0 < hi, within ±box[2] = {box[2]}), got {depth_change!r}")
     g = torch.Generator().manual_seed(seed)
     pos, yaw, goals = torch.zeros(3, dtype=torch.float64), 0.0, []
     lim = torch.tensor(box, dtype=torch.float64)
+    tries = 0
     while len(goals) < n:
-        step = (torch.rand(3, generator=g, dtype=torch.float64) * 2 - 1) * goal_radius
-        if step.norm() > goal_radius or step.norm() < 0.2 or ((pos + step).abs() > lim).any():
+        tries += 1
+        if tries > 1000 * n:
+            raise DeployError(f"no chain of {n} goals fits the box {box} with these legs")
+        if depth_change is None:
+            step = (torch.rand(3, generator=g, dtype=torch.float64) * 2 - 1) * goal_radius
+            bad = step.norm() > goal_radius or step.norm() < min_distance
+        else:
+            u = torch.rand(3, generator=g, dtype=torch.float64)
+            r, phi = min_distance + (goal_radius - min_distance) * u[0], 2 * math.pi * u[1]
+            step = torch.stack((r * torch.cos(phi), r * torch.sin(phi), depth_change[0] + (depth_change[1] - depth_change[0]) * u[2]))
+            bad = False
+        if bad or ((pos + step).abs() > lim).any():
             continue
         pos = pos + step
         yaw = yaw + float((torch.rand(1, generator=g) * 2 - 1) * yaw_change)
@@ -491,7 +510,8 @@ def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_op
 
 
 def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options: dict | None = None,
-               runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
+               runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None,
+               repeats: int = 1) -> dict:
     """Fly a 6-DOF tracking policy along each of ``shapes`` on ArduSub SITL, and the same flight in the sim.
 
     One :class:`deploy.runner.Runner` flight per shape (``--track``: the path laid from where the vehicle is,
@@ -501,8 +521,16 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
     heading RMS, time), their relative differences, the SITL flight's figures on the bridge's truth
     (``sitl_truth``: the cross-track error the vehicle really flew, not the EKF's) and the largest |roll| and
     |pitch| on SITL and in the sim.
+
+    ``repeats``: fly each shape that many times in the session (each from where the last one ended, each against
+    its own sim flight). A shape's figures are then pooled over its flights: the cross-track RMS over all their
+    decisions, the mean completion and time (``flights`` keeps each one's). A short path's RMS over a few dozen
+    decisions moves from run to run by more than 10 % (README "Tracking flown on SITL").
     """
     from .pathtrack import PathTracker
+
+    if not (isinstance(repeats, int) and not isinstance(repeats, bool) and 1 <= repeats <= 50):
+        raise DeployError(f"repeats must be an integer in [1, 50], got {repeats!r}")
 
     pol, man = _load_6dof_policy(policy, "tracking", "sitl-track")
     shapes = list(shapes or (man.get("tracking") or {}).get("shapes", []))
@@ -514,24 +542,59 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
     model = envs.make_model(man["model"], **man.get("model_options", {}))
     for shape in shapes:
         PathTracker(model, man, shape)  # a bad shape or manifest: refused before SITL starts
-    flights = [(shape, {"track": shape}, lambda shape=shape: PathTracker(model, man, shape)) for shape in shapes]
+    flights = [(shape if repeats == 1 else f"{shape} {k + 1}/{repeats}", {"track": shape},
+                lambda shape=shape: PathTracker(model, man, shape)) for shape in shapes for k in range(repeats)]
     facts, flown = _sitl_episodes(policy, pol, man, model, flights, start_depth, sitl_options, runner_options,
                                   progress, bridge_parameters, "sitl-track")
-    out = {**facts, "shapes": {}}
-    for shape, summary, sim, runner, tilt, true in flown:
-        s, m, t = summary["tracking"], sim.summary(), true.summary()
+    out = {**facts, "repeats": repeats, "shapes": {}}
+    for i, shape in enumerate(shapes):
+        mine = flown[i * repeats:(i + 1) * repeats]
+        s, m, t = (_pool_tracking([f[k] for f in mine]) for k in (1, 2, 5))
 
-        def rel(key, s=s):
+        def rel(key, s=s, m=m):
             return round(s[key] / m[key] - 1, 4) if s.get(key) is not None and m.get(key) else None
 
+        _, summary, _, runner, _, _ = mine[0]
         out["shapes"][shape] = {"sitl": s, "sim": m, "sitl_truth": t, "completion_rel_diff": rel("completion"),
                                 "cross_track_rms_rel_diff": rel("cross_track_rms_m"), "time_rel_diff": rel("time_s"),
                                 "truth_cross_track_rms_rel_diff": rel("cross_track_rms_m", t),
-                                "sitl_max_roll_deg": summary["max_roll_deg"], "sitl_max_pitch_deg": summary["max_pitch_deg"],
-                                "sim_max_roll_deg": tilt[0], "sim_max_pitch_deg": tilt[1],
+                                "sitl_max_roll_deg": max(f[1]["max_roll_deg"] for f in mine),
+                                "sitl_max_pitch_deg": max(f[1]["max_pitch_deg"] for f in mine),
+                                "sim_max_roll_deg": max(f[4][0] for f in mine), "sim_max_pitch_deg": max(f[4][1] for f in mine),
+                                # the plot's: the first flight's reference and path
                                 "reference_ned": [r[:3] for r in runner.episode.reference_ned()],
                                 "sitl_path_ned": [p for _, _, p, _ in runner.trace]}
+        if repeats > 1:
+            out["shapes"][shape]["flights"] = [{"sitl": f[1]["tracking"], "sim": f[2].summary(), "sitl_truth": f[5].summary()}
+                                               for f in mine]
     return out
+
+
+def _pool_tracking(parts) -> dict:
+    """One shape's tracking figures over several flights (``parts``: runner summaries or episode objects).
+
+    A single flight's figures as they are; several: the cross-track and heading RMS over all their decisions,
+    the largest cross-track error, the mean completion and time, ``end`` the first flight's unless they differ
+    (then ``mixed``), ``success`` the fraction completed, ``flights`` their number.
+    """
+    figs = [p["tracking"] if isinstance(p, dict) else p.summary() for p in parts]
+    if len(figs) == 1:
+        return figs[0]
+
+    def pooled(key):
+        pairs = [(f[key], f["decisions"]) for f in figs if f.get(key) is not None and f["decisions"]]
+        n = sum(d for _, d in pairs)
+        return round(math.sqrt(sum(v * v * d for v, d in pairs) / n), 4) if n else None
+
+    ends = {f["end"] for f in figs}
+    return {"shape": figs[0]["shape"], "end": ends.pop() if len(ends) == 1 else "mixed", "flights": len(figs),
+            "success": round(sum(bool(f["success"]) for f in figs) / len(figs), 4),
+            "completion": round(sum(f["completion"] for f in figs) / len(figs), 4),
+            "cross_track_rms_m": pooled("cross_track_rms_m"),
+            "cross_track_max_m": max((f["cross_track_max_m"] for f in figs if f.get("cross_track_max_m") is not None),
+                                     default=None),
+            "heading_rms_rad": pooled("heading_rms_rad"), "decisions": sum(f["decisions"] for f in figs),
+            "time_s": round(sum(f["time_s"] for f in figs) / len(figs), 2)}
 
 
 def sitl_hydro(policy: Path, manoeuvres=None, rate: float | None = None, direction: int = 1, start_depth: float = 4.0,
@@ -681,7 +744,7 @@ def _wait_for_ekf(sitl, timeout_s: float = 120.0) -> None:
 
 
 def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int = 0, start_depth: float = 4.0,
-             goal_timeout_s: float = 8.0, hold_s: float = 0.0, usbl_seed: int = 0, sitl_options: dict | None = None,
+             goal_timeout_s: float | None = None, hold_s: float = 0.0, fixed_legs: bool = False, usbl_seed: int = 0, sitl_options: dict | None = None,
              runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
     """Fly a 6-DOF waypoint policy on ArduSub SITL for ``minutes`` on this package's navigation filter; score it.
 
@@ -689,13 +752,19 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
     range, 0.3 s latency, dropouts, 20 m jumps) sending ``$PTSUB`` fixes over UDP to the runner, which runs
     :class:`deploy.onboard_nav.OnboardNavigation` on ArduSub's ``SCALED_IMU``, water pressure (SITL's is
     ``SCALED_PRESSURE``, calibrated at the known start depth) and ``ATTITUDE``, and flies the policy on its
-    estimate (``navigation="filter"``) through a seeded chain of goals (:func:`validation_goals`, each given up
-    after ``goal_timeout_s``) until ``minutes`` are up. Scored at every decision against the bridge's truth: the
+    estimate (``navigation="filter"``) through a seeded chain of goals (:func:`validation_goals`, drawn as the
+    policy's preset draws them, within ±5 m and ±1.2 m of the start for ``usbl``, as far from the USBL's
+    transceiver as the sim's episodes go; each given up after
+    ``goal_timeout_s``, default the policy's episode, ``max_steps`` decisions) until ``minutes`` are up. Scored at every decision against the bridge's truth: the
     filter's horizontal and depth error (RMS, p95, max), its stated σ, the raw USBL fixes' error, and, for
     comparison, ArduSub's own EKF (``LOCAL_POSITION_NED``, fed SITL's simulated GPS; its origin is elsewhere, so
     its error is taken relative to its offset at the first decision), and the error of the AHRS attitude
     (``ATTITUDE``) the filter rotates the IMU with (``ahrs_error_deg``: mean and std of roll, pitch, yaw). Per goal the runner counts reached (on
-    its estimate), the true distance at that moment is given too.
+    its estimate), the true distance at that moment is given too. ``episodes``: each finished leg scored on the
+    truth by the sim's episode rules (:func:`_true_episode`), ``true_success_rate`` their success rate: the
+    figure to set beside ``torchsub eval --estimate``. The runner judges arrival on its estimate, which ends a
+    leg before the truth may have got there; ``fixed_legs`` flies each goal for the whole episode instead
+    (:attr:`deploy.runner.RunnerConfig.fixed_legs`), as the sim does, so that the two success rates compare.
     """
     from .runner import Runner, RunnerConfig
     from .sitl import ArduSubSitl
@@ -709,7 +778,22 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
     from envs.tasks.waypoint import PRESETS
 
     preset = PRESETS.get(man.get("preset", ""), PRESETS["report_code"])
-    goals = validation_goals(n_goals, seed, goal_radius=preset.goal_radius[1])
+    rules = man.get("waypoint")
+    if rules is None:  # a manifest from before the block: the env's defaults for its model and mode
+        import envs
+        from envs.tasks.base import resolve_max_tilt
+
+        tilt = resolve_max_tilt(envs.make_model(man["model"], **man.get("model_options", {})), None)
+        rules = {"max_steps": preset.max_steps, "success_distance": float(man["success_distance_m"]),
+                 "success_heading": float(man["success_heading_rad"]), "move_away_margin": 0.5, "max_tilt": tilt}
+    if preset.goal_depth is None:
+        goals = validation_goals(n_goals, seed, goal_radius=preset.goal_radius[1])
+    else:
+        goals = validation_goals(n_goals, seed, goal_radius=preset.goal_radius[1], min_distance=preset.goal_radius[0],
+                                 depth_change=preset.goal_depth, yaw_change=0.5 * (preset.goal_yaw[1] - preset.goal_yaw[0]),
+                                 box=(5.0, 5.0, 1.2))  # as far from the USBL as the sim's episodes go
+    if goal_timeout_s is None:
+        goal_timeout_s = rules["max_steps"] * float(man["dt_s"])
     sitl_options = dict(sitl_options or {})
     port = 27000 + 10 * int(sitl_options.get("instance", 0))
     with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth),
@@ -727,6 +811,7 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
             cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, **(runner_options or {}), "connect": sitl.url,
                                   "navigation": "filter", "usbl": f"127.0.0.1:{port}", "depth_message": "SCALED_PRESSURE",
                                   "start_depth_m": start_depth, "goal_timeout_s": goal_timeout_s, "hold_s": hold_s,
+                                  "fixed_legs": fixed_legs,
                                   "exit_on_arrival": False, "duration_s": 180.0 * minutes + 60.0,  # a wall cap
                                   "clock": "vehicle"})
             if progress:
@@ -764,7 +849,8 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
         return {"rms": round(float(v.square().mean().sqrt()), 4), "p95": round(float(v.quantile(0.95)), 4),
                 "max": round(float(v.max()), 4)} if len(v) else None
 
-    out = {"policy": str(policy), "frame": frame, "vehicle": vehicle, "minutes": minutes,
+    out = {"policy": str(policy), "frame": frame, "vehicle": vehicle, "minutes": minutes, "fixed_legs": fixed_legs,
+           "goal_timeout_s": goal_timeout_s,
            "flown_s": round(float(tv[-1] - tv[0]), 1), "decisions": len(tv), "filter_horizontal_m": stats(horiz),
            "filter_depth_m": stats(depth), "filter_sigma_m": {"mean": round(float(sigma.mean()), 4)} if len(sigma) else None,
            # the fraction inside the filter's own 95 % circle (2.45 σ per axis: a 2-D Gaussian's 95 % radius)
@@ -797,11 +883,54 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
         g = torch.tensor(summary["goals_ned"][r["goal"]][:3], dtype=torch.float64)
         # the goal is in the filter's (the USBL's) frame, the truth's frame: the true distance at that moment
         true_at.append(round(float((pos - g).norm()), 4))
-    out.update(goals_reached=len(reached), goals_given_up=sum(not leg["reached"] for leg in runner.legs), true_distance_at_reached_m=true_at,
+    episodes = [_true_episode(runner.trace, truth_rows, summary["goals_ned"][leg["goal"]], leg["goal"], rules)
+                for leg in runner.legs]
+    out["episodes"] = episodes
+    out["true_success_rate"] = round(sum(e["success"] for e in episodes) / len(episodes), 4) if episodes else None
+    out["success_radius_m"], out["success_heading_rad"] = rules["success_distance"], rules["success_heading"]
+    given_up = None if fixed_legs else sum(not leg["reached"] for leg in runner.legs)  # fixed legs: none is judged
+    out.update(goals_reached=len(reached), goals_given_up=given_up, true_distance_at_reached_m=true_at,
                navigation=summary.get("navigation"), counts=summary.get("counts"), warnings=summary.get("warnings"),
-               trace={"t": tv.tolist(), "estimate": est.tolist(), "truth": true.tolist(),
+               trace={"t": tv.tolist(), "goal": [r[1] for r in runner.trace], "estimate": est.tolist(), "truth": true.tolist(),
                       "sigma": [r[2] for r in runner.nav_trace]})
     return out
+
+
+def _true_episode(trace, truth_rows: torch.Tensor, goal_ned, goal_i: int, rules: dict) -> dict:
+    """One leg of a SITL flight scored on the bridge's truth by the waypoint env's episode rules.
+
+    The leg's decisions: its first ``trace`` row (its start) and the states after each of its first
+    ``max_steps`` actions (the row after the leg's last one, logged under the next goal, is the state its last
+    action led to). Success at the first
+    decision whose true position is within ``success_distance`` of the goal with the true heading within
+    ``success_heading``, unless a failure came first, as the env terminates: the true distance beyond the
+    leg's first one plus ``move_away_margin``, or |roll| or |pitch| above ``max_tilt``. The runner itself
+    judges arrival on its estimate, so a leg can end (reached on the estimate) before the truth got there:
+    that counts as a failure here.
+    """
+    from envs.gnc import ssa
+
+    mine = [i for i, r in enumerate(trace) if r[1] == goal_i]
+    if not mine:
+        return {"goal": goal_i, "success": False, "outcome": "no_decision", "decisions": 0}
+    end = min(mine[-1] + 2, len(trace), mine[0] + int(rules["max_steps"]) + 1)
+    t = torch.tensor([r[0] / 1e3 for r in trace[mine[0]:end]], dtype=torch.float64)
+    rows = _interp(truth_rows, t)
+    g = torch.tensor(goal_ned, dtype=torch.float64)
+    d = (rows[:, :3] - g[:3]).norm(dim=-1)
+    heading = ssa(g[3] - rows[:, 5]).abs()
+    # the env judges the states after each action, never the start (its reset)
+    hit = ((d < rules["success_distance"]) & (heading < rules["success_heading"]))[1:]
+    fail = (d > d[0] + rules["move_away_margin"])[1:]
+    if rules.get("max_tilt") is not None:
+        fail = fail | (rows[1:, 3:5].abs() > rules["max_tilt"]).any(-1)
+    first = (lambda m: int(m.nonzero()[0]) if m.any() else None)
+    k_hit, k_fail = first(hit), first(fail)
+    success = k_hit is not None and (k_fail is None or k_hit <= k_fail)
+    outcome = "success" if success else ("failed" if k_fail is not None else "not_reached")
+    return {"goal": goal_i, "success": success, "outcome": outcome, "decisions": len(t) - 1,
+            "steps_to_success": k_hit + 1 if success else None, "start_distance_m": round(float(d[0]), 3),
+            "closest_m": round(float(d.min()), 3), "max_tilt_deg": round(math.degrees(float(rows[:, 3:5].abs().max())), 2)}
 
 
 def plot_nav_validation(result: dict, path: Path) -> Path:
@@ -841,6 +970,9 @@ def plot_nav_validation(result: dict, path: Path) -> Path:
     ax.set_ylabel("depth (m)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.suptitle(f"navigation filter on ArduSub SITL ({result['frame']}, {result['flown_s']:.0f} s)")
+    rate = result.get("true_success_rate")
+    score = "" if rate is None else (f"; {100 * rate:.1f} % of {len(result['episodes'])} goals reached on the truth "
+                                     f"({result['success_radius_m']:g} m)")
+    fig.suptitle(f"navigation filter on ArduSub SITL ({result['frame']}, {result['flown_s']:.0f} s{score})")
     fig.tight_layout()
     return save_figure(fig, path)

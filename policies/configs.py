@@ -46,8 +46,8 @@ class EnvConfig:
     """task name (envs.list_tasks())"""
     model: Literal["bluerov2_4dof", "bluerov2_6dof", "auv_3dof"] = "bluerov2_4dof"
     """vehicle model (envs.list_models()); the pipeline task flies the paper's auv_3dof"""
-    preset: Literal["report", "report_code"] = "report_code"
-    """goal sampling: 'report' (the report's text) or 'report_code' (its code, where its results table came from)"""
+    preset: Literal["report", "report_code", "usbl"] = "report_code"
+    """goal sampling: 'report' (the report's text), 'report_code' (its code, where its results table came from) or 'usbl' (2-5 m goals, 1 m radius, 150 steps: a vehicle on a USBL-aided filter)"""
     reward: Optional[Literal["l2", "exponential", "progress", "report_code"]] = None
     """reward function; default the preset's"""
     frame: Optional[Literal["vectored", "vectored_6dof"]] = None

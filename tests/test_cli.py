@@ -22,7 +22,7 @@ def test_envs_lists_the_registry():
     out = json.loads(run("envs").stdout)
     assert out["models"] == ["bluerov2_4dof", "bluerov2_6dof"]
     assert "torchsub/Waypoint-BlueROV2-4DOF-v0" in out["gymnasium_ids"]
-    assert set(out["presets"]) == {"report", "report_code"}
+    assert set(out["presets"]) == {"report", "report_code", "usbl"}
 
 
 @pytest.mark.parametrize("preset", ["report", "report_code"])

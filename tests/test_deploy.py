@@ -57,6 +57,9 @@ def test_export_matches_the_torchrl_actor_on_1000_observations(exported):
     assert man["observation"]["units"][:4] == ["m", "m", "m", "rad"]
     assert man["action"]["pilot_axes"] == ["forward", "lateral", "throttle", "yaw"]
     assert man["control_rate_hz"] == 10.0 and man["model"] == "bluerov2_4dof" and man["task"] == "waypoint"
+    # the episode's rules, by which a validator scores a flight on the truth (deploy.validate._true_episode)
+    assert man["waypoint"] == {"preset": "report_code", "max_steps": 50, "success_distance": 0.1, "success_heading": 0.2,
+                               "move_away_margin": 0.5, "world_xy": 15.0, "world_z": 10.0, "max_tilt": None}
     # the sidecar manifest names the file and its hash
     side = json.loads(out.with_suffix(".json").read_text())
     assert side["files"]["torchscript"]["path"] == "policy.pt" and len(side["files"]["torchscript"]["sha256"]) == 64
@@ -501,6 +504,28 @@ def test_goals_are_offsets_from_the_start_with_hold_and_timeout(exported, tmp_pa
     assert meta["goals_relative_to_start"] and meta["goals_ned"][0] == list(GOAL)
 
 
+def test_fixed_legs_fly_each_goal_for_its_whole_time_without_judging_arrival(exported):
+    """The sim's episode on the vehicle: the reachable goal is not left when reached; each leg lasts its time."""
+    _, out, _ = exported
+    with pytest.raises(DeployError, match="goal_timeout_s"):
+        RunnerConfig(fixed_legs=True).validate()
+    with pytest.raises(DeployError, match="not to --track"):
+        RunnerConfig(fixed_legs=True, goal_timeout_s=5.0, track="line").validate()
+    with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
+        host, port = vehicle.address
+        cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, goal_timeout_s=2.0,
+                           fixed_legs=True, duration_s=30)
+        runner = Runner(out, [GOAL, (0.0, 0.0, 0.0, 0.0)], cfg)
+        result = runner.run()
+    assert result["goals_reached"] == [] and result["warnings"] == [], result
+    assert [leg["goal"] for leg in runner.legs] == [0, 1] and not any(leg["reached"] for leg in runner.legs)
+    per_goal = [sum(1 for r in runner.trace if r[1] == g) for g in (0, 1)]
+    assert all(19 <= n <= 22 for n in per_goal), per_goal  # 2 s at 10 Hz each
+    # the first goal was flown to and held for the rest of its leg
+    final = [r[2] for r in runner.trace if r[1] == 0][-1]
+    assert math.dist(final, result["goals_ned"][0][:3]) < 0.2
+
+
 # ------------------------------------------------------------------ navigation filter on the vehicle (USBL over UDP)
 def test_usbl_sentences_round_trip_and_bad_ones_are_counted_not_raised():
     from deploy.usbl import UsblReceiver, decode_fix, encode_fix
@@ -525,10 +550,12 @@ def test_usbl_sentences_round_trip_and_bad_ones_are_counted_not_raised():
     rx.close()
 
 
-def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(exported, tmp_path):
+@pytest.mark.parametrize("policy_mode", ["MANUAL", "ALT_HOLD"])
+def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(exported, tmp_path, policy_mode):
     """navigation=filter: the filter (IMU, depth, heading from the vehicle; USBL fixes over UDP from its truth)
-    gives the position; the goal is reached on it. Acoustic silence: neutral after fix_timeout_s, ALT_HOLD after
-    nav_hold_after_s more, the policy's mode (MANUAL) again once fixes are fused; nothing crashes."""
+    gives the position; the vehicle flies to the goal on it. Acoustic silence: neutral after fix_timeout_s, ALT_HOLD after
+    nav_hold_after_s more, the policy's mode again once fixes are fused, and its flight; nothing crashes. A policy
+    flown in ALT_HOLD itself comes back from the hold too (measured on SITL: it stayed in the hold for good)."""
     from deploy.usbl import UsblSimulator
 
     _, out, _ = exported
@@ -541,8 +568,11 @@ def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(ex
         with UsblSimulator(truth, ("127.0.0.1", rx_port), spec=steady, seed=1) as usbl:
             runner = _runner(out, vehicle, tmp_path, navigation="filter", usbl=f"127.0.0.1:{rx_port}",
                              exit_on_arrival=False, duration_s=14, fix_timeout_s=1.5, nav_hold_after_s=0.5)
+            runner.mode_name = policy_mode  # as a policy trained through that mode (the loopback flies any)
             th, result = _in_thread(runner)
-            _wait(lambda: runner.reached, 12, "the goal reached on the filter's estimate")
+            # flying on the filter's estimate (the goal's 0.1 m on an estimate that moves by tenths at each fix is
+            # met by chance: waiting for it made this test flaky, 1 run in 5)
+            _wait(lambda: len(runner.nav_trace) >= 40, 12, "4 s of flight on the filter's estimate")
             t_silent = vehicle.now()
             usbl.silent.set()
             _wait(lambda: any(c["mode"] == "ALT_HOLD" for c in runner.mode_changes), 6, "the hold in ALT_HOLD")
@@ -551,8 +581,11 @@ def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(ex
             t_clear = vehicle.now()
             usbl.silent.clear()
             _wait(lambda: len(runner.mode_changes) >= 2, 6, "the policy's mode again")
+            flying = len(runner.trace)
+            _wait(lambda: len(runner.trace) >= flying + 10, 4, "the policy flying again")
             th.join(timeout=20)
-    assert [c["mode"] for c in runner.mode_changes] == ["ALT_HOLD", "MANUAL"], (runner.mode_changes, t_silent, t_clear)
+    assert [c["mode"] for c in runner.mode_changes] == ["ALT_HOLD", policy_mode], (runner.mode_changes, t_silent, t_clear)
+    assert runner.mode_changes[1]["why"].startswith("navigation back")
     nav = result["navigation"]
     assert nav["source"] == "filter" and nav["inputs"]["imu"] > 100 and nav["inputs"]["usbl_fused"] >= 3, nav
     assert result["counts"]["nav_stale_cycles"] >= 5 and result["counts"]["nav_holds"] == 1
@@ -563,6 +596,8 @@ def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(ex
     quiet = [c for c in vehicle.commands if c.accepted and t_hold - 0.35 < c.t < t_clear]
     assert len(quiet) >= 5 and all(_neutral_axes(c.axes) for c in quiet)
     assert runner.nav_trace and all(r[2] is not None for r in runner.nav_trace)
+    goal = result["goals_ned"][0][:3]
+    assert min(math.dist(r[1], goal) for r in runner.nav_trace[:40]) < 0.3  # flown to the goal on the estimate
     with pytest.raises(DeployError, match="navigation must be"):
         RunnerConfig(navigation="gps").validate()
     with pytest.raises(DeployError, match="usbl must be HOST:PORT"):
@@ -611,3 +646,80 @@ def test_onboard_navigation_starts_on_agreeing_fixes_and_goes_stale_without_imu_
     assert nav.status(1.0) == "none" and nav.counts["restarts"] == 1
     with pytest.raises(ValueError, match="accel_walk"):
         OnboardNavigation(accel_walk=0.0)
+
+
+def test_validation_goals_follow_the_usbl_preset_within_their_box():
+    from deploy.validate import validation_goals
+    from envs.tasks.waypoint import PRESETS
+
+    p = PRESETS["usbl"]
+    goals = validation_goals(300, 0, goal_radius=p.goal_radius[1], min_distance=p.goal_radius[0], depth_change=p.goal_depth,
+                             yaw_change=math.pi, box=(8.0, 8.0, 1.2))
+    g = torch.tensor([(0.0, 0.0, 0.0, 0.0), *goals], dtype=torch.float64)
+    step = g[1:, :3] - g[:-1, :3]
+    horizontal = step[:, :2].norm(dim=-1)
+    assert horizontal.min() >= 2.0 - 1e-3 and horizontal.max() <= 5.0 + 1e-3 and step[:, 2].abs().max() <= 1.0 + 1e-3
+    assert g[:, :2].abs().max() <= 8.0 and g[:, 2].abs().max() <= 1.2
+    turn = torch.remainder(g[1:, 3] - g[:-1, 3] + math.pi, 2 * math.pi) - math.pi
+    assert turn.abs().max() > 2.5  # heading changes up to ±π, as the preset's random start and goal headings
+    # the report_code chain (the README's earlier sitl-nav and sitl-validate figures) is the one from before the options
+    assert validation_goals(3, 0) == [(-0.6428, -0.2978, 0.1627, -1.0649), (-0.7308, -0.9804, -0.3298, 0.2853),
+                                      (-0.161, -1.5597, 0.0237, -0.8497)]
+    for bad in (dict(depth_change=(0.5, 1.0)), dict(depth_change=(-2.0, 2.0)), dict(min_distance=6.0)):
+        with pytest.raises(DeployError):  # a one-sided depth change would walk out of the box and never end
+            validation_goals(10, 0, **{"goal_radius": 5.0, "min_distance": 2.0, "depth_change": (-1.0, 1.0), **bad})
+
+
+def test_a_flown_leg_is_scored_on_the_truth_by_the_envs_episode_rules():
+    from deploy.validate import _true_episode
+
+    rules = {"max_steps": 10, "success_distance": 1.0, "success_heading": 0.2, "move_away_margin": 0.5,
+             "max_tilt": math.radians(20)}
+
+    def truth(north, roll=0.0, yaw=0.0):  # rows: t, position, Euler, NED velocity, body rates at 10 Hz
+        return torch.tensor([[0.1 * k, n, 0.0, 4.0, roll if k == 3 else 0.0, 0.0, yaw, *([0.0] * 6)]
+                             for k, n in enumerate(north)], dtype=torch.float64)
+
+    trace = [(100 * k, 0, None, None) for k in range(12)] + [(1200, 1, None, None)]
+    goal = (3.0, 0.0, 4.0, 0.0)
+    approach = truth([0.0, 0.5, 1.0, 1.5, 2.2, 2.9, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0])
+    r = _true_episode(trace, approach, goal, 0, rules)
+    assert r["success"] and r["steps_to_success"] == 4 and r["start_distance_m"] == 3.0 and r["decisions"] == 10
+    # the same path, the heading 0.3 rad off the goal's: never a success
+    assert _true_episode(trace, truth([0.0, 0.5, 1.0, 1.5, 2.2, 2.9, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0], yaw=0.3), goal, 0,
+                         rules)["outcome"] == "not_reached"
+    # a 30° roll before arrival fails the episode, as the env's attitude limit does
+    assert _true_episode(trace, truth([0.0, 0.5, 1.0, 1.5, 2.2, 2.9, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0],
+                                      roll=math.radians(30)), goal, 0, rules)["outcome"] == "failed"
+    # moving away beyond d0 + 0.5 m fails; a leg the runner never flew has no decision
+    assert _true_episode(trace, truth([0.0, -0.6, 2.5] + [2.5] * 10), goal, 0, rules)["outcome"] == "failed"
+    assert _true_episode(trace, approach, goal, 7, rules) == {"goal": 7, "success": False, "outcome": "no_decision",
+                                                              "decisions": 0}
+    # only the episode's first max_steps actions count: arriving later is not a success
+    late = dict(rules, max_steps=3)
+    assert _true_episode(trace, approach, goal, 0, late)["outcome"] == "not_reached"
+    # the row after a leg's last one (logged under the next goal) is where its last action led: it counts
+    short = [(100 * k, 0 if k < 4 else 1, None, None) for k in range(13)]
+    r = _true_episode(short, approach, goal, 0, rules)
+    assert r["success"] and r["steps_to_success"] == 4 and r["decisions"] == 4
+    # the start is the env's reset, never judged: a leg that starts inside the radius must still arrive
+    inside = truth([2.5, 0.0, 0.0] + [0.0] * 10)
+    assert _true_episode(trace, inside, goal, 0, rules)["outcome"] == "failed"  # then it moved away
+
+
+def test_repeated_tracking_flights_pool_their_cross_track_over_all_decisions():
+    from deploy.validate import _pool_tracking, sitl_track
+
+    def flight(rms, n, end="complete", completion=1.0):
+        return {"tracking": {"shape": "line", "end": end, "success": end == "complete", "completion": completion,
+                             "cross_track_rms_m": rms, "cross_track_max_m": 2 * rms, "heading_rms_rad": 0.1,
+                             "decisions": n, "time_s": n / 10}}
+
+    one = flight(0.1, 30)
+    assert _pool_tracking([one]) == one["tracking"]  # a single flight's figures as they are
+    p = _pool_tracking([one, flight(0.2, 10, end="off_track", completion=0.5)])
+    assert p["cross_track_rms_m"] == round(math.sqrt((0.01 * 30 + 0.04 * 10) / 40), 4)
+    assert (p["end"], p["success"], p["completion"], p["flights"], p["decisions"]) == ("mixed", 0.5, 0.75, 2, 40)
+    assert p["cross_track_max_m"] == 0.4 and p["time_s"] == 2.0
+    with pytest.raises(DeployError, match="repeats"):
+        sitl_track("nowhere.pt", repeats=0)

@@ -386,28 +386,32 @@ def test_a_hydrobatics_policy_barrel_rolls_on_the_firmware_as_in_the_sim(tmp_pat
 
 @needs_sitl
 def test_the_navigation_filter_flies_on_the_firmware_within_its_usbl_error(tmp_path):
-    """A Heavy ALT_HOLD waypoint policy (1 M frames, about 40 s) flown for 40 s of SITL time on the runner's
-    navigation filter (ArduSub's IMU, pressure and attitude, USBL fixes over UDP from the bridge's truth): the
-    filter stays within its USBL's error (measured over 5 min: 0.66 m RMS against the raw fixes' 0.82 m without
-    their jumps), rejects the jumps, never re-initialises, and the goals are reached on its estimate."""
+    """A Heavy ALT_HOLD waypoint policy on the ``usbl`` preset (1 M frames, about 45 s) flown for 50 s of SITL time
+    on the runner's navigation filter (ArduSub's IMU, pressure and attitude, USBL fixes over UDP from the bridge's
+    truth), each 2-5 m goal for its whole 15 s episode: the filter stays within its USBL's error (measured over
+    5 min: 0.66 m RMS against the raw fixes' 0.82 m without their jumps), rejects the jumps, never
+    re-initialises, and the goals are reached on the truth (measured: 19 of 19 in 5 min, README)."""
     from deploy.export import export_run
     from deploy.validate import plot_nav_validation, sitl_nav
     from policies.configs import EnvConfig, TrainConfig
     from policies.train import train
 
     run = tmp_path / "run"
-    train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=32, seed=0,
-                      env=EnvConfig(model="bluerov2_6dof", frame="vectored_6dof", mode="alt_hold", preset="report_code")),
+    train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=1024, eval_episodes=32, seed=0,
+                      env=EnvConfig(model="bluerov2_6dof", frame="vectored_6dof", mode="alt_hold", preset="usbl")),
           run, progress=False)
     export_run(run, tmp_path / "wp.pt", onnx=False)
-    r = sitl_nav(tmp_path / "wp.pt", minutes=40 / 60, progress=False)
+    r = sitl_nav(tmp_path / "wp.pt", minutes=50 / 60, fixed_legs=True, progress=False)
     nav = r["navigation"]
-    assert r["flown_s"] >= 39.9 and nav["resets"] == 0 and nav["usbl_bad"] == 0, r
+    assert r["flown_s"] >= 49.9 and nav["resets"] == 0 and nav["usbl_bad"] == 0, r
     assert r["filter_horizontal_m"]["rms"] <= 1.0 and r["filter_depth_m"]["rms"] <= 0.1, r
     assert r["usbl"]["horizontal_m_without_jumps"]["rms"] >= 0.5  # the fixes themselves err by tenths of a metre
     assert nav["inputs"]["usbl_fused"] >= 0.8 * nav["inputs"]["usbl"] - r["usbl"]["jumps"]
     assert abs(r["ahrs_error_deg"]["yaw"]["mean"]) <= 3 and abs(r["ahrs_error_deg"]["roll"]["mean"]) <= 1, r
-    assert r["goals_reached"] >= 5
+    legs = r["episodes"]
+    assert len(legs) == 3 and r["goal_timeout_s"] == 15.0 and all(leg["decisions"] >= 145 for leg in legs), legs
+    assert sum(leg["success"] for leg in legs) >= 2, legs  # within 1 m and 0.2 rad on the truth
+    assert r["goals_reached"] == 0  # fixed legs: arrival is never judged on the estimate
     assert plot_nav_validation(r, tmp_path / "n.png").stat().st_size > 20_000
 
 

@@ -84,6 +84,22 @@ def test_preset_sampling_ranges():
     assert env.success_heading == 0.2
 
 
+def test_usbl_preset_draws_far_goals_and_gives_150_steps():
+    env = envs.make("waypoint", model="bluerov2_6dof", batch_size=[4000], preset="usbl", seed=0)
+    td = env.reset()
+    off = td["goal"][:, :3]
+    r = off[:, :2].norm(dim=-1)
+    assert r.min() >= 2.0 - 1e-5 and r.max() <= 5.0 + 1e-5
+    assert (r < 3.5).float().mean() == pytest.approx(0.5, abs=0.03)  # uniform distance, not uniform area
+    assert off[:, 2].abs().max() <= 1.0 + 1e-6 and off[:, 2].std() == pytest.approx(2 / math.sqrt(12), rel=0.05)
+    yaw0 = env.model.yaw(td["state"])
+    assert yaw0.abs().max() <= math.pi and yaw0.std() > 1.5 and td["goal"][:, 3].abs().max() <= math.pi
+    assert (env.max_steps, env.success_distance, env.success_heading) == (150, 1.0, 0.2)
+    assert PRESETS["usbl"].max_goal_distance == pytest.approx(math.hypot(5.0, 1.0))
+    assert envs.make("waypoint", preset="usbl", max_steps=20).max_steps == 20  # the preset's horizon is a default
+    assert env.spec()["max_steps"] == 150 and env.spec()["preset"] == "usbl"
+
+
 def _env_at(goal, yaw_goal, **kw):
     env = envs.make("waypoint", batch_size=[1], disturbance=False, seed=0, **kw)
     td = env.reset()

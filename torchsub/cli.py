@@ -128,7 +128,7 @@ def eval_cmd(
     episodes: int = 1000,
     seed: int = 12345,
     baselines: tuple[Literal["report_pid", "los", "attitude_pd"], ...] = (),
-    preset: Optional[Literal["report", "report_code"]] = None,
+    preset: Optional[Literal["report", "report_code", "usbl"]] = None,
     estimate: bool = False,
     shapes: Optional[str] = None,
     trajectory: Optional[Literal["helix", "lemniscate", "square", "line"]] = None,
@@ -441,7 +441,8 @@ def sitl_nav_cmd(
     seed: int = 0,
     usbl_seed: int = 0,
     start_depth: float = 4.0,
-    goal_timeout_s: float = 8.0,
+    goal_timeout_s: Optional[float] = None,
+    fixed_legs: bool = False,
     accel_walk: float = 0.05,
     sitl: Optional[Path] = None,
     instance: int = 0,
@@ -453,7 +454,9 @@ def sitl_nav_cmd(
     """Fly a 6-DOF waypoint policy on ArduSub SITL on this package's navigation filter (IMU, depth, USBL over UDP).
 
     Run inside a network namespace (netns-run), as the other sitl-* commands. Prints JSON: the filter's error
-    against the bridge's truth, the raw USBL fixes' and the autopilot EKF's for comparison, the goals reached.
+    against the bridge's truth, the raw USBL fixes' and the autopilot EKF's for comparison, the goals reached,
+    and each goal scored on the truth by the sim's episode rules (``true_success_rate``, beside ``torchsub eval
+    RUN --estimate``'s success rate).
 
     Args:
         policy: an exported waypoint policy (.pt) trained on bluerov2_6dof.
@@ -461,7 +464,10 @@ def sitl_nav_cmd(
         seed: the goal chain's seed.
         usbl_seed: the simulated USBL's noise seed.
         start_depth: the bridge's start depth (m, down +); the depth sensor is calibrated at it.
-        goal_timeout_s: give up a goal not reached within this long and fly to the next.
+        goal_timeout_s: give up a goal not reached within this long (s) and fly to the next; default the policy's
+            episode (its ``max_steps`` decisions: 15 s for the ``usbl`` preset, 5 s for ``report_code``).
+        fixed_legs: fly each goal for the whole of ``goal_timeout_s`` (the sim's episode) instead of going on when
+            the estimate says it has arrived: the legs' success on the truth then compares with ``eval --estimate``.
         accel_walk: the filter's acceleration random-walk density (m/s²/√Hz; the runner's --accel-walk).
         sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL).
         instance: SITL instance (-I): MAVLink TCP 5760+10*i, physics UDP 9002+10*i, USBL UDP 27000+10*i.
@@ -476,7 +482,7 @@ def sitl_nav_cmd(
 
     torch.set_num_threads(1)
     result = sitl_nav(policy, minutes=minutes, seed=seed, usbl_seed=usbl_seed, start_depth=start_depth,
-                      goal_timeout_s=goal_timeout_s, sitl_options={"binary": sitl, "instance": instance, "speedup": speedup},
+                      goal_timeout_s=goal_timeout_s, fixed_legs=fixed_legs, sitl_options={"binary": sitl, "instance": instance, "speedup": speedup},
                       runner_options={"accel_walk": accel_walk}, bridge_parameters=bridge_parameters)
     png = plot_nav_validation(result, plot or Path(policy).with_suffix(".sitl-nav.png"))
     if json_out is not None:
@@ -493,6 +499,7 @@ def sitl_track_cmd(
     speedup: float = 1.0,
     pilot_input: Literal["rc_override", "manual_control"] = "rc_override",
     bridge_parameters: Optional[str] = None,
+    repeats: int = 1,
     plot: Optional[Path] = None,
     json_out: Optional[Path] = None,
 ) -> None:
@@ -509,6 +516,8 @@ def sitl_track_cmd(
         speedup: SITL --speedup (lockstep: the bridge's speed caps it).
         pilot_input: how the runner sends the pilot axes.
         bridge_parameters: the SITL vehicle's physics (a parameter set or file; default: the policy's own model's).
+        repeats: fly each shape this many times; its figures are pooled over the flights (a short path's RMS over a
+            few dozen decisions moves by more than 10 % from one flight to the next).
         plot: write the reference-vs-flight plot here (default: beside the policy, <name>.sitl-track.png).
         json_out: also write the full result (paths included) to this file.
     """
@@ -519,7 +528,7 @@ def sitl_track_cmd(
     torch.set_num_threads(1)
     result = sitl_track(policy, shapes=shapes.split(",") if shapes else None, start_depth=start_depth,
                         sitl_options={"binary": sitl, "instance": instance, "speedup": speedup},
-                        runner_options={"pilot_input": pilot_input}, bridge_parameters=bridge_parameters)
+                        runner_options={"pilot_input": pilot_input}, bridge_parameters=bridge_parameters, repeats=repeats)
     png = plot_tracking_validation(result, plot or Path(policy).with_suffix(".sitl-track.png"))
     if json_out is not None:
         json_out.write_text(json.dumps(result))

@@ -3,7 +3,7 @@
 Description
     Each episode a vehicle starts at the origin and must reach one goal pose
     (position and heading) within 50 decisions (report, §3: "generalisable
-    policy"). Works with any :class:`~envs.vehicles.base.VehicleModel`.
+    policy"; 150 with the ``usbl`` preset). Works with any :class:`~envs.vehicles.base.VehicleModel`.
 
 Observation ``[B, 4 + k]`` (SI units, radians)
     ``[off_x, off_y, off_z, off_θ, *motion]``: the goal offset ``goal − pos``
@@ -29,13 +29,21 @@ Start state and goals (``preset``)
     and 0.1 rad (heading error wrapped). ``report_code``: as the report's code
     when its results table was made: start yaw 0; goal uniform in a ball of
     radius 1 m; goal yaw ~ U(−π/2, π/2); success 0.1 m and 0.2 rad.
+    ``usbl``: goals for a vehicle navigating on a USBL-aided filter (this
+    package's, ``estimate=True``; on ArduSub SITL it erred 0.66 m RMS, p95
+    1.16 m horizontally and 1 cm in depth, README "The navigation filter on
+    the vehicle"): start yaw ~ U(−π, π); goal 2–5 m away horizontally
+    (uniform distance and azimuth) and U(−1, 1) m in depth; goal yaw
+    ~ U(−π, π); success within 1 m (the filter's p90-p95 error, so that a
+    vehicle on its estimate can tell it has arrived: a 0.1 m radius is
+    reached 17 % of the time on the estimate) and 0.2 rad; 150 decisions.
 
 Termination / truncation (kept apart)
     ``terminated``: success; leaving the world (|x|, |y| > 15 m or
     |z| > 10 m); moving away (distance > d₀ + 0.5 m); |roll| or |pitch|
     above ``max_tilt`` (6-DOF: 20° by default in ArduSub's assisted modes,
     off in MANUAL; :func:`~envs.tasks.base.resolve_max_tilt`).
-    ``truncated``: 50 steps.
+    ``truncated``: ``max_steps`` decisions (the preset's: 50, or 150 for ``usbl``).
     ``success`` is also reported on its own, with ``success_position``
     (position condition only, as the report's code tested). A non-finite
     state (diverged physics; not seen with sanitised actions) terminates as a
@@ -111,6 +119,14 @@ class WaypointPreset:
     success_heading: float  # rad (heading error wrapped to [-pi, pi))
     reward: str  # default reward function of this preset
     source: str
+    goal_depth: tuple[float, float] | None = None  # m; set: goal_radius is horizontal, the depth change ~ U(range)
+    max_steps: int = 50  # decisions per episode (the env's default horizon)
+
+    @property
+    def max_goal_distance(self) -> float:
+        """The farthest a goal can be from the start (m)."""
+        dz = 0.0 if self.goal_depth is None else max(abs(v) for v in self.goal_depth)
+        return math.hypot(self.goal_radius[1], dz)
 
 
 PRESETS: dict[str, WaypointPreset] = {
@@ -123,6 +139,12 @@ PRESETS: dict[str, WaypointPreset] = {
         start_yaw=(0.0, 0.0), goal_radius=(0.0, 1.0), goal_in_ball=True,
         goal_yaw=(-math.pi / 2, math.pi / 2), success_distance=0.1, success_heading=0.2,
         reward="report_code", source="report repository at its results-table commit, docs/spec.md §B1",
+    ),
+    "usbl": WaypointPreset(
+        start_yaw=(-math.pi, math.pi), goal_radius=(2.0, 5.0), goal_in_ball=False, goal_depth=(-1.0, 1.0),
+        goal_yaw=(-math.pi, math.pi), success_distance=1.0, success_heading=0.2, max_steps=150,
+        reward="report_code", source="this package: the radius from the navigation filter's error on ArduSub SITL "
+                                     "(README \"The navigation filter on the vehicle\")",
     ),
 }
 
@@ -190,9 +212,9 @@ class WaypointEnv(TaskEnv):
         model: the vehicle model.
         batch_size: number of vehicles stepped together, e.g. ``[4096]`` (any non-empty shape).
         device: torch device (CPU or CUDA).
-        preset: ``"report"`` or ``"report_code"``.
+        preset: a name in :data:`PRESETS` (``"report"``, ``"report_code"``, ``"usbl"``).
         reward: a name in :data:`REWARDS`; default the preset's.
-        max_steps: truncation horizon (decisions); report: 50.
+        max_steps: truncation horizon (decisions); default the preset's (report: 50; usbl: 150).
         world_xy, world_z: world half-extents (m); report: 15, 10.
         move_away_margin: terminate when d > d₀ + margin (m); report: 0.5.
         success_distance, success_heading: override the preset's thresholds.
@@ -220,7 +242,7 @@ class WaypointEnv(TaskEnv):
         *,
         preset: str = "report",
         reward: str | None = None,
-        max_steps: int = 50,
+        max_steps: int | None = None,
         world_xy: float = 15.0,
         world_z: float = 10.0,
         move_away_margin: float = 0.5,
@@ -239,6 +261,7 @@ class WaypointEnv(TaskEnv):
         self.preset_name = preset
         self.reward_name = check_choice("reward", reward or self.preset.reward, REWARDS)
         self.offset_frame = check_choice("offset_frame", offset_frame, ("body", "world"))
+        max_steps = self.preset.max_steps if max_steps is None else max_steps
         check_range("max_steps", max_steps, 1, 100_000, integer=True)
         self.world_xy = float(check_range("world_xy", world_xy, 0.1, 1e4))
         self.world_z = float(check_range("world_z", world_z, 0.1, 1e4))
@@ -272,6 +295,12 @@ class WaypointEnv(TaskEnv):
     @property
     def observation_names(self) -> tuple[str, ...]:
         return ("off_x", "off_y", "off_z", "off_yaw", *self.model.motion_feature_names)
+
+    def spec(self) -> dict:
+        """The episode's rules, for an exported policy's manifest (a validator scores a flight by them)."""
+        return {"preset": self.preset_name, "max_steps": self.max_steps, "success_distance": self.success_distance,
+                "success_heading": self.success_heading, "move_away_margin": self.move_away_margin,
+                "world_xy": self.world_xy, "world_z": self.world_z, "max_tilt": self.max_tilt}  # max_tilt: rad, None = off
 
     def _carry_specs(self) -> dict:
         u = self._unbounded
@@ -332,11 +361,14 @@ class WaypointEnv(TaskEnv):
 
         position = torch.zeros((*self.batch_size, 3), device=self.device, dtype=self.dtype_)
         radius = p.goal_radius[1] * u_radius ** (1.0 / 3.0) if p.goal_in_ball else scale(u_radius, *p.goal_radius)
-        z = 2.0 * u_z - 1.0
         phi = 2.0 * math.pi * u_phi
-        rho = (1.0 - z * z).clamp_min(0.0).sqrt()
-        direction = (rho * torch.cos(phi), rho * torch.sin(phi), z)
-        goal = stack_last((*(position[..., i] + radius * direction[i] for i in range(3)), scale(u_goal_yaw, *p.goal_yaw)))
+        if p.goal_depth is None:
+            z = 2.0 * u_z - 1.0
+            rho = (1.0 - z * z).clamp_min(0.0).sqrt()
+            offset = tuple(radius * c for c in (rho * torch.cos(phi), rho * torch.sin(phi), z))
+        else:  # horizontal distance and azimuth, depth change on its own
+            offset = (radius * torch.cos(phi), radius * torch.sin(phi), scale(u_z, *p.goal_depth))
+        goal = stack_last((*(position[..., i] + offset[i] for i in range(3)), scale(u_goal_yaw, *p.goal_yaw)))
         state = self.model.initial_state(position, scale(u_yaw, *p.start_yaw))
         obs, _ = self._observe(state, goal)
         d = self._distance(state, goal)
