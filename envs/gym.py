@@ -333,6 +333,8 @@ GYM_IDS = {
     "torchsub/Waypoint-BlueROV2Heavy-6DOF-v0": dict(task="waypoint", model="bluerov2_6dof", frame="vectored_6dof"),
     "torchsub/Tracking-BlueROV2-6DOF-v0": dict(task="tracking", model="bluerov2_6dof", frame="vectored"),
     "torchsub/Hydrobatics-BlueROV2Heavy-v0": dict(task="hydrobatics", model="bluerov2_6dof", frame="vectored_6dof"),
+    "torchsub/PipelineFollowing-BlueROV2Heavy-AltHold-v0": dict(task="pipeline_rov", model="bluerov2_6dof",
+                                                                frame="vectored_6dof", mode="alt_hold"),
 }
 
 for _id, _kwargs in GYM_IDS.items():

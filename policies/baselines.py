@@ -17,7 +17,7 @@ from torch import nn
 from envs.gnc import ssa
 from envs.vehicles.base import VehicleModel
 
-__all__ = ["ReportPID", "LOSTracker", "AttitudePD", "make_baseline", "BASELINES", "BASELINE_TASKS"]
+__all__ = ["ReportPID", "LOSTracker", "AttitudePD", "PipelineSupervisor", "make_baseline", "BASELINES", "BASELINE_TASKS"]
 
 
 class ReportPIDCore(nn.Module):
@@ -149,13 +149,52 @@ def AttitudePD(model: VehicleModel, **gains) -> TensorDictModule:
     return TensorDictModule(AttitudePDCore(model, **gains), in_keys=["observation"], out_keys=["action"])
 
 
+class PipelineSupervisorCore(nn.Module):
+    """The paper's heuristic supervisor (docs/spec.md §A4) on the BlueROV2's sticks (our pipeline baseline).
+
+    Reads the BlueROV2 pipeline env's observation (:class:`envs.tasks.pipeline_rov.PipelineROVEnv`:
+    ``x1, y1, x2, y2, seen, u, v, r, dz``). As the paper's supervisor it heads for the visible endpoint
+    furthest from the vehicle: ``α = atan2(lateral, forward)`` of that end, yaw stick ``K_ψ α``;
+    forward stick ``u_max cos α`` (no surge while it points more than 90° off), lateral stick
+    ``K_y e_dist`` towards the pipe's centre line (``e_dist = (x1 + x2)/2``), throttle ``−K_z dz``
+    (throttle + climbs). Out of view it centres the sticks (the env's search flies then). Gains tuned
+    here on the random tracks in ALT_HOLD (README "Pipeline following on the BlueROV2"):
+    ``K_ψ = 1.5, u_max = 0.5, K_y = 0.8, K_z = 1.0``.
+    """
+
+    def __init__(self, model: VehicleModel, k_yaw: float = 1.5, u_max: float = 0.5, k_lat: float = 0.8, k_z: float = 1.0):
+        super().__init__()
+        if "thruster1" in model.action_names:
+            raise ValueError("PipelineSupervisor drives pilot axes; use action_mode='pilot' for the 6-DOF model")
+        self.model = model
+        self.k_yaw, self.u_max, self.k_lat, self.k_z = k_yaw, u_max, k_lat, k_z
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        x1, y1, x2, y2, seen, dz = (observation[..., i] for i in (0, 1, 2, 3, 4, 8))
+        far_is_further = x1 * x1 + y1 * y1 >= x2 * x2 + y2 * y2
+        lat, fwd = torch.where(far_is_further, x1, x2), torch.where(far_is_further, y1, y2)
+        alpha = torch.atan2(lat, fwd)
+        axes = torch.stack((self.u_max * torch.cos(alpha).clamp_min(0.0), self.k_lat * 0.5 * (x1 + x2), -self.k_z * dz,
+                            self.k_yaw * alpha), -1) * (seen > 0.5).to(observation.dtype).unsqueeze(-1)
+        extra = self.model.action_dim - 4
+        if extra:
+            axes = torch.cat((axes, axes.new_zeros(*axes.shape[:-1], extra)), -1)
+        return axes.clamp(-1.0, 1.0)
+
+
+def PipelineSupervisor(model: VehicleModel, **gains) -> TensorDictModule:
+    """The heuristic pipeline supervisor as a TorchRL policy module (BlueROV2 pipeline env only)."""
+    return TensorDictModule(PipelineSupervisorCore(model, **gains), in_keys=["observation"], out_keys=["action"])
+
+
 #: baseline name -> factory(model) -> TensorDictModule
-BASELINES = {"report_pid": ReportPID, "los": LOSTracker, "attitude_pd": AttitudePD}
+BASELINES = {"report_pid": ReportPID, "los": LOSTracker, "attitude_pd": AttitudePD, "supervisor": PipelineSupervisor}
 
 
 #: baseline name -> the tasks whose tensordicts it reads (the PID: ``state`` and ``goal``; LOS and the
 #: attitude PD: their task's observation layout)
-BASELINE_TASKS = {"report_pid": ("waypoint", "tracking"), "los": ("tracking",), "attitude_pd": ("hydrobatics",)}
+BASELINE_TASKS = {"report_pid": ("waypoint", "tracking"), "los": ("tracking",), "attitude_pd": ("hydrobatics",),
+                  "supervisor": ("pipeline_rov",)}
 
 
 def make_baseline(name: str, model: VehicleModel, task: str | None = None) -> TensorDictModule:

@@ -42,7 +42,7 @@ _check = check_range  # the one option validator (envs.checks)
 class EnvConfig:
     """Task and vehicle."""
 
-    task: Literal["waypoint", "pipeline", "tracking", "hydrobatics"] = "waypoint"
+    task: Literal["waypoint", "pipeline", "pipeline_rov", "tracking", "hydrobatics"] = "waypoint"
     """task name (envs.list_tasks())"""
     model: Literal["bluerov2_4dof", "bluerov2_6dof", "auv_3dof"] = "bluerov2_4dof"
     """vehicle model (envs.list_models()); the pipeline task flies the paper's auv_3dof"""
@@ -63,9 +63,11 @@ class EnvConfig:
     time_penalty: float = 0.0
     """waypoint task: per-step penalty subtracted from the reward (the report's "time penalty"; 0: off)"""
     max_tilt: Optional[float] = None
-    """waypoint and tracking tasks, 6-DOF: |roll|/|pitch| limit (rad) that fails an episode; default 20° in STABILIZE/ALT_HOLD, off in MANUAL; inf: off"""
+    """waypoint, tracking and pipeline_rov tasks, 6-DOF: |roll|/|pitch| limit (rad) that fails an episode; default 20° in STABILIZE/ALT_HOLD, off in MANUAL; inf: off"""
     track: Optional[str] = None
-    """pipeline task only: track name(s), comma-separated, cycled over the batch (default 'analysis')"""
+    """pipeline tasks only: track name(s), comma-separated, cycled over the batch (default 'analysis'; pipeline_rov: 'random')"""
+    perception: bool = False
+    """pipeline_rov task: observe the OpenCV detector on rendered camera frames instead of the camera's exact geometry (evaluation; ~35 ms per vehicle and decision)"""
     shapes: Optional[str] = None
     """tracking task only: trajectory shape(s), comma-separated, cycled over the batch (default 'line')"""
     manoeuvres: Optional[str] = None
@@ -77,7 +79,7 @@ class EnvConfig:
     mode: Optional[Literal["manual", "stabilize", "alt_hold"]] = None
     """6-DOF only: ArduSub flight mode the policy flies through (default manual: sticks straight to the mixer)"""
     current_max: float = 0.0
-    """tracking and hydrobatics tasks, 6-DOF: random horizontal current per element, up to this (m/s)"""
+    """tracking, hydrobatics and pipeline_rov tasks, 6-DOF: random horizontal current per element, up to this (m/s)"""
     randomise: float = 0.0
     """tracking and hydrobatics tasks: domain randomisation of mass/damping/thrust, ± this fraction"""
     sensor_noise: float = 0.0
@@ -132,7 +134,8 @@ class EnvConfig:
         for name in sorted({o for e in TASKS.values() for o in e.options}):  # another task's option would be lost
             if getattr(self, name) != defaults[name] and name not in entry.options:
                 tasks = [t for t, e in TASKS.items() if name in e.options]
-                raise ValueError(f"--{name.replace('_', '-')} applies to the {' and '.join(tasks)} task{'s' * (len(tasks) > 1)} only")
+                names = tasks[0] if len(tasks) == 1 else ", ".join(tasks[:-1]) + " and " + tasks[-1]
+                raise ValueError(f"--{name.replace('_', '-')} applies to the {names} task{'s' * (len(tasks) > 1)} only")
         for name in ("track", "shapes", "manoeuvres"):
             value = getattr(self, name)
             if value is not None and not all(part.strip() for part in value.split(",")):

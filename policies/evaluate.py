@@ -13,7 +13,7 @@ import time
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["run_episodes", "last_steps", "episode_outcomes", "episode_metrics", "evaluate", "tracking_metrics", "hydrobatics_metrics", "evaluate_run",
+__all__ = ["run_episodes", "last_steps", "episode_outcomes", "episode_metrics", "evaluate", "tracking_metrics", "hydrobatics_metrics", "pipeline_rov_metrics", "evaluate_run",
            "evaluate_policy", "eval_overrides", "eval_setup"]
 
 
@@ -124,6 +124,27 @@ def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor, dt: float |
     if dt is not None:
         out["time_s"] = round(out["mean_length"] * dt, 2)
     return out
+
+
+def pipeline_rov_metrics(rollout: TensorDictBase, env) -> dict:
+    """Figures of a ``[B, T]`` rollout of :class:`envs.tasks.pipeline_rov.PipelineROVEnv`, each episode up to its end.
+
+    ``seen_fraction`` (decisions with the pipe in view: detected, with ``perception=True``),
+    ``cross_track_rms_m`` (over every decision of every episode, true horizontal distance to the
+    pipeline), ``completion`` (mean progress at the end over the pipeline's length), ``time_s``.
+    """
+    done = rollout["next", "done"].squeeze(-1)
+    B, T = done.shape
+    first = last_steps(rollout)
+    alive = torch.arange(T, device=done.device).expand(B, T) <= first.unsqueeze(-1)
+    ct = rollout["next", "cross_track"].squeeze(-1).double()
+    seen = rollout["next", "seen"].squeeze(-1).double()
+    n = alive.sum().double()
+    completion = rollout["next", "completion"].squeeze(-1).gather(1, first.unsqueeze(-1)).squeeze(-1)  # its own track's
+    return {"seen_fraction": round(float((seen * alive).sum() / n), 4),
+            "cross_track_rms_m": round(float(((ct * ct * alive).sum() / n).sqrt()), 4),
+            "completion": round(float(completion.mean()), 4),
+            "time_s": round(float((first + 1).double().mean()) * env.model.dt, 2)}
 
 
 def hydrobatics_metrics(rollout: TensorDictBase, env) -> dict:

@@ -21,7 +21,7 @@ from typing import Callable, Optional
 import envs
 
 from . import reports
-from .evaluate import hydrobatics_metrics, tracking_metrics
+from .evaluate import hydrobatics_metrics, pipeline_rov_metrics, tracking_metrics
 
 __all__ = ["TaskEntry", "TASKS", "task_entry"]
 
@@ -111,6 +111,12 @@ TASKS: dict[str, TaskEntry] = {
         baselines=("attitude_pd",), metrics=lambda rollout, env: {"manoeuvres": hydrobatics_metrics(rollout, env)},
         plot=reports.plot_hydrobatics_run, eval_options=("manoeuvres", "rate_range", "current_max"),
         export_refusal=None),
+    "pipeline_rov": TaskEntry(
+        name="pipeline_rov", options=("track", "current_max", "randomise", "max_tilt", "perception"),
+        env_options=lambda cfg: {"track": _names(cfg.track, "random"), "current_max": cfg.current_max,
+                                 "randomise": cfg.randomise, **({"perception": True} if cfg.perception else {}), **_tilt(cfg)},
+        baselines=("supervisor",), metrics=pipeline_rov_metrics, plot=reports.plot_learning_curve_only,
+        eval_options=("track", "current_max", "perception"), export_refusal=None),
     "pipeline": TaskEntry(
         name="pipeline", options=("track",), env_options=lambda cfg: {"track": _names(cfg.track, "analysis")},
         baselines=(), metrics=None, plot=reports.plot_learning_curve_only, eval_options=(),

@@ -95,7 +95,8 @@ from ..vehicles.auv_3dof import PaperAUV3DOF
 from ..registry import register_task
 from .base import TaskEnv
 
-__all__ = ["PipelineEnv", "TRACKS", "VALIDATION_TRACKS", "SEARCHES", "camera_view", "CAMERA", "pipeline_reward", "random_tracks"]
+__all__ = ["PipelineEnv", "TRACKS", "VALIDATION_TRACKS", "SEARCHES", "camera_view", "clip_polyline", "heading_frame", "CAMERA",
+           "pipeline_reward", "random_tracks"]
 
 TRACKS: dict[str, tuple[tuple[float, float], ...]] = {
     "analysis": ((-1.0, 0.0), (3.5, 0.0), (3.5, -3.0), (-10.0, -3.0)),
@@ -161,22 +162,44 @@ def camera_view(pose: torch.Tensor, track: torch.Tensor, forward=CAMERA["forward
 
     Returns ``(visible [B], far [B, 2], near [B, 2])`` with points as
     ``(lateral, forward)`` camera coordinates (m); zeros where not visible.
-    Each segment is clipped to the rectangle (Liang–Barsky); the connected
+    Each segment is clipped to the rectangle (:func:`clip_polyline`); the connected
     visible piece furthest along the pipeline is chosen (module docstring).
     """
-    B, P, _ = track.shape
-    eps = 1e-9
-    rel = track - pose[:, None, 0:2]
+    fwd, lat = heading_frame(pose, track)
+    # the rectangle as half-planes n·(forward, lateral) <= c
+    halfplanes = ((-1.0, 0.0, -forward[0]), (1.0, 0.0, forward[1]), (0.0, -1.0, -lateral[0]), (0.0, 1.0, lateral[1]))
+    return clip_polyline(fwd, lat, halfplanes)
+
+
+def heading_frame(pose: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``points [B, P, 2]`` (north, east) relative to ``pose [B, ≥3]`` (north, east, ψ): ``(forward, lateral)`` ``[B, P]`` each."""
+    rel = points - pose[:, None, 0:2]
     c, s = torch.cos(pose[:, 2:3]), torch.sin(pose[:, 2:3])
-    fwd = c * rel[..., 0] + s * rel[..., 1]  # [B, P]
-    lat = -s * rel[..., 0] + c * rel[..., 1]
+    return c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]
+
+
+def clip_polyline(fwd: torch.Tensor, lat: torch.Tensor, halfplanes, choose: str = "last"):
+    """The visible piece of polylines ``(fwd, lat) [B, P]`` inside a convex region: ``(visible [B], far [B, 2], near [B, 2])``.
+
+    ``halfplanes``: ``(n_f, n_l, c)`` triples, the region ``n_f·forward + n_l·lateral <= c`` (numbers or
+    tensors broadcasting to ``[B, P-1]``). Each segment is clipped by Liang–Barsky (Cyrus–Beck for a
+    general convex polygon); of the connected visible pieces the one furthest along the polyline
+    (``choose="last"``, the paper's camera) or the longest (``"longest"``, as the OpenCV detector keeps
+    the largest region) is chosen: ``far`` its end, ``near`` its start, as ``(lateral, forward)`` (m);
+    zeros where nothing is visible. Written here because the batch of clipped polylines must stay one tensor program (no
+    geometry library clips thousands of polylines per step on the device).
+    """
+    B = fwd.shape[0]
+    eps = 1e-9
     a_f, a_l = fwd[:, :-1], lat[:, :-1]
     d_f, d_l = fwd[:, 1:] - a_f, lat[:, 1:] - a_l
     t0 = torch.zeros_like(a_f)
     t1 = torch.ones_like(a_f)
     ok = (d_f.abs() + d_l.abs()) > eps  # zero-length (padding) segments are never visible
-    # Liang–Barsky: for each boundary p·t <= q
-    for p, q in ((-d_f, a_f - forward[0]), (d_f, forward[1] - a_f), (-d_l, a_l - lateral[0]), (d_l, lateral[1] - a_l)):
+    # Liang–Barsky: for each boundary n·(a + t d) <= c, i.e. p·t <= q with p = n·d, q = c − n·a
+    for n_f, n_l, c in halfplanes:
+        p = n_f * d_f + n_l * d_l
+        q = c - (n_f * a_f + n_l * a_l)
         parallel = p.abs() < eps
         ok = ok & ~(parallel & (q < 0))
         t = q / torch.where(parallel, torch.ones_like(p), p)
@@ -184,15 +207,24 @@ def camera_view(pose: torch.Tensor, track: torch.Tensor, forward=CAMERA["forward
         t1 = torch.where(~parallel & (p > 0), torch.minimum(t1, t), t1)
     vis = ok & (t1 > t0 + 1e-6)  # [B, K]
     K = vis.shape[1]
-    idx = torch.arange(K, device=track.device).expand(B, K)
+    idx = torch.arange(K, device=fwd.device).expand(B, K)
     visible = vis.any(-1)
-    k_far = torch.where(vis, idx, torch.full_like(idx, -1)).max(-1).values.clamp_min(0)
-    # start of the connected piece ending at k_far: walk back over segments joined in view
+    # start of the connected piece ending at each segment: walk back over segments joined in view
     joined = torch.zeros_like(vis)
     joined[:, 1:] = vis[:, 1:] & vis[:, :-1] & (t0[:, 1:] <= 1e-6) & (t1[:, :-1] >= 1 - 1e-6)
     start = torch.zeros_like(idx)
     for k in range(1, K):
         start[:, k] = torch.where(joined[:, k], start[:, k - 1], idx[:, k])
+    if choose == "last":
+        k_far = torch.where(vis, idx, torch.full_like(idx, -1)).max(-1).values.clamp_min(0)
+    elif choose == "longest":  # the running visible length of each piece peaks at its last segment
+        run = torch.where(vis, (t1 - t0) * torch.sqrt(d_f * d_f + d_l * d_l), torch.zeros_like(t0))
+        piece = [run[:, 0]]
+        for k in range(1, K):
+            piece.append(run[:, k] + torch.where(joined[:, k], piece[-1], torch.zeros_like(piece[-1])))
+        k_far = torch.stack(piece, -1).argmax(-1)
+    else:
+        raise ValueError(f"choose must be 'last' or 'longest', got {choose!r}")
     k_near = start.gather(1, k_far[:, None]).squeeze(1)
 
     def point(k, t):
