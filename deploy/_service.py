@@ -1,6 +1,6 @@
 """A socket server running on a background thread: start/stop and ``with`` support.
 
-Shared by the test vehicle and the SITL bridge. A subclass sets ``self.sock``,
+Shared by the test vehicle, the SITL bridge and the USBL and camera simulators. A subclass sets ``self.sock``,
 ``self._stop`` (a ``threading.Event``) and ``self._thread = None`` and
 implements ``_serve()``, which returns when ``self._stop`` is set.
 """

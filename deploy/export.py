@@ -59,7 +59,7 @@ UNITS = {
     "u": "m/s", "v": "m/s", "w": "m/s", "p": "rad/s", "q": "rad/s", "r": "rad/s",
     "gx": "1", "gy": "1", "gz": "1", "heading_error": "rad",
     "rate_ref_x": "rad/s", "rate_ref_y": "rad/s", "rate_ref_z": "rad/s", "hold_x": "m", "hold_y": "m", "hold_z": "m",
-    "to_go": "1",
+    "to_go": "1", "x1": "m", "y1": "m", "x2": "m", "y2": "m", "seen": "1", "dz": "m",
 }
 
 def _unit(name: str) -> str:
@@ -188,6 +188,8 @@ def export_run(run_dir: Path, out: Path, onnx: bool = True, check_samples: int =
         offset_frame, success = "heading", (env.complete_distance, None)
     elif task == "hydrobatics":
         offset_frame, success = "body", (env.drift_limit, env.spec()["tolerance_rad"])
+    elif task == "pipeline_rov":  # completion: within complete_margin of the pipeline's end (scored on the truth)
+        offset_frame, success = "heading", (env.complete_margin, None)
     else:
         offset_frame, success = env.offset_frame, (env.success_distance, env.success_heading)
     manifest = {

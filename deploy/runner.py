@@ -167,6 +167,12 @@ class RunnerConfig:
     nav_hold_after_s: float = 2.0
     """navigation filter: still without a fix this long after going neutral -> ALT_HOLD (the autopilot holds depth
     and heading) until fixes are fused again, then back to the policy's mode"""
+    camera: str = "0.0.0.0:27100"
+    """pipeline policies: host:port the camera's frames arrive on (deploy.camera's datagrams)"""
+    frame_timeout_s: float = 1.0
+    """pipeline policies: no camera frame newer than this (vehicle s) -> the lost-pipe stages (deploy.pipefollow)"""
+    neutral_s: float = 2.0
+    """pipeline policies: after the search, sticks centred this long (s) before ALT_HOLD holds the vehicle"""
 
     def validate(self) -> "RunnerConfig":
         for name, lo, hi in (("telemetry_hz", 0.2, 400.0), ("telemetry_timeout_s", 0.01, 60.0),
@@ -208,6 +214,13 @@ class RunnerConfig:
         host, _, port = self.usbl.rpartition(":")
         if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
             raise DeployError(f"usbl must be HOST:PORT, got {self.usbl!r}")
+        for name, lo, hi in (("frame_timeout_s", 0.05, 60.0), ("neutral_s", 0.0, 600.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+                raise DeployError(f"{name} must be in [{lo}, {hi}], got {v!r}")
+        host, _, port = self.camera.rpartition(":")
+        if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise DeployError(f"camera must be HOST:PORT, got {self.camera!r}")
         if self.manoeuvre_direction not in (1, -1):
             raise DeployError(f"manoeuvre_direction must be 1 or -1, got {self.manoeuvre_direction!r}")
         if self.mode is not None and self.mode.upper() not in MODES:
@@ -276,9 +289,9 @@ class Runner:
             raise DeployError(str(exc)) from None
         man = self.manifest
         self.task = man.get("task")
-        if self.task not in ("waypoint", "tracking", "hydrobatics"):
-            raise DeployError(f"policy was trained for task {self.task!r}; the runner flies 'waypoint', 'tracking' and "
-                              f"'hydrobatics' policies")
+        if self.task not in ("waypoint", "tracking", "hydrobatics", "pipeline_rov"):
+            raise DeployError(f"policy was trained for task {self.task!r}; the runner flies 'waypoint', 'tracking', "
+                              f"'hydrobatics' and 'pipeline_rov' policies")
         if self.cfg.track is not None and self.task != "tracking":
             raise DeployError(f"--track flies a tracking policy's reference path; this is a {self.task!r} policy "
                               f"(give it goals, or --trajectory to chain a path's points as goals)")
@@ -330,6 +343,13 @@ class Runner:
                 raise DeployError("a hydrobatics policy flies a manoeuvre where it starts (--manoeuvre NAME), not goals")
             self.episode = ManoeuvreFlight(self.model, man, self.cfg.manoeuvre, self.cfg.manoeuvre_rate,
                                            self.cfg.manoeuvre_direction)
+        elif self.task == "pipeline_rov":
+            from .pipefollow import PipelineFlight
+
+            if goals:
+                raise DeployError("a pipeline policy follows the pipe its camera sees (--camera HOST:PORT), not goals")
+            self.episode = PipelineFlight(self.model, man, self.cfg.camera, self.cfg.frame_timeout_s, self.cfg.neutral_s)
+            self.episode.open()  # the camera's port now: one in use is refused before anything is armed
         if self.episode is not None:
             goals = []
         else:
@@ -727,6 +747,8 @@ class Runner:
                     self.log.close()
                 if self.usbl is not None:
                     self.usbl.close()
+                if self.episode is not None and hasattr(self.episode, "close"):
+                    self.episode.close()
                 self.mav.close()
         summary.update(counts=self.counts, warnings=self.warnings, interrupted=interrupted, armed_at_end=self.tel.get("armed"),
                        gain_in_effect=self.gain_in_effect(), expected_gain=self.expected_gain,
@@ -771,6 +793,7 @@ class Runner:
         leg_start = None
         tilt_max = [0.0, 0.0]
         nav_stale_since, holding, last_mode_try = None, False, -math.inf
+        camera_hold = False  # the pipeline's hold: the runner switched to ALT_HOLD and has not switched back
         while not self._stop.is_set():
             self._recv_all()
             now = time.monotonic()
@@ -859,7 +882,9 @@ class Runner:
                                            t.get("autopilot_position")))
                 if self.episode is not None:
                     state = self.episode.state(t["position"], t["velocity"], t["euler"], t["rates"])
-                    obs = self.episode.step(state)
+                    # the camera loop ages its frames on the autopilot's clock, whatever clock paces the loop
+                    obs = (self.episode.step(state, t["t_vehicle_ms"] / 1e3) if self.episode.kind == "pipeline"
+                           else self.episode.step(state))
                 else:
                     state = self._state()
                     goal = self.goals[goal_i]
@@ -873,6 +898,30 @@ class Runner:
                     self.counts["clamped_action"] += 1
                 axes = dict(self.neutral)
                 axes.update(zip(self.pilot_axes, action))
+                if self.episode is not None and self.episode.kind == "pipeline":
+                    # the lost-pipe stages fly instead of the policy (deploy.pipefollow): search, neutral, ALT_HOLD.
+                    # The runner switches the mode only into its own hold and back out of it: a mode set by anyone
+                    # else (a pilot, a failsafe) is never undone here
+                    over, want = self.episode.override()
+                    if over is not None:
+                        axes = dict(self.neutral)
+                        axes.update(over)
+                        flag = self.episode.stage
+                    if want == "ALT_HOLD" and not camera_hold:
+                        if clock_s - last_mode_try >= 1.0:  # a refused switch is retried once a second
+                            last_mode_try = clock_s
+                            if self._set_mode("ALT_HOLD", "pipe not seen: holding depth and heading"):
+                                camera_hold = True
+                                self.counts["camera_holds"] = self.counts.get("camera_holds", 0) + 1
+                    elif want is None and camera_hold:
+                        # the pipe seen again: centred sticks until the vehicle is back in the policy's mode
+                        axes, flag = dict(self.neutral), "camera_hold_exit"
+                        if t.get("mode") == MODES[self.mode_name] and self.mode_changes \
+                                and self.mode_changes[-1]["mode"] == self.mode_name:
+                            camera_hold = False
+                        elif clock_s - last_mode_try >= 1.0:
+                            last_mode_try = clock_s
+                            self._set_mode(self.mode_name, "pipe seen again: flying the policy")
                 if self.episode is not None:  # the episode's end (success or failure): neutral and stop
                     d = timed_out = None
                     if self.episode.end is not None:

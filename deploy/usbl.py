@@ -34,6 +34,8 @@ from typing import Callable
 
 import numpy as np
 
+from ._service import BackgroundServer
+
 __all__ = ["encode_fix", "decode_fix", "UsblSimulator", "UsblReceiver", "SENTENCE"]
 
 SENTENCE = "PTSUB"
@@ -80,7 +82,7 @@ def decode_fix(data: bytes) -> tuple[float, list[float], float]:
     return t, [n, e, d], sigma
 
 
-class UsblSimulator:
+class UsblSimulator(BackgroundServer):
     """Fixes of ``truth`` sent to ``address`` over UDP, on the truth's own clock (module docstring).
 
     Args:
@@ -102,21 +104,10 @@ class UsblSimulator:
         self.dropped = 0
         self.silent = threading.Event()  # set: no fixes go out (a test's acoustic blackout)
         self._stop = threading.Event()
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._thread = threading.Thread(target=self._run, daemon=True, name="usbl-simulator")
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._thread = None
 
-    def __enter__(self) -> "UsblSimulator":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
-        self._sock.close()
+    close = BackgroundServer.stop
 
     def _draw(self, t: float, pos) -> tuple[list[float], float, bool] | None:
         s = self.spec
@@ -131,7 +122,7 @@ class UsblSimulator:
             fix = fix + s.usbl_outlier_m * np.array([math.cos(a), math.sin(a), 0.0])
         return fix.tolist(), sigma, outlier
 
-    def _run(self) -> None:
+    def _serve(self) -> None:
         next_ping, pending = None, []
         while not self._stop.is_set():
             now = self.truth()
@@ -151,7 +142,7 @@ class UsblSimulator:
             while pending and t >= pending[0][0]:
                 _, t_meas, fix, sigma, outlier = pending.pop(0)
                 try:
-                    self._sock.sendto(encode_fix(t_meas, fix, sigma), self.address)
+                    self.sock.sendto(encode_fix(t_meas, fix, sigma), self.address)
                     self.sent.append((t, t_meas, fix, sigma, outlier))
                 except OSError:
                     self.dropped += 1

@@ -715,6 +715,17 @@ def plot_tracking_validation(result: dict, path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def _run_watched(runner, watch) -> dict:
+    """``runner.run()`` with ``watch(done)`` on a thread beside it: it calls ``runner.stop()`` when the flight is
+    over, and returns once ``done`` (a ``threading.Event``) is set, which happens when the run ends."""
+    done = threading.Event()
+    threading.Thread(target=watch, args=(done,), daemon=True).start()
+    try:
+        return runner.run()
+    finally:
+        done.set()
+
+
 def _wait_for_ekf(sitl, timeout_s: float = 120.0) -> None:
     """Wait until ArduSub's EKF reports a position (``LOCAL_POSITION_NED``): its attitude has converged too.
 
@@ -818,7 +829,7 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
                 print(f"sitl-nav: {minutes:g} min (SITL's clock) on the navigation filter ...", file=sys.stderr, flush=True)
             runner = Runner(policy, goals, cfg)
 
-            def stop_when_flown():  # minutes on SITL's clock (lockstep SITL can run slower than the wall)
+            def stop_when_flown(done):  # minutes on SITL's clock (lockstep SITL can run slower than the wall)
                 while not done.is_set():
                     tr = getattr(runner, "nav_trace", None)  # set once run() starts
                     if tr and tr[-1][0] - tr[0][0] >= 60e3 * minutes:
@@ -826,13 +837,7 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
                         return
                     time.sleep(0.05)
 
-            done = threading.Event()
-            watcher = threading.Thread(target=stop_when_flown, daemon=True)
-            watcher.start()
-            try:
-                summary = runner.run()
-            finally:
-                done.set()
+            summary = _run_watched(runner, stop_when_flown)
             fixes = list(usbl.sent)
         truth_rows = torch.tensor(bridge.truth, dtype=torch.float64)
     if not runner.nav_trace:
@@ -974,5 +979,210 @@ def plot_nav_validation(result: dict, path: Path) -> Path:
     score = "" if rate is None else (f"; {100 * rate:.1f} % of {len(result['episodes'])} goals reached on the truth "
                                      f"({result['success_radius_m']:g} m)")
     fig.suptitle(f"navigation filter on ArduSub SITL ({result['frame']}, {result['flown_s']:.0f} s{score})")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _pipe_env(man, track: str, **options):
+    """A one-vehicle ``pipeline_rov`` env on ``track`` with the rules the manifest's policy trained with."""
+    import envs
+
+    spec = man["pipeline_rov"]
+    rules = {k: spec[k] for k in ("altitude", "seabed_depth", "max_range", "max_steps", "min_speed", "max_lost",
+                                  "search_yaw", "complete_margin") if k in spec}
+    tilt = {} if "max_tilt" not in spec else {"max_tilt": math.inf if spec["max_tilt"] is None else spec["max_tilt"]}
+    return envs.make("pipeline_rov", model=man["model"], **man.get("model_options", {}), batch_size=[1], track=track,
+                     **rules, **tilt, **options)
+
+
+def _sim_pipeline(pol, man, track: str, perception: bool = False, seed: int = 0) -> tuple[dict, list]:
+    """The exported pipeline policy flown in the sim along ``track`` from the sim's exact start (on the pipe, at
+    rest): its figures (:func:`policies.evaluate.pipeline_rov_metrics` and the episode's) and the path (north, east)."""
+    from tensordict.nn import TensorDictModule
+
+    from policies.evaluate import episode_metrics, pipeline_rov_metrics
+
+    env = _pipe_env(man, track, start_noise=0.0, perception=perception, seed=seed)
+    actor = TensorDictModule(lambda obs: pol(obs).clamp(-1.0, 1.0), in_keys=["observation"], out_keys=["action"])
+    with torch.no_grad():
+        rollout = env.rollout(env.max_steps, policy=actor, break_when_any_done=True)
+    m = episode_metrics(rollout)
+    figs = {"success": m["success_rate"] == 1.0, **pipeline_rov_metrics(rollout, env), "decisions": int(m["mean_length"])}
+    path = rollout["next", "state"][0, :, 0:2].tolist()
+    return figs, path
+
+
+def sitl_pipe(policy: Path, track: str = "paper_validation", sitl_options: dict | None = None,
+              runner_options: dict | None = None, progress: bool = True, camera_hz: float = 10.0, water: str = "clear",
+              strip_every_s: float = 4.0, perception_sim: bool = True) -> dict:
+    """Fly a BlueROV2 pipeline policy along ``track`` on ArduSub SITL with the camera in the loop; the sim beside it.
+
+    The bridge's vehicle starts on the pipeline's first segment, ``altitude`` above the seabed as in training
+    (``seabed_depth − altitude`` deep), heading along the pipe. A :class:`deploy.camera.CameraSimulator` renders
+    its view from the bridge's true pose at ``camera_hz`` of SITL's clock and sends the frames over UDP; the
+    runner (:mod:`deploy.pipefollow`) detects the pipe in each, builds the observation, runs the exported policy
+    and sends the sticks, in the policy's flight mode, on the autopilot's velocities and yaw rate. The flight ends
+    when the truth reaches the pipeline's end (the env's completion) or at the env's step limit.
+
+    Returns the SITL flight's figures (the fraction of decisions with the pipe detected, each lost-pipe stage's
+    count; scored on the bridge's truth: cross-track RMS, completion, time) beside the same policy flown in the sim
+    from the same start, with the camera's exact geometry and (``perception_sim``) with rendered frames through the
+    same detector, and a strip of frames with their detections (``strip``: BGR image, written by the command).
+    """
+    from .camera import CameraSimulator
+    from .runner import Runner, RunnerConfig
+    from .sitl import ArduSubSitl
+    from envs.tasks.pipeline import TRACKS
+
+    pol, man = _load_6dof_policy(policy, "pipeline_rov", "sitl-pipe")
+    if track not in TRACKS:
+        raise DeployError(f"unknown track {track!r}; tracks: {sorted(TRACKS)}")
+    spec = man.get("pipeline_rov")
+    if not isinstance(spec, dict):
+        raise DeployError(f"{policy}: the manifest has no pipeline_rov block: export it again with this version")
+    frame = man.get("model_options", {}).get("frame", "vectored")
+    vehicle = man.get("model_options", {}).get("parameters", "von_benzon_2022")
+    depth0 = float(spec["seabed_depth"]) - float(spec["altitude"])
+    score = _pipe_env(man, track)
+    limit = int(score._step_limit[0, 0])
+    track_ned = TRACKS[track]
+    sitl_options = dict(sitl_options or {})
+    port = 27100 + 10 * int(sitl_options.get("instance", 0))
+    start = (0.0, 0.0, depth0)  # on the first segment, 1 m along it (it starts 1 m behind the origin), as the sim's
+    with ArduSubSitl(frame, start_position_ned=start, bridge_options={"record_hz": 50, "parameters": vehicle},
+                     **sitl_options) as sitl:
+        bridge = sitl.bridge
+
+        def truth():
+            rows = bridge.truth
+            return (rows[-1][0], list(rows[-1][1:4]), list(rows[-1][4:7])) if rows else None
+
+        keep = max(1, int(round(strip_every_s * camera_hz)))
+        with CameraSimulator(truth, ("127.0.0.1", port), track_ned, float(spec["seabed_depth"]), water=water,
+                             rate_hz=camera_hz, keep_every=keep, seed=0) as camera:
+            cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, **(runner_options or {}), "connect": sitl.url,
+                                  "camera": f"127.0.0.1:{port}", "clock": "vehicle",
+                                  "duration_s": 3.0 * limit * float(man["dt_s"]) + 120.0})  # a wall cap
+            if progress:
+                print(f"sitl-pipe: {track} with the camera at {camera_hz:g} Hz (the EKF first, about 45 s) ...",
+                      file=sys.stderr, flush=True)
+            runner = Runner(policy, [], cfg)
+            reached = {}
+
+            def stop_at_the_end(done):  # the env's completion on the truth, or its step limit
+                prev = torch.ones(1, 1)
+                while not done.is_set():
+                    ep, rows = runner.episode, bridge.truth
+                    if rows and getattr(ep, "decisions", 0) > 0:
+                        p, ct = score._progress(torch.tensor([rows[-1][1:4]], dtype=torch.float32), prev)
+                        prev = p
+                        if float(p) >= float(score._track_len) - score.complete_margin and float(ct) < 1.0:
+                            reached.update(t_s=rows[-1][0], progress=float(p))  # the flight's end: the truth there
+                            runner.stop()
+                            return
+                        if ep.decisions >= limit:
+                            runner.stop()
+                            return
+                    time.sleep(0.05)
+
+            summary = _run_watched(runner, stop_at_the_end)
+            kept = list(camera.kept)
+            cam_stats = {"sent": camera.sent, "late": camera.late, "rate_hz": camera_hz,
+                         "render_ms_median": round(sorted(camera.render_ms)[len(camera.render_ms) // 2], 1)
+                         if camera.render_ms else None}
+        truth_rows = torch.tensor(bridge.truth, dtype=torch.float64)
+    ep = runner.episode
+    if not getattr(ep, "log", None):
+        raise DeployError(f"the flight did not start: {summary.get('warnings')} | {sitl.log_tail()}")
+    # scored on the bridge's truth at each decision, by the env's own progress and cross-track
+    rows = _interp(truth_rows, torch.tensor([r["t_s"] for r in ep.log], dtype=torch.float64))
+    prev, cross, path = torch.ones(1, 1), [], []
+    for row in rows:
+        prev, ct = score._progress(row[None, 0:3].to(torch.float32), prev)
+        cross.append(float(ct))
+        path.append(row[0:2].tolist())
+    cross = cross[1:]  # after each action, as the sim's figures
+    length = float(score._track_len)
+    # completion: the truth's progress where the flight ended (the watcher stops the runner from the newest truth,
+    # a few hundredths of a second after its last decision)
+    completion = min(max(float(prev), reached.get("progress", 0.0)) / length, 1.0)
+    sitl_figs = {"success": bool(reached),
+                 "detected_fraction": ep.summary()["detected_fraction"],
+                 "cross_track_rms_m": round(math.sqrt(sum(c * c for c in cross) / len(cross)), 4) if cross else None,
+                 "completion": round(completion, 4), "time_s": round(len(ep.log) * float(man["dt_s"]), 2),
+                 "decisions": len(ep.log), "max_roll_deg": summary.get("max_roll_deg"),
+                 "max_pitch_deg": summary.get("max_pitch_deg"), "camera_loop": ep.summary(), "camera": cam_stats}
+    sim, sim_path = _sim_pipeline(pol, man, track)
+    out = {"policy": str(policy), "track": track, "frame": frame, "mode": getattr(score.model, "mode", "manual"),
+           "track_length_m": round(length, 3), "step_limit": limit, "sitl": sitl_figs, "sim_geometry": sim,
+           "cross_track_rms_rel_diff_geometry": round(sitl_figs["cross_track_rms_m"] / sim["cross_track_rms_m"] - 1, 4)
+           if sitl_figs["cross_track_rms_m"] and sim["cross_track_rms_m"] else None,
+           "track_ned": [list(p) for p in track_ned], "sitl_path_ne": path, "sim_path_ne": sim_path,
+           "runner": {k: summary.get(k) for k in ("cycles", "counts", "warnings", "vehicle_period_ms", "cycle_compute_ms")}}
+    if perception_sim:
+        if progress:
+            print("sitl-pipe: the same track in the sim with rendered frames and the detector ...", file=sys.stderr, flush=True)
+        simp, simp_path = _sim_pipeline(pol, man, track, perception=True)
+        out.update(sim_perception=simp, sim_perception_path_ne=simp_path,
+                   cross_track_rms_rel_diff_perception=round(sitl_figs["cross_track_rms_m"] / simp["cross_track_rms_m"] - 1, 4)
+                   if sitl_figs["cross_track_rms_m"] and simp["cross_track_rms_m"] else None)
+    t_first, t_last = ep.log[0]["t_s"], ep.log[-1]["t_s"]
+    out["strip"] = _pipe_strip([k for k in kept if t_first <= k[1] <= t_last], track_ned, spec)
+    return out
+
+
+def _pipe_strip(kept, track_ned, spec, columns: int = 4, rows: int = 2, scale: float = 0.5):
+    """Up to ``columns × rows`` of the kept camera frames, evenly over the flight, each with its detection (red
+    near, yellow far, green centre-line) and the true visible endpoints (white crosses), each tile ``scale`` of the
+    frame's size: one BGR image, or None."""
+    import cv2
+    import numpy as np
+
+    from perception.camera import PinholeCamera
+    from perception.pipeline import detect, draw_detection
+    from perception.render import visible_endpoints
+
+    if not kept:
+        return None
+    cam = spec["camera"]
+    camera = PinholeCamera(int(cam["width"]), int(cam["height"]), float(cam["hfov_deg"]), float(cam["tilt_deg"]),
+                           tuple(cam["mount"]))
+    n = min(len(kept), columns * rows)
+    pick = [kept[round(i * (len(kept) - 1) / max(n - 1, 1))] for i in range(n)]
+    tiles = []
+    t0 = kept[0][1]
+    for seq, t, pose, altitude, image in pick:
+        det = detect(image, altitude, camera)
+        gt = visible_endpoints(pose, altitude, np.asarray(track_ned, dtype=float), camera)
+        tile = draw_detection(image, det, gt, camera, altitude, f"t={t - t0:.1f} s frame {seq}")
+        tiles.append(cv2.resize(tile, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA))
+    blank = np.zeros_like(tiles[0])
+    tiles += [blank] * (columns * rows - len(tiles))
+    return np.vstack([np.hstack(tiles[r * columns:(r + 1) * columns]) for r in range(rows)])
+
+
+def plot_pipe_validation(result: dict, path: Path) -> Path:
+    """The pipeline, the SITL flight (the bridge's truth) and the sim's flights (geometry, perception): top view."""
+    from policies.plots import save_figure  # first: it selects the Agg backend
+
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 6.0))
+    tr = torch.tensor(result["track_ned"])
+    ax.plot(tr[:, 1], tr[:, 0], "k-", lw=5, alpha=0.25, label="pipeline")
+    for key, style, label in (("sim_path_ne", "C1--", "sim (camera geometry)"), ("sim_perception_path_ne", "C2:",
+                              "sim (rendered frames + detector)"), ("sitl_path_ne", "C0-", "ArduSub SITL (truth)")):
+        if result.get(key):
+            p = torch.tensor(result[key])
+            ax.plot(p[:, 1], p[:, 0], style, lw=1.4, label=label)
+    s = result["sitl"]
+    ax.set_title(f"{result['track']} on ArduSub SITL, camera in the loop ({result['frame']}, {result['mode']})\n"
+                 f"detected {s['detected_fraction']:.1%} of decisions; cross-track RMS SITL {s['cross_track_rms_m']} m, "
+                 f"sim {result['sim_geometry']['cross_track_rms_m']} m", fontsize=9)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     return save_figure(fig, path)

@@ -8,8 +8,10 @@ Steps (``detect``), for a BGR ``uint8 [H, W, 3]`` frame:
 2. **Segmentation**: Otsu threshold of the cue, morphological opening, the
    largest connected component, grown by hysteresis through weaker cue
    connected to it (the far, more attenuated part of the pipe). "No pipe" when the frame is flat, the
-   component is too small, or its contrast (``(mean_in − mean_out) /
-   std_out`` of the cue) is below ``min_contrast``.
+   component is too small, its contrast (``(mean_in − mean_out) /
+   std_out`` of the cue) is below ``min_contrast``, or it covers more
+   seabed than a pipe could (``max_area_factor`` × ``pipe_width`` × the
+   view's diagonal on the seabed: a lit patch of sand).
 3. **Endpoints**: where the pipe crosses the image border, the middles of
    the component's border runs about one pipe wide (``pipe_width`` m seen at
    that range), entry = the run nearest the vehicle, exit = the run farthest
@@ -38,7 +40,7 @@ import numpy as np
 
 from .camera import PinholeCamera
 
-__all__ = ["Detection", "FrameError", "detect", "check_frame"]
+__all__ = ["Detection", "FrameError", "detect", "check_frame", "draw_detection"]
 
 
 class FrameError(ValueError):
@@ -100,7 +102,8 @@ def _border_runs(mask: np.ndarray) -> list[tuple[float, float, int]]:
 
 
 def detect(frame, altitude: float, camera: PinholeCamera = PinholeCamera(), *, min_contrast: float = 2.0,
-           min_area_fraction: float = 0.003, hysteresis: float = 0.65, pipe_width: float = 0.3) -> Detection:
+           min_area_fraction: float = 0.003, hysteresis: float = 0.65, pipe_width: float = 0.3,
+           max_area_factor: float = 2.0) -> Detection:
     """Detect the pipeline in ``frame`` (BGR ``uint8``) seen from ``altitude`` m (module docstring)."""
     frame = check_frame(frame)
     try:
@@ -148,6 +151,25 @@ def detect(frame, altitude: float, camera: PinholeCamera = PinholeCamera(), *, m
         return Detection(False, reason=f"contrast {contrast:.2f} below {min_contrast}", area_px=area)
     ys, xs = np.nonzero(comp)
     pts = np.stack((xs, ys), -1).astype(np.float32) + 0.5
+    # A pipe covers at most about its width times the longest line through the view (twice that for a corner's two
+    # legs) of seabed. A region that covers more is a lit or coloured patch of seabed, not the pipe (measured: with no
+    # pipe in view, the lamp-lit middle of the frame, 4.9 m² at 2 m altitude, 3.2 times a pipe's width times the view's
+    # diagonal, passed the contrast test at 2.2; 36 rendered views of pipes and corners covered at most 1.0 times it)
+    rays = camera.pixel_rays(pts)
+    down = rays[:, 2]
+    if bool((down > 1e-3).all()):
+        rng_m = float(altitude) / down
+        # each pixel's footprint on the seabed: its solid angle cos³α / fx² (α off the optical axis) times r² / cos of
+        # the incidence (the ray's down component); over a whole frame at 2 m it gives the footprint's 12.8 m²
+        off = ((pts - np.array([W / 2, H / 2])) / camera.fx) ** 2
+        solid = (1.0 + off.sum(-1)) ** -1.5 / camera.fx**2
+        ground = float(np.sum(rng_m * rng_m * solid / down))  # m²
+        corners, ok = camera.unproject_to_seabed(np.array([[0.0, H], [W, 0.0]]), float(altitude))
+        if ok.all():
+            limit = max_area_factor * pipe_width * float(np.linalg.norm(corners[0, :2] - corners[1, :2]))
+            if ground > limit:
+                return Detection(False, reason=f"region covers {ground:.1f} m² of seabed, more than a {pipe_width:g} m pipe "
+                                 f"can in this view ({limit:.1f} m²)", area_px=area)
     runs = []
     for ru, rv, length in _border_runs(comp):  # keep runs about one pipe wide (others are blobs or snow)
         g, ok = camera.unproject_to_seabed(np.array([[ru, rv]]), float(altitude))
@@ -183,3 +205,22 @@ def detect(frame, altitude: float, camera: PinholeCamera = PinholeCamera(), *, m
                      near_body=(float(ground[i_near, 0]), float(ground[i_near, 1])),
                      far_body=(float(ground[1 - i_near, 0]), float(ground[1 - i_near, 1])),
                      line=tuple(float(v) for v in line), area_px=area, extra={"contrast": contrast, "border_runs": len(runs)})
+
+
+def draw_detection(img: np.ndarray, det: Detection, gt, cam: PinholeCamera, altitude: float, label: str) -> np.ndarray:
+    """``img`` with ``det`` drawn on it (circles: red near, yellow far; green: the fitted centre-line), the true
+    visible endpoints ``gt`` (body (forward, starboard) pairs, or None) as white crosses, and ``label``."""
+    out = img.copy()
+    if det.found:
+        vx, vy, x0, y0 = det.line
+        cv2.line(out, (int(x0 - 800 * vx), int(y0 - 800 * vy)), (int(x0 + 800 * vx), int(y0 + 800 * vy)), (0, 200, 0), 1)
+        cv2.circle(out, tuple(int(v) for v in det.near_px), 10, (0, 0, 255), 2)
+        cv2.circle(out, tuple(int(v) for v in det.far_px), 10, (0, 255, 255), 2)
+    if gt is not None:
+        for g in gt:
+            px, _ = cam.project(np.array([[g[0], g[1], altitude]]))  # on the border: clip into the frame
+            u, v = (int(np.clip(px[0, 0], 0, cam.width - 1)), int(np.clip(px[0, 1], 0, cam.height - 1)))
+            cv2.drawMarker(out, (u, v), (255, 255, 255), cv2.MARKER_CROSS, 22, 2)
+    text = label + ("" if det.found else f" none: {det.reason[:40]}")
+    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    return out

@@ -74,6 +74,19 @@ def test_detector_says_none_on_empty_seabed():
     assert not d.found and d.reason and d.task_state is None
 
 
+def test_a_lamp_lit_patch_of_empty_seabed_is_not_a_pipe():
+    """A frame received in the camera loop (JPEG, the vehicle spinning above an empty seabed): its lamp-lit middle
+    passed the contrast test; it covers more seabed than a 0.3 m pipe can in the view."""
+    from pathlib import Path
+
+    import cv2
+
+    frame = cv2.imread(str(Path(__file__).parent / "data" / "empty_seabed_lamp.jpg"))
+    assert detect(frame, 2.0, max_area_factor=1e9).found  # without the area test it is a "pipe"
+    d = detect(frame, 2.0)
+    assert not d.found and "m² of seabed" in d.reason
+
+
 @pytest.mark.parametrize("frame, match", [
     (np.zeros((480, 640, 3), dtype=np.float32), "uint8"),
     (np.zeros((480, 640), dtype=np.uint8), r"\[H, W, 3\]"),

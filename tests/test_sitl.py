@@ -415,6 +415,38 @@ def test_the_navigation_filter_flies_on_the_firmware_within_its_usbl_error(tmp_p
     assert plot_nav_validation(r, tmp_path / "n.png").stat().st_size > 20_000
 
 
+@needs_sitl
+def test_a_pipeline_policy_follows_the_pipe_on_the_firmware_on_its_camera(tmp_path):
+    """A Heavy ALT_HOLD pipeline_rov policy (seed 2, 5 M frames, about 150 s; training is deterministic here, and 2
+    of 4 seeds learn the task within 5 M frames, README), exported and flown along the ``analysis`` pipeline on SITL
+    on camera frames rendered from the bridge's truth and sent over UDP: it reaches the pipe's end as in the sim, the
+    detector sees the pipe in at least 95 % of the decisions, and the cross-track RMS on the truth is within 25 % of
+    the same policy's in the sim (measured on the validation pipelines: +5 % and +6 %)."""
+    import cv2
+
+    from deploy.export import export_run
+    from deploy.validate import plot_pipe_validation, sitl_pipe
+    from policies.configs import EnvConfig, TrainConfig
+    from policies.train import train
+
+    run = tmp_path / "run"
+    train(TrainConfig(algo="ppo", frames=5_000_000, eval_episodes=32, seed=2,
+                      env=EnvConfig(task="pipeline_rov", model="bluerov2_6dof", frame="vectored_6dof", mode="alt_hold")),
+          run, progress=False)
+    export_run(run, tmp_path / "pipe.pt", onnx=False)
+    r = sitl_pipe(tmp_path / "pipe.pt", track="analysis", progress=False, perception_sim=False)
+    s, m = r["sitl"], r["sim_geometry"]
+    assert s["success"] and m["success"], r
+    assert s["detected_fraction"] >= 0.95 and s["camera_loop"]["stage_hold"] == 0, s
+    assert s["cross_track_rms_m"] <= 1.25 * m["cross_track_rms_m"], (s, m)
+    assert abs(s["time_s"] / m["time_s"] - 1) <= 0.25, (s, m)
+    assert s["camera"]["sent"] >= 5 * s["time_s"] and s["camera_loop"]["receiver"]["bad"] == 0  # at least 5 Hz
+    assert max(s["max_roll_deg"], s["max_pitch_deg"]) <= 20
+    strip = r["strip"]
+    assert strip is not None and strip.shape[2] == 3 and cv2.imwrite(str(tmp_path / "strip.png"), strip)
+    assert plot_pipe_validation(r, tmp_path / "p.png").stat().st_size > 10_000
+
+
 class _Proxy:
     """A TCP relay between the runner and SITL that can cut the downlink or inject bytes into it."""
 

@@ -96,7 +96,7 @@ def rollout_cmd(
 
 
 def train_cmd(
-    task: tyro.conf.Positional[Literal["waypoint", "pipeline", "tracking", "hydrobatics"]],
+    task: tyro.conf.Positional[Literal["waypoint", "pipeline", "pipeline_rov", "tracking", "hydrobatics"]],
     out: Path,
     cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig(),
     resume: bool = False,
@@ -127,7 +127,7 @@ def eval_cmd(
     run: tyro.conf.Positional[Path],
     episodes: int = 1000,
     seed: int = 12345,
-    baselines: tuple[Literal["report_pid", "los", "attitude_pd"], ...] = (),
+    baselines: tuple[Literal["report_pid", "los", "attitude_pd", "supervisor"], ...] = (),
     preset: Optional[Literal["report", "report_code", "usbl"]] = None,
     estimate: bool = False,
     shapes: Optional[str] = None,
@@ -136,6 +136,8 @@ def eval_cmd(
     rate: Optional[float] = None,
     current_max: Optional[float] = None,
     sensor_noise: Optional[float] = None,
+    track: Optional[str] = None,
+    perception: bool = False,
     parameters: Optional[str] = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     threads: int = 1,
@@ -157,6 +159,8 @@ def eval_cmd(
         rate: hydrobatics runs: fix the reference's peak rate (rad/s) instead of the trained range.
         current_max: tracking and hydrobatics runs: evaluate in currents up to this (m/s) instead of the trained ones.
         sensor_noise: tracking runs: observation noise, a multiple of the nominal sensor model, instead of the trained one.
+        track: pipeline_rov runs: evaluate on these pipelines (comma-separated names, or random) instead of the trained ones.
+        perception: pipeline_rov runs: the OpenCV detector on rendered frames in the loop (slow: ~35 ms per vehicle and decision).
         parameters: evaluate on another vehicle: a parameter set or a parameter file (`torchsub fit` writes them).
         json_output: print one JSON object (otherwise a short summary).
         threads: torch CPU threads.
@@ -164,7 +168,7 @@ def eval_cmd(
     _threads(threads)
     options = dict(episodes=episodes, seed=seed, baselines=baselines, trajectory=trajectory, preset=preset,
                    estimate=estimate, shapes=shapes, manoeuvres=manoeuvres, rate=rate, current_max=current_max,
-                   sensor_noise=sensor_noise, parameters=parameters)
+                   sensor_noise=sensor_noise, track=track, perception=perception, parameters=parameters)
     if run.is_file():  # an exported policy
         from deploy.export import evaluate_exported
 
@@ -244,7 +248,8 @@ def deploy_cmd(
     A waypoint policy flies goals (--goal, --waypoints, or a path's points with --trajectory); a tracking policy
     flies its reference path from where the vehicle starts (--track SHAPE, default the first it trained on); a
     hydrobatics policy (Heavy frame, MANUAL) flies one manoeuvre where the vehicle starts (--manoeuvre roll|pitch|yaw,
-    --manoeuvre-rate RAD_S, --manoeuvre-direction 1|-1).
+    --manoeuvre-rate RAD_S, --manoeuvre-direction 1|-1); a pipeline policy follows the pipe its camera's frames show
+    (--camera HOST:PORT, deploy.camera's datagrams; `torchsub sitl-bridge --camera` sends them on SITL).
 
     Args:
         policy: an exported policy (.pt, or its .json manifest).
@@ -294,6 +299,10 @@ def sitl_bridge_cmd(
     start_depth: float = 0.0,
     hold_start: bool = True,
     duration: Optional[float] = None,
+    camera: Optional[str] = None,
+    camera_track: Literal["analysis", "mirror", "paper_validation", "validation"] = "paper_validation",
+    camera_hz: float = 10.0,
+    seabed_depth: float = 3.0,
 ) -> None:
     """Serve ArduPilot SITL's JSON physics protocol with the 6-DOF BlueROV2 (run `ardusub --model JSON` beside it).
 
@@ -307,21 +316,47 @@ def sitl_bridge_cmd(
         start_depth: start (and reset) depth (m, down +).
         hold_start: hold the vehicle at its start pose until the first thrust (it would float up during SITL's boot).
         duration: stop after this many seconds (default: until Ctrl-C).
+        camera: also render the vehicle's camera from the bridge's true pose and send the frames to this HOST:PORT
+            (deploy.camera's datagrams; `torchsub deploy PIPELINE.pt --camera` receives them).
+        camera_track: the pipeline the camera sees (envs.tasks.pipeline.TRACKS, NED from the bridge's origin).
+        camera_hz: frames per second of SITL's clock.
+        seabed_depth: the flat seabed's depth (m) under the pipeline.
     """
+    import contextlib
+
     import torch
 
     from deploy.sitl_bridge import SitlBridge
 
     torch.set_num_threads(1)
     bridge = SitlBridge(host, port, frame=frame, parameters=parameters, thrust_curve=thrust_curve, current=current,
-                        start_position_ned=(0.0, 0.0, start_depth), hold_start=hold_start)
+                        start_position_ned=(0.0, 0.0, start_depth), hold_start=hold_start,
+                        record_hz=50.0 if camera else 0.0)
     print(f"sitl-bridge: listening on udp {bridge.address[0]}:{bridge.address[1]} ({frame}); Ctrl-C to stop", file=sys.stderr)
-    try:
-        stats = bridge.serve(duration)
-    except KeyboardInterrupt:
-        stats = dict(bridge.stats)
-    finally:
-        bridge.sock.close()
+    with contextlib.ExitStack() as stack:
+        if camera:
+            from deploy.camera import CameraSimulator
+            from envs.tasks.pipeline import TRACKS
+
+            cam_host, _, cam_port = camera.rpartition(":")
+            if not cam_host or not cam_port.isdigit():
+                raise DeployError(f"--camera must be HOST:PORT, got {camera!r}")
+
+            def truth():
+                rows = bridge.truth
+                if len(rows) > 1000:
+                    del rows[:-100]  # the camera needs the newest row only: bounded memory on a long session
+                return (rows[-1][0], list(rows[-1][1:4]), list(rows[-1][4:7])) if rows else None
+
+            stack.enter_context(CameraSimulator(truth, (cam_host, int(cam_port)), TRACKS[camera_track], seabed_depth,
+                                                rate_hz=camera_hz))
+            print(f"sitl-bridge: camera frames of {camera_track} to udp {camera} at {camera_hz:g} Hz", file=sys.stderr)
+        try:
+            stats = bridge.serve(duration)
+        except KeyboardInterrupt:
+            stats = dict(bridge.stats)
+        finally:
+            bridge.sock.close()
     print(json.dumps(stats, indent=2))
 
 
@@ -488,6 +523,55 @@ def sitl_nav_cmd(
     if json_out is not None:
         json_out.write_text(json.dumps(result))
     print(json.dumps({**{k: v for k, v in result.items() if k != "trace"}, "plot": str(png)}, indent=2))
+
+
+def sitl_pipe_cmd(
+    policy: tyro.conf.Positional[Path],
+    track: Literal["analysis", "mirror", "paper_validation", "validation"] = "paper_validation",
+    camera_hz: float = 10.0,
+    water: Literal["clear", "coastal_3C", "coastal_5C", "turbid_9C"] = "clear",
+    sitl: Optional[Path] = None,
+    instance: int = 0,
+    speedup: float = 1.0,
+    no_perception_sim: bool = False,
+    out: Optional[Path] = None,
+) -> None:
+    """Fly an exported BlueROV2 pipeline policy along a pipeline on ArduSub SITL, camera in the loop; print JSON.
+
+    A simulated camera renders the vehicle's view from the bridge's truth and sends the frames over UDP
+    (deploy.camera); the runner detects the pipe in each and flies the policy on them (deploy.pipefollow). The same
+    policy flies the same pipeline in the sim, with the camera's exact geometry and with rendered frames through the
+    same detector. Run inside a network namespace (netns-run), as the other sitl-* commands.
+
+    Args:
+        policy: an exported pipeline_rov policy (.pt).
+        track: the pipeline (envs.tasks.pipeline.TRACKS; the validation ones were never trained on).
+        camera_hz: the camera's frame rate (frames per second of SITL's clock).
+        water: the rendered water (perception.render.WATER).
+        sitl: the ArduSub SITL executable (default: $ARDUSUB_SITL).
+        instance: SITL instance (-I): MAVLink TCP 5760+10*i, physics UDP 9002+10*i, camera UDP 27100+10*i.
+        speedup: SITL --speedup (lockstep: the bridge's speed caps it).
+        no_perception_sim: skip the sim's flight with rendered frames (about 40 ms per decision).
+        out: directory for result.json, the plot (flight.png) and the frame strip (strip.png); default beside the
+            policy, <name>.sitl-pipe/.
+    """
+    import cv2
+    import torch
+
+    from deploy.validate import plot_pipe_validation, sitl_pipe
+
+    torch.set_num_threads(1)
+    result = sitl_pipe(policy, track=track, camera_hz=camera_hz, water=water, perception_sim=not no_perception_sim,
+                       sitl_options={"binary": sitl, "instance": instance, "speedup": speedup})
+    out = out or Path(policy).with_suffix(".sitl-pipe")
+    out.mkdir(parents=True, exist_ok=True)
+    strip = result.pop("strip")
+    if strip is not None:
+        cv2.imwrite(str(out / "strip.png"), strip)
+        result["strip_png"] = str(out / "strip.png")
+    result["plot"] = str(plot_pipe_validation(result, out / "flight.png"))
+    (out / "result.json").write_text(json.dumps(result))
+    print(json.dumps({k: v for k, v in result.items() if not k.endswith("_ne")}, indent=2))
 
 
 def sitl_track_cmd(
@@ -867,6 +951,7 @@ def main(argv: list[str] | None = None) -> None:
         "sitl-bridge": sitl_bridge_cmd,
         "sitl-validate": sitl_validate_cmd,
         "sitl-track": sitl_track_cmd,
+        "sitl-pipe": sitl_pipe_cmd,
         "sitl-hydro": sitl_hydro_cmd,
         "sitl-nav": sitl_nav_cmd,
         "sitl-modes": sitl_modes_cmd,

@@ -18,27 +18,10 @@ import cv2
 import numpy as np
 
 from perception.camera import PinholeCamera
-from perception.pipeline import detect
+from perception.pipeline import detect, draw_detection
 from perception.render import render, visible_endpoints
 
 __all__ = ["flight_strip", "estimate_plot"]
-
-
-def _overlay(img: np.ndarray, det, gt, cam: PinholeCamera, altitude: float, label: str) -> np.ndarray:
-    out = img.copy()
-    if det.found:
-        vx, vy, x0, y0 = det.line
-        cv2.line(out, (int(x0 - 800 * vx), int(y0 - 800 * vy)), (int(x0 + 800 * vx), int(y0 + 800 * vy)), (0, 200, 0), 1)
-        cv2.circle(out, tuple(int(v) for v in det.near_px), 10, (0, 0, 255), 2)
-        cv2.circle(out, tuple(int(v) for v in det.far_px), 10, (0, 255, 255), 2)
-    if gt is not None:
-        for g in gt:
-            px, _ = cam.project(np.array([[g[0], g[1], altitude]]))  # on the border: clip into the frame
-            u, v = (int(np.clip(px[0, 0], 0, cam.width - 1)), int(np.clip(px[0, 1], 0, cam.height - 1)))
-            cv2.drawMarker(out, (u, v), (255, 255, 255), cv2.MARKER_CROSS, 22, 2)
-    text = label + ("" if det.found else f" none: {det.reason[:40]}")
-    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
-    return out
 
 
 def flight_strip(out_dir: Path, water: str = "clear", altitude: float = 2.0, decisions: int = 20, every: int = 4,
@@ -65,7 +48,7 @@ def flight_strip(out_dir: Path, water: str = "clear", altitude: float = 2.0, dec
         if det.found and gt is not None:
             found += 1
             errors += [float(np.linalg.norm(np.array(det.near_body) - gt[0])), float(np.linalg.norm(np.array(det.far_body) - gt[1]))]
-        frame = _overlay(img, det, gt, cam, altitude, f"t={k} s {water} {altitude:g} m")
+        frame = draw_detection(img, det, gt, cam, altitude, f"t={k} s {water} {altitude:g} m")
         video.write(frame)
         if k % every == 0:
             frames.append(frame)
