@@ -107,6 +107,12 @@ class PipelineFlight:
     def anchor(self, position_ned, yaw: float) -> None:
         """Start an episode where the vehicle is (the pipeline is wherever the camera finds it)."""
         self.open()
+        # frames queued since the port was opened (the runner's set-up: the EKF's wait) are tens of seconds old, and a
+        # full socket buffer keeps the oldest: drop them, and count from here
+        self.receiver.poll()
+        r = self.receiver
+        r.received = r.bad = r.superseded = r.out_of_order = 0
+        r.last_error = None
         self.pos0, self.anchor_yaw = [float(v) for v in position_ned], float(yaw)
         self.end: str | None = None
         self.decisions = 0
