@@ -54,8 +54,7 @@ class PipelineFlight:
 
     def __init__(self, model, manifest: dict, camera: str = "0.0.0.0:27100", frame_timeout_s: float = 1.0,
                  neutral_s: float = 2.0):
-        from envs.tasks.pipeline_rov import OBSERVATION_NAMES
-        from perception.camera import PinholeCamera
+        from envs.tasks.pipeline_rov import OBSERVATION_NAMES, camera_from_spec
 
         spec = manifest.get("pipeline_rov")
         if not isinstance(spec, dict) or "altitude" not in spec:
@@ -68,9 +67,7 @@ class PipelineFlight:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
                 raise DeployError(f"{name} must be in [{lo}, {hi}], got {v!r}")
         try:
-            cam = spec["camera"]
-            self.camera = PinholeCamera(int(cam["width"]), int(cam["height"]), float(cam["hfov_deg"]), float(cam["tilt_deg"]),
-                                        tuple(float(v) for v in cam["mount"]))
+            self.camera = camera_from_spec(spec)
             self.altitude, self.max_lost = float(spec["altitude"]), int(spec["max_lost"])
             self.search_yaw = float(spec["search_yaw"])
             self.max_tilt = None if spec.get("max_tilt") is None else float(spec["max_tilt"])

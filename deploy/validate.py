@@ -1138,15 +1138,13 @@ def _pipe_strip(kept, track_ned, spec, columns: int = 4, rows: int = 2, scale: f
     import cv2
     import numpy as np
 
-    from perception.camera import PinholeCamera
+    from envs.tasks.pipeline_rov import camera_from_spec
     from perception.pipeline import detect, draw_detection
     from perception.render import visible_endpoints
 
     if not kept:
         return None
-    cam = spec["camera"]
-    camera = PinholeCamera(int(cam["width"]), int(cam["height"]), float(cam["hfov_deg"]), float(cam["tilt_deg"]),
-                           tuple(cam["mount"]))
+    camera = camera_from_spec(spec)
     n = min(len(kept), columns * rows)
     pick = [kept[round(i * (len(kept) - 1) / max(n - 1, 1))] for i in range(n)]
     tiles = []

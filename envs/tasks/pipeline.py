@@ -96,7 +96,7 @@ from ..registry import register_task
 from .base import TaskEnv
 
 __all__ = ["PipelineEnv", "TRACKS", "VALIDATION_TRACKS", "SEARCHES", "camera_view", "clip_polyline", "heading_frame", "CAMERA",
-           "pipeline_reward", "random_tracks"]
+           "pipeline_reward", "random_tracks", "redraw_random"]
 
 TRACKS: dict[str, tuple[tuple[float, float], ...]] = {
     "analysis": ((-1.0, 0.0), (3.5, 0.0), (3.5, -3.0), (-10.0, -3.0)),
@@ -131,6 +131,16 @@ def random_tracks(n: int, generator: torch.Generator, device=None, dtype=torch.f
     steps = torch.stack((torch.cos(heading), torch.sin(heading)), -1) * lengths.unsqueeze(-1)
     start = torch.tensor([-1.0, 0.0], device=device, dtype=dtype).expand(n, 1, 2)
     return torch.cat((start, start + steps.cumsum(1)), 1)
+
+
+def redraw_random(tracks: torch.Tensor, rows: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """``tracks [B, P, 2]`` with new :func:`random_tracks` in ``rows [B]`` (padded to P points). Drawn for every row,
+    so the generator's stream does not depend on which rows are reset."""
+    B, P = tracks.shape[:2]
+    fresh = random_tracks(B, generator, tracks.device, tracks.dtype)
+    if P > fresh.shape[1]:
+        fresh = torch.cat((fresh, fresh[:, -1:].expand(B, P - fresh.shape[1], 2)), 1)
+    return torch.where(rows[:, None, None], fresh, tracks)
 
 
 def _per_vehicle(name: str, value, check) -> list:
@@ -431,10 +441,7 @@ class PipelineEnv(TaskEnv):
             return
         B = self.batch_size[0]  # new random tracks for the elements being reset
         rows = self.random_rows if mask is None else self.random_rows & mask
-        fresh = random_tracks(B, self.rng, self.device, self.dtype_)  # drawn for all rows: the stream does not depend on the mask
-        P = self.tracks.shape[1]
-        fresh = torch.cat((fresh, fresh[:, -1:].expand(B, P - fresh.shape[1], 2)), 1) if P > fresh.shape[1] else fresh
-        self.tracks = torch.where(rows[:, None, None], fresh, self.tracks)
+        self.tracks = redraw_random(self.tracks, rows, self.rng)
         self.track_end = self.tracks[:, -1].clone()
 
     def _draw_reset(self) -> dict:

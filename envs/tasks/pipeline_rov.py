@@ -91,9 +91,9 @@ from ..gnc import quat_rotate
 from ..registry import register_task
 from ..vehicles.base import VehicleModel
 from .base import TaskEnv, resolve_max_tilt
-from .pipeline import TRACKS, _stack_tracks, clip_polyline, heading_frame, random_tracks
+from .pipeline import TRACKS, _stack_tracks, clip_polyline, heading_frame, redraw_random
 
-__all__ = ["PipelineROVEnv", "search_action", "camera_footprint", "OBSERVATION_NAMES"]
+__all__ = ["PipelineROVEnv", "search_action", "camera_footprint", "camera_from_spec", "OBSERVATION_NAMES"]
 
 #: the longest a random track can be (m): a first straight of up to 6 m (from 1 m behind the start), four of up to 5 m
 RANDOM_MAX_LENGTH = 6.0 + 4 * 5.0
@@ -102,6 +102,15 @@ OBSERVATION_NAMES = ("x1", "y1", "x2", "y2", "seen", "u", "v", "r", "dz")
 #: the lowest a footprint ray may point below the horizon (rad): a ray nearer the horizon meets the seabed
 #: too far off for the water to show it (and never at or above the horizon)
 MIN_DEPRESSION = math.radians(3.0)
+
+
+def camera_from_spec(spec: dict):
+    """The :class:`perception.camera.PinholeCamera` of an env's :meth:`PipelineROVEnv.spec` (``spec["camera"]``)."""
+    from perception.camera import PinholeCamera
+
+    cam = spec["camera"]
+    return PinholeCamera(int(cam["width"]), int(cam["height"]), float(cam["hfov_deg"]), float(cam["tilt_deg"]),
+                         tuple(float(v) for v in cam["mount"]))
 
 
 def _length(points) -> float:
@@ -360,12 +369,8 @@ class PipelineROVEnv(TaskEnv):
         super()._on_reset(mask)
         if not bool(self.random_rows.any()):
             return
-        B = self.batch_size[0]
         rows = self.random_rows if mask is None else self.random_rows & mask
-        fresh = random_tracks(B, self.rng, self.device, self.dtype_)  # drawn for all rows: the stream does not depend on the mask
-        P = self.tracks.shape[1]
-        fresh = torch.cat((fresh, fresh[:, -1:].expand(B, P - fresh.shape[1], 2)), 1) if P > fresh.shape[1] else fresh
-        self.tracks.copy_(torch.where(rows[:, None, None], fresh, self.tracks))
+        self.tracks.copy_(redraw_random(self.tracks, rows, self.rng))  # in place: compiled graphs keep the tensor
         self._segments()
 
     def _draw_reset(self) -> dict:
