@@ -60,6 +60,7 @@ def main() -> None:
     fit = doc["fit"]
     model = _model(doc["model"], fit["frame"], fit["prior"], 0.1)
     lead, mean = float(fit["input_lead_s"]), fit.get("inputs", "mean") == "mean"
+    acc_lead = fit.get("accel_lead_s")  # None: a fit without the accelerometer
     records, gaps = [], []
     for p in fit["logs"]:
         log = ardulog.read_log(p)
@@ -67,7 +68,7 @@ def main() -> None:
         d = (log.pos_ned - g)[log.valid]
         gaps.append(round(float((d - d.mean(0)).norm(dim=-1).square().mean().sqrt()), 4))
         log.pos_ned = g
-        records.append(ardulog.to_record(log, model, lead, mean=mean))
+        records.append(ardulog.to_record(log, model, lead, mean=mean, accel_lead_s=acc_lead))
     res = sysid.fit(model, records, iters=args.iters, blocks=0)
     truth = load_parameter_file(args.truth, doc["model"])
     ekf = {r["name"]: r["value"] for r in fit["report"]}
@@ -82,7 +83,7 @@ def main() -> None:
         print(f"{r['name']:<22} truth {t:9.4f}  on SIM2 {r['value']:9.4f} "
               + (f"({rows[-1]['rel_error']:+.1%})" if t else "") + f"  on XKF1 {ekf.get(r['name'], float('nan')):9.4f} "
               + (f"({rows[-1]['ekf_rel_error']:+.1%})" if t else ""))
-    print(json.dumps({"logs": fit["logs"], "input_lead_s": lead, "ekf_position_rms_vs_truth_m": gaps,
+    print(json.dumps({"logs": fit["logs"], "input_lead_s": lead, "accel_lead_s": acc_lead, "ekf_position_rms_vs_truth_m": gaps,
                       "loss_on_truth_states": round(res.loss, 1), "loss_on_ekf": fit.get("loss"), "rows": rows}))
 
 

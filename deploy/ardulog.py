@@ -7,12 +7,13 @@ Two kinds of log, chosen by the file's suffix:
   µs), the EKF's attitude ``XKQ`` (quaternion, core 0; else ``ATT`` Euler,
   deg), velocity and position ``XKF1`` (``VN VE VD``, ``PN PE PD``, NED, core
   0; ``NKF1``/``NKQ`` for EKF2 logs) and the gyro ``IMU`` (instance 0, rad/s,
-  body). The clock is ``TimeUS``.
+  body), whose accelerometer (``AccX AccY AccZ``, specific force, m/s², body)
+  the fit uses too. The clock is ``TimeUS``.
 * **Telemetry** ``.tlog`` (what a ground station records): ``SERVO_OUTPUT_RAW``
   (``servoN_raw``), ``ATTITUDE`` (Euler and body rates, rad, rad/s),
   ``LOCAL_POSITION_NED`` (m, m/s); the clock is the vehicle's
-  ``time_boot_ms``/``time_usec``. ``SCALED_IMU`` is not needed (``ATTITUDE``
-  carries the rates).
+  ``time_boot_ms``/``time_usec``. ``SCALED_IMU`` is optional (``ATTITUDE``
+  carries the rates); when streamed, its accelerometer (mG) is used.
 
 * **Both**, ``DIVE.bin+DIVE.tlog`` (one argument): the states from the
   DataFlash log, the motor outputs from the ``.tlog``'s ``SERVO_OUTPUT_RAW``
@@ -28,7 +29,9 @@ Everything is resampled onto a uniform grid of step ``dt`` over the span all
 sources cover: states by linear interpolation (quaternions normalised, sign
 aligned), motor PWM by zero-order hold (the last output at or before each
 grid time, as the thrusters hold it; :meth:`DiveLog.outputs` can instead give
-the hold's mean over each step). A grid point is valid only where every
+the hold's mean over each step), the accelerometer as its mean over each step
+``[t, t + dt)`` (the integral of the samples' linear interpolant, so a
+25 Hz ``IMU`` record gives every 0.1 s step its 2-3 samples' worth). A grid point is valid only where every
 source has a sample within ``max_gap_s`` on each side, from the first motor
 output off neutral on (before it a vehicle may be on deck or held), and
 (DataFlash) while armed; gaps are never filled.
@@ -49,7 +52,8 @@ import torch
 
 from . import DeployError
 
-__all__ = ["DiveLog", "LogError", "read_log", "to_record", "held_outputs", "split_log_arg", "NEEDS"]
+__all__ = ["DiveLog", "LogError", "read_log", "to_record", "held_outputs", "window_mean", "split_log_arg", "NEEDS",
+           "OPTIONAL"]
 
 #: what the fit needs, per log kind: role -> accepted message types (the first present is used)
 NEEDS = {
@@ -58,6 +62,10 @@ NEEDS = {
     "tlog": {"motor outputs": ("SERVO_OUTPUT_RAW",), "EKF velocity and position": ("LOCAL_POSITION_NED",),
              "attitude": ("ATTITUDE",), "gyro": ("ATTITUDE",)},
 }
+#: what the fit uses when the log has it (role -> message types); without it the fit runs on the states alone
+OPTIONAL = {"bin": {"accelerometer": ("IMU",)}, "tlog": {"accelerometer": ("SCALED_IMU",)}}
+#: an accelerometer window counts only with a sample at most this far outside each of its ends (s)
+ACCEL_MAX_GAP_S = 0.1
 
 
 class LogError(DeployError):
@@ -73,6 +81,8 @@ class DiveLog:
         quat: ``[N, 4]`` attitude ``[w, x, y, z]`` body->NED. vel_ned: ``[N, 3]`` m/s. pos_ned: ``[N, 3]`` m.
         gyro: ``[N, 3]`` body rates (rad/s). valid: ``[N]`` bool (module docstring). dt: grid step (s).
         path, kind: where it came from; counts: messages read per type.
+        accel_times, accel_raw: the accelerometer's samples (s on the grid's clock; ``[K, 3]`` specific force, body,
+        m/s²), or None when the log has none (:meth:`accel`).
     """
 
     t: torch.Tensor
@@ -88,6 +98,8 @@ class DiveLog:
     counts: dict = field(default_factory=dict)
     pwm_times: torch.Tensor | None = None  # the raw motor-output samples' times (s, on the grid's clock) ...
     pwm_raw: torch.Tensor | None = None  # ... and values [M, 16], for :meth:`outputs` with a lead
+    accel_times: torch.Tensor | None = None
+    accel_raw: torch.Tensor | None = None
 
     @property
     def duration_s(self) -> float:
@@ -120,6 +132,24 @@ class DiveLog:
         return held_outputs(ts.contiguous(), u, self.t, lead_s, self.dt if mean else None)
 
 
+    def accel(self, lead_s: float = 0.0) -> torch.Tensor | None:
+        """``[N, 3]``: the accelerometer's mean specific force over each ``[t + lead_s, t + lead_s + dt)`` (body,
+        m/s²; :func:`window_mean`), NaN where no sample lies within :data:`ACCEL_MAX_GAP_S` of both ends; None
+        when the log has no accelerometer.
+
+        ``lead_s``: the samples moved this much earlier. The logged ``IMU`` is filtered (``INS_ACCEL_FILTER``,
+        20 Hz) and logged behind the motion: on ArduSub SITL it trails the simulator's own specific force by
+        about 0.03 s, which :func:`deploy.fit.fit_logs` finds from the data as it finds the outputs' lead.
+        """
+        if self.accel_times is None:
+            return None
+        ts, t = self.accel_times, self.t + lead_s
+        out = window_mean(ts, self.accel_raw, t, self.dt)
+        seen = _covered(ts, t, ACCEL_MAX_GAP_S) & _covered(ts, t + self.dt, ACCEL_MAX_GAP_S)
+        out[~seen] = math.nan
+        return out
+
+
 def held_outputs(ts: torch.Tensor, values: torch.Tensor, t: torch.Tensor, lead_s: float = 0.0,
                  mean_over: float | None = None) -> torch.Tensor:
     """Samples ``values [M, C]`` at sorted times ``ts [M]``, zero-order held, read at ``t [N] + lead_s``.
@@ -143,6 +173,24 @@ def held_outputs(ts: torch.Tensor, values: torch.Tensor, t: torch.Tensor, lead_s
     return (integral(a + mean_over) - integral(a)) / mean_over
 
 
+def window_mean(ts: torch.Tensor, values: torch.Tensor, t: torch.Tensor, width: float) -> torch.Tensor:
+    """Mean of the samples' linear interpolant ``values [M, C]`` at sorted times ``ts [M]`` over each
+    ``[t, t + width)`` (``t [N]``; exact for the interpolant, the trapezoid rule between samples; outside the samples
+    the end value holds). Returns ``[N, C]``."""
+    dts = (ts[1:] - ts[:-1]).unsqueeze(-1)
+    area = torch.cat((torch.zeros_like(values[:1]), torch.cumsum(0.5 * dts * (values[1:] + values[:-1]), 0)))
+    slope = torch.cat(((values[1:] - values[:-1]) / dts.clamp_min(1e-12), torch.zeros_like(values[:1])))
+
+    def integral(tau):  # of the interpolant from ts[0] to tau (tau before ts[0]: negative, the first value held)
+        i = (torch.searchsorted(ts, tau, right=True) - 1).clamp(0, len(ts) - 1)
+        d = (tau - ts[i]).unsqueeze(-1)
+        inside = (tau >= ts[0]) & (tau <= ts[-1])
+        lin = values[i] * d + 0.5 * slope[i] * d.square()
+        return area[i] + torch.where(inside.unsqueeze(-1), lin, values[i] * d)
+
+    return (integral(t + width) - integral(t)) / width
+
+
 def split_log_arg(arg) -> tuple[Path, Path | None]:
     """``DIVE.bin+DIVE.tlog`` -> the two paths; a single log (or an existing file whose name has a ``+``) -> ``(path, None)``."""
     text = str(arg)
@@ -162,7 +210,8 @@ def _read_messages(path: Path, kind: str) -> tuple[dict[str, list], dict]:
     """Rows per role: ``(t_s, values...)``; raises :class:`LogError` for unreadable files."""
     from pymavlink import mavutil
 
-    types = sorted({t for roles in NEEDS[kind].values() for t in roles} | ({"ARM", "EV"} if kind == "bin" else set()))
+    types = sorted({t for roles in (*NEEDS[kind].values(), *OPTIONAL[kind].values()) for t in roles}
+                   | ({"ARM", "EV"} if kind == "bin" else set()))
     try:
         if kind == "bin":
             m = mavutil.mavlink_connection(str(path), zero_time_base=False)
@@ -326,6 +375,7 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
             t_q, e = _table(rows[att], ["Roll", "Pitch", "Yaw"], path, att)
             q = _euler_to_quat(*torch.deg2rad(e).unbind(-1))
         t_g, gyro = _table(rows["IMU"], ["GyrX", "GyrY", "GyrZ"], path, "IMU")
+        t_a, acc = _table(rows["IMU"], ["AccX", "AccY", "AccZ"], path, "IMU accelerometer")
         arm_events = sorted([(r[0], bool(r[1]["ArmState"])) for r in rows.get("ARM", [])])
     else:
         t_out, pwm = _servo_table(rows, path)
@@ -333,6 +383,10 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
         t_q, a = _table(rows["ATTITUDE"], ["roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"], path, "ATTITUDE")
         q = _euler_to_quat(*a[:, :3].unbind(-1))
         t_g, gyro = t_q, a[:, 3:6]
+        t_a, acc = None, None
+        if len(rows.get("SCALED_IMU", ())) >= 2:  # mG, body
+            t_a, acc = _table(rows["SCALED_IMU"], ["xacc", "yacc", "zacc"], path, "SCALED_IMU")
+            acc = acc * (1e-3 * 9.80665)
         arm_events = []
     q = q / q.norm(dim=-1, keepdim=True)
     # consecutive samples on the same hemisphere, so that interpolating them is interpolating the rotation
@@ -363,14 +417,19 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
         j = torch.searchsorted(ev_t, t, right=True) - 1
         armed = torch.where(j >= 0, ev_a[j.clamp(min=0)], torch.tensor(True))  # logs start at arming by default
         valid &= armed
+    has_acc = t_a is not None and len(t_a) >= 2
     return DiveLog(t=t - start, pwm=pwm[i_out], quat=quat, vel_ned=nav_g[:, 0:3], pos_ned=nav_g[:, 3:6],
                    gyro=_interp(t_g, gyro, t), valid=valid, dt=float(dt),
                    path=str(path) if tlog is None else f"{path}+{tlog}", kind=kind,
-                   counts={k: counts[k] for k in sorted(counts)}, pwm_times=t_out - start, pwm_raw=pwm)
+                   counts={k: counts[k] for k in sorted(counts)}, pwm_times=t_out - start, pwm_raw=pwm,
+                   accel_times=(t_a - start).contiguous() if has_acc else None, accel_raw=acc if has_acc else None)
 
 
-def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator | None = None, mean: bool = True):
+def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator | None = None, mean: bool = True,
+              accel_lead_s: float | None = None):
     """The :class:`envs.sysid.Record` of a dive for ``model`` (its state layout and action space).
+
+    ``accel_lead_s``: the 6-DOF record carries the accelerometer with this lead (:meth:`DiveLog.accel`); None: none.
 
     Each step's input is the logged outputs' mean over the step (``mean``, what the model's zero-order hold
     integrates), or the output at its start (:meth:`DiveLog.outputs`).
@@ -386,7 +445,8 @@ def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator 
     if model.name == "bluerov2_6dof":
         n = model.frame_spec.n_thrusters
         state = body_state_6dof(log.pos_ned, log.quat, log.vel_ned, log.gyro)
-        return Record(state=state, inputs=log.outputs(n, lead_s, jitter, mean), valid=log.valid, dt=log.dt, name=log.path)
+        return Record(state=state, inputs=log.outputs(n, lead_s, jitter, mean), valid=log.valid, dt=log.dt, name=log.path,
+                      accel=None if accel_lead_s is None else log.accel(accel_lead_s))
     if model.name == "bluerov2_4dof":
         from envs.vehicles.thrusters import FRAMES
 

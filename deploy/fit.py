@@ -36,11 +36,51 @@ def _model(model: str, frame: str, prior: str | None, dt: float):
 LEADS = (-0.05, 0.0, 0.05, 0.1, 0.2)
 
 
+#: accelerometer leads tried (s; the logged IMU moved this much earlier: ArduSub filters it and logs it behind the
+#: motion, :meth:`deploy.ardulog.DiveLog.accel`)
+ACCEL_LEADS = (0.0, 0.02, 0.04, 0.06)
+
+
+def _scan(loss, xs, refine_rounds: int, report) -> tuple[float, dict]:
+    """The ``x`` of least ``loss(x)``: over ``xs``, then ``refine_rounds`` times halfway to the best one's neighbours,
+    then at the vertex of the parabola through the best three. Returns ``(best, {x: loss})``.
+
+    The fit's loss is steep in a lead, and the parameters follow it (on SITL with 50 Hz outputs, README "System
+    identification on ArduSub SITL": 0.025 s off the best input lead nearly doubled the loss), hence the refining.
+    """
+    losses: dict[float, float] = {}
+
+    def at(x):
+        losses[x] = round(float(loss(x)), 2)
+        report(x, losses[x])
+
+    if len(xs) == 1:
+        return xs[0], losses
+    for x in xs:
+        at(x)
+    for _ in range(refine_rounds):
+        ordered = sorted(losses)
+        k = ordered.index(min(losses, key=losses.get))
+        for j in (k - 1, k + 1):
+            if 0 <= j < len(ordered):
+                at(round((ordered[k] + ordered[j]) / 2, 5))
+    ordered = sorted(losses)
+    k = ordered.index(min(losses, key=losses.get))
+    if refine_rounds and 0 < k < len(ordered) - 1:
+        (x0, x1, x2), (f0, f1, f2) = ordered[k - 1:k + 2], [losses[x] for x in ordered[k - 1:k + 2]]
+        den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
+        if den != 0:
+            vertex = x1 - 0.5 * ((x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)) / den
+            if x0 < vertex < x2 and round(vertex, 5) not in losses:
+                at(round(vertex, 5))
+    return min(losses, key=losses.get), losses
+
+
 def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", prior: str | None = None,
              out: Path | None = Path("fitted.json"), validate=(), horizon: int | None = None, stride: int | None = None,
              iters: int = 200, blocks: int = 5, dt: float = 0.1, predict_s: float = 5.0, plot: Path | None = None,
              leads=LEADS, refine_rounds: int = 2, timing_variants: int = 3, inputs: str = "mean",
-             progress: bool = True) -> dict:
+             accel: bool = True, accel_leads=ACCEL_LEADS, progress: bool = True) -> dict:
     """Read ``logs``, fit, write ``out`` (a parameter file with the fit's report), check on ``validate`` logs.
 
     A log is a ``.bin``, a ``.tlog``, or ``DIVE.bin+DIVE.tlog`` (the motor outputs from the telemetry's faster
@@ -51,7 +91,8 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
     ``refine_rounds`` times halfway to the best one's neighbours, then at the vertex of the parabola through the
     best three, by the loss of a short fit (a quarter of ``iters``) at each; the full fit runs at the best one.
     ``timing_variants`` refits with the logged output changes moved within their sampling interval give the
-    input-timing uncertainty (:func:`envs.sysid.fit`; 0: none).
+    input-timing uncertainty (:func:`envs.sysid.fit`; 0: none). ``accel``: fit the accelerometer too, where every log
+    has one (:mod:`envs.sysid`), at the lead chosen the same way from ``accel_leads`` (with the input lead fixed).
     """
     from envs import sysid
     from envs.vehicles.parameter_file import save_parameter_file
@@ -86,52 +127,48 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
     leads = tuple(float(x) for x in leads)
     if not leads or any(not (-0.5 <= x <= 1.0) for x in leads):
         raise DeployError(f"leads must be in [-0.5, 1] s, got {leads}")
-    lead_losses = {}
+    accel_leads = tuple(float(x) for x in accel_leads)
+    if not accel_leads or any(not (-0.5 <= x <= 1.0) for x in accel_leads):
+        raise DeployError(f"accel_leads must be in [-0.5, 1] s, got {accel_leads}")
 
-    def try_lead(lead):
-        short = sysid.fit(m, [to_record(log, m, lead, mean=mean) for log in dives], horizon=horizon, stride=stride,
-                          iters=max(iters // 4, 10), blocks=0)
-        lead_losses[lead] = round(short.loss, 2)
-        say(f"input lead {lead:.3f} s: loss {short.loss:.1f}")
+    def short_fit(records):
+        return sysid.fit(m, records, horizon=horizon, stride=stride, iters=max(iters // 4, 10), blocks=0)
 
-    if len(leads) > 1:
-        for lead in leads:
-            try_lead(lead)
-        # the loss is steep in the lead, and the added masses follow it (on SITL with 50 Hz outputs, README
-        # "System identification on ArduSub SITL": 0.025 s off the best nearly doubled the loss): twice halfway
-        # to each neighbour of the best, then the vertex of the parabola through the best and its two neighbours
-        for _ in range(refine_rounds):
-            ordered = sorted(lead_losses)
-            k = ordered.index(min(lead_losses, key=lead_losses.get))
-            for j in (k - 1, k + 1):
-                if 0 <= j < len(ordered):
-                    try_lead(round((ordered[k] + ordered[j]) / 2, 5))
-        ordered = sorted(lead_losses)
-        k = ordered.index(min(lead_losses, key=lead_losses.get))
-        if refine_rounds and 0 < k < len(ordered) - 1:
-            (x0, x1, x2), (f0, f1, f2) = ordered[k - 1:k + 2], [lead_losses[x] for x in ordered[k - 1:k + 2]]
-            den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
-            if den != 0:
-                vertex = x1 - 0.5 * ((x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)) / den
-                if x0 < vertex < x2 and round(vertex, 5) not in lead_losses:
-                    try_lead(round(vertex, 5))
-    lead = min(lead_losses, key=lead_losses.get) if lead_losses else leads[0]
-    records = [to_record(log, m, lead, mean=mean) for log in dives]
+    # the outputs' lead, on the states alone
+    def input_loss(x):
+        return short_fit([to_record(log, m, x, mean=mean) for log in dives]).loss
+
+    lead, lead_losses = _scan(input_loss, leads, refine_rounds, lambda x, f: say(f"input lead {x:.3f} s: loss {f:.1f}"))
+    # then the accelerometer's, with it, where the logs have one (6-DOF)
+    with_acc = accel and model == "bluerov2_6dof" and all(log.accel_times is not None for log in dives)
+    acc_lead, acc_losses = None, {}
+    if with_acc:
+        def accel_loss(x):
+            return short_fit([to_record(log, m, lead, mean=mean, accel_lead_s=x) for log in dives]).loss
+
+        acc_lead, acc_losses = _scan(accel_loss, accel_leads, refine_rounds,
+                                     lambda x, f: say(f"accelerometer lead {x:.3f} s: loss {f:.1f}"))
+    elif accel and model == "bluerov2_6dof":
+        say("no accelerometer in " + ", ".join(log.path for log in dives if log.accel_times is None)
+            + ": fitting the states alone")
+    records = [to_record(log, m, lead, mean=mean, accel_lead_s=acc_lead) for log in dives]
     gen = torch.Generator().manual_seed(0)
     variants = [[to_record(log, m, lead, jitter=gen, mean=mean).inputs for log in dives] for _ in range(timing_variants)]
-    say(f"fitting {model} ({frame if model == 'bluerov2_6dof' else 'report model'}), input lead {lead:.3f} s ...")
+    say(f"fitting {model} ({frame if model == 'bluerov2_6dof' else 'report model'}), input lead {lead:.3f} s, "
+        + (f"accelerometer lead {acc_lead:.3f} s ..." if with_acc else "without an accelerometer ..."))
     res = sysid.fit(m, records, horizon=horizon, stride=stride, iters=iters, blocks=blocks, progress=say,
-                    input_variants=variants)
+                    input_variants=variants, accel=accel)
     say(f"{res.segments} segments of {res.horizon} steps, {res.iterations} evaluations, {res.seconds:.1f} s, "
         f"reduced chi2 {res.chi2_reduced:.3g}")
     prior_name = prior or m.parameters
     result = {"model": model, "frame": frame if model == "bluerov2_6dof" else None, "prior": prior_name,
               "logs": [str(p) for p in logs], "excitation": exc, "inputs": inputs, "input_lead_s": lead,
-              "input_lead_losses": {str(k): v for k, v in lead_losses.items()}, **res.as_dict(),
+              "input_lead_losses": {str(k): v for k, v in lead_losses.items()}, "accel_lead_s": acc_lead,
+              "accel_lead_losses": {str(k): v for k, v in acc_losses.items()}, **res.as_dict(),
               "not_pinned": [r["name"] for r in res.report if not r["pinned"]]}
     if validate:
         n = int(round(predict_s / dt))
-        held = [to_record(read_log(p, dt=dt), m, lead, mean=mean) for p in validate]
+        held = [to_record(read_log(p, dt=dt), m, lead, mean=mean) for p in validate]  # predictions: no accelerometer
         prior_vals = m.parameter_values()
         result["validation"] = {"logs": [str(p) for p in validate],
                                 "fitted": sysid.prediction_errors(m, res.values, held, n, max(n // 5, 1)),

@@ -21,7 +21,31 @@ after the first, with residuals ``r`` and their scales ``σ``:
 
 * ``bluerov2_6dof``: position NED (σ 0.03 m), body rates ``p q r`` (0.05
   rad/s) and the attitude error, the rotation vector of ``q_meas⁻¹ ⊗
-  q_pred`` (0.02 rad).
+  q_pred`` (0.02 rad); and, where the record has the accelerometer, the
+  mean acceleration of the centre of gravity in the body frame over each
+  0.5 s block of the segment (:data:`ACCEL_WINDOW` steps; σ 0.05 m/s² per
+  axis): the model's ``(v_{k+1} − v_k)/dt + mean(ω × v)`` against the
+  accelerometer's mean specific force plus gravity at the measured attitude,
+  ``f + g·mean(R(q)ᵀ e₃)``.
+
+  - Why the accelerometer: the position is the EKF's, whose few-centimetre
+    errors over a 2 s segment the fit reads as motion (README "System
+    identification on ArduSub SITL"); the accelerometer measures
+    ``forces/(m + A)`` directly.
+  - Why gravity at the log's attitude: so that an attitude the model predicts
+    a degree off (g·1° = 0.17 m/s²) does not count as a wrong acceleration.
+  - Why 0.5 s blocks: ArduSub filters the accelerometer (``INS_ACCEL_FILTER``
+    20 Hz) and logs it at 25 Hz, behind the motion. Over one 0.1 s step that
+    smearing is a tenth of any jump in thrust; over 0.5 s a fiftieth. Measured
+    on SITL's dives (short fits, each at the accelerometer lead its loss
+    prefers): per-step residuals put the surge added mass 23 % off, 0.5 s
+    blocks 9 %. The remaining delay is a lead the caller finds from the data
+    (:meth:`deploy.ardulog.DiveLog.accel`).
+  - Why σ 0.05 m/s²: g·0.3°, the attitude estimate's error, which enters the
+    gravity term; the fit's own residual RMS per 0.1 s step is 0.05-0.08.
+  - Not modelled: the accelerometer's bias (ArduSub SITL has none,
+    ``SIM_ACC*_BIAS`` 0). On a vehicle, subtract the EKF's estimate
+    (``XKF2.AX..AZ``), or leave the accelerometer out (``torchsub fit --no-accel``).
 * ``bluerov2_4dof``: body velocity ``vx vy vz`` and yaw rate (the report's
   states; σ 0.02 m/s, 0.05 rad/s), horizon 1 by default: its identified
   disturbance is white per step, so the one-step error is its likelihood,
@@ -66,13 +90,16 @@ from tensordict import TensorDict
 
 from .gnc import quat_conjugate, quat_multiply, quat_rotate_inverse, quat_to_rotvec
 
-__all__ = ["Record", "FitResult", "fit", "segments", "predict", "prediction_errors", "prediction_start", "body_state_6dof", "excitation", "FIT_KEYS", "SIGMAS"]
+__all__ = ["Record", "FitResult", "fit", "segments", "predict", "measured_acceleration", "model_acceleration", "prediction_errors", "prediction_start", "body_state_6dof", "excitation", "FIT_KEYS", "SIGMAS"]
 
 #: the fitted keys per model (the rest are held at the prior's values, module docstring)
 FIT_KEYS = {"bluerov2_6dof": ("added_mass", "linear_damping", "quadratic_damping", "thrust_scale"),
             "bluerov2_4dof": ("lin", "quad", "cross", "gain", "dist_mean")}
 #: residual scales (module docstring)
-SIGMAS = {"position": 0.03, "velocity": 0.02, "rate": 0.05, "attitude": 0.02}
+SIGMAS = {"position": 0.03, "velocity": 0.02, "rate": 0.05, "attitude": 0.02, "accel": 0.05}
+GRAVITY = 9.81  # m/s², as the SITL bridge's specific force (deploy.sitl_bridge)
+#: steps per accelerometer residual: the mean acceleration over 0.5 s blocks of each segment (module docstring)
+ACCEL_WINDOW = 5
 _BOUND = math.log(10.0)
 _PRIOR_SIGMA = math.log(3.0)
 _FLOORS = {"linear_damping": (0.5, 0.5, 0.5, 0.02, 0.02, 0.02), "added_mass": (0.5, 0.5, 0.5, 0.01, 0.01, 0.01),
@@ -89,7 +116,8 @@ class Record:
     ``state [N, state_dim]`` in the model's own layout (``bluerov2_6dof``: position NED, quaternion body->NED,
     body velocity, body rates; ``bluerov2_4dof``: ``x y z θ vx vy vz ω``), ``inputs [N, action_dim]`` in the
     model's action space (thruster outputs for the 6-DOF model in ``action_mode="thrusters"``, pilot axes for the
-    4-DOF one), held over each step; ``valid [N]`` bool; ``dt`` s.
+    4-DOF one), held over each step; ``valid [N]`` bool; ``dt`` s. ``accel [N, 3]`` (optional, 6-DOF model): the
+    accelerometer's mean specific force over step ``k`` (body, m/s²; NaN where not measured).
     """
 
     state: torch.Tensor
@@ -97,15 +125,30 @@ class Record:
     valid: torch.Tensor
     dt: float
     name: str = ""
+    accel: torch.Tensor | None = None
 
 
-def segments(records, horizon: int, stride: int, time_mask=None):
+def measured_acceleration(r: Record) -> torch.Tensor:
+    """``[N, 3]``: each step's mean acceleration of the CG in the body frame from the accelerometer, ``f + g·mean(R(q)ᵀ
+    e₃)`` at the record's attitude (trapezoid over the step's ends; module docstring). NaN where not measured, and
+    at the last sample."""
+    n = r.state.shape[0]
+    out = torch.full((n, 3), math.nan, dtype=r.state.dtype)
+    if r.accel is None or n < 2:
+        return out
+    e3 = torch.tensor([0.0, 0.0, 1.0], dtype=r.state.dtype).expand(n, 3)
+    down = quat_rotate_inverse(r.state[:, 3:7], e3)
+    out[:-1] = r.accel[:-1] + GRAVITY * 0.5 * (down[:-1] + down[1:])
+    return out
+
+def segments(records, horizon: int, stride: int, time_mask=None, accel: bool = False):
     """``(x0 [S, d], u [S, H, m], y [S, H, d], block [S])``: every all-valid window of ``horizon`` steps.
 
     ``y[:, k]`` is the measured state after ``k + 1`` steps; ``block`` the index of the record each came from
-    (``time_mask``, optional per record ``[N]`` bool, further restricts the windows' start and span).
+    (``time_mask``, optional per record ``[N]`` bool, further restricts the windows' start and span). With
+    ``accel``, a fifth item ``a [S, H, 3]``: step ``k``'s :func:`measured_acceleration` (NaN where none).
     """
-    x0s, us, ys, blocks = [], [], [], []
+    x0s, us, ys, blocks, accs = [], [], [], [], []
     for i, r in enumerate(records):
         ok = r.valid.clone() if time_mask is None else r.valid & time_mask[i]
         n = len(ok)
@@ -123,9 +166,12 @@ def segments(records, horizon: int, stride: int, time_mask=None):
         us.append(r.inputs[idx[:, :-1]])
         ys.append(r.state[idx[:, 1:]])
         blocks.append(torch.full((len(clean),), i))
+        if accel:
+            accs.append(measured_acceleration(r)[idx[:, :-1]])
     if not x0s:
         raise ValueError(f"no window of {horizon} valid steps in the data")
-    return torch.cat(x0s), torch.cat(us), torch.cat(ys), torch.cat(blocks)
+    out = (torch.cat(x0s), torch.cat(us), torch.cat(ys), torch.cat(blocks))
+    return (*out, torch.cat(accs)) if accel else out
 
 
 class _Param:
@@ -210,14 +256,32 @@ def predict(model, vals: dict, x0: torch.Tensor, u: torch.Tensor, with_mean: boo
     return torch.stack(out, 1)
 
 
-def _residuals(model, pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Scaled residuals ``[S, H, C]`` (module docstring)."""
+def model_acceleration(start: torch.Tensor, pred: torch.Tensor, dt: float) -> torch.Tensor:
+    """``[S, H, 3]``: each predicted step's mean acceleration of the CG in the body frame, ``(v_{k+1} − v_k)/dt`` plus
+    the trapezoid of ``ω × v`` (6-DOF state layout; ``start [S, 13]``, ``pred [S, H, 13]``)."""
+    full = torch.cat((start.unsqueeze(1), pred), 1)
+    v, w = full[..., 7:10], full[..., 10:13]
+    wxv = torch.linalg.cross(w, v)
+    return (v[:, 1:] - v[:, :-1]) / dt + 0.5 * (wxv[:, 1:] + wxv[:, :-1])
+
+
+def _residuals(model, pred: torch.Tensor, y: torch.Tensor, start=None, acc=None) -> torch.Tensor:
+    """Scaled residuals ``[S, H, C]`` (module docstring); ``start``/``acc``: the segments' start states and measured
+    accelerations (:func:`segments` with ``accel``), for the 6-DOF accelerometer term (0 where not measured)."""
     if model.name == "bluerov2_6dof":
         dq = quat_multiply(quat_conjugate(y[..., 3:7]), pred[..., 3:7])
         dq = dq * torch.where(dq[..., :1] < 0, -1.0, 1.0)
-        return torch.cat(((pred[..., 0:3] - y[..., 0:3]) / SIGMAS["position"],
-                          (pred[..., 10:13] - y[..., 10:13]) / SIGMAS["rate"],
-                          quat_to_rotvec(dq) / SIGMAS["attitude"]), -1)
+        r = torch.cat(((pred[..., 0:3] - y[..., 0:3]) / SIGMAS["position"],
+                       (pred[..., 10:13] - y[..., 10:13]) / SIGMAS["rate"],
+                       quat_to_rotvec(dq) / SIGMAS["attitude"]), -1)
+        if acc is None:
+            return r
+        S, H = acc.shape[:2]
+        w = ACCEL_WINDOW if H >= ACCEL_WINDOW else H
+        n = (H // w) * w
+        da = (model_acceleration(start, pred, model.dt) - acc)[:, :n].reshape(S, n // w, w, 3).mean(2)
+        ra = torch.where(torch.isfinite(da), da / SIGMAS["accel"], torch.zeros_like(da))
+        return torch.cat((r.reshape(S, -1), ra.reshape(S, -1)), -1)
     return torch.cat(((pred[..., 4:7] - y[..., 4:7]) / SIGMAS["velocity"],
                       (pred[..., 7:8] - y[..., 7:8]) / SIGMAS["rate"]), -1)
 
@@ -235,24 +299,32 @@ class FitResult:
     seconds: float
     cov_theta: list
     names: list
+    accelerometer: dict | None = None  # used: its σ, measured steps and the fit's residual RMS per axis (m/s²)
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in ("report", "loss", "prior_loss", "chi2_reduced", "segments", "horizon",
-                                              "iterations", "seconds", "names")}
+                                              "iterations", "seconds", "names", "accelerometer")}
 
 
-def _objective(model, par: _Param, x0, u, y, free_velocity: bool):
+def _objective(model, par: _Param, x0, u, y, free_velocity: bool, acc=None):
     """``f(z) -> (total, data, n)`` with ``z = [φ, v0]``: the parameters and, when ``free_velocity``, every
-    segment's initial body velocity ``[S, 3]`` (flattened), which the fit estimates with them."""
+    segment's initial body velocity ``[S, 3]`` (flattened), which the fit estimates with them. ``acc [S, H, 3]``:
+    the measured accelerations (optional, 6-DOF; ``n`` counts only the measured ones)."""
     P, S = len(par), x0.shape[0]
+    n_acc_missing = 0
+    if acc is not None:
+        w = min(ACCEL_WINDOW, acc.shape[1])
+        n = (acc.shape[1] // w) * w
+        blocks = acc[:, :n].reshape(acc.shape[0], n // w, w, 3)
+        n_acc_missing = int((~torch.isfinite(blocks).all(2)).sum())
 
     def f(z):
         phi = z[:P]
         start = torch.cat((x0[:, :7], z[P:].reshape(S, 3), x0[:, 10:]), -1) if free_velocity else x0
-        r = _residuals(model, predict(model, par.values(phi), start, u), y)
+        r = _residuals(model, predict(model, par.values(phi), start, u), y, start, acc)
         data = 0.5 * r.square().sum()
         prior = 0.5 * (par.theta(phi) / _PRIOR_SIGMA).square().sum()
-        return data + prior, data, r.numel()
+        return data + prior, data, r.numel() - n_acc_missing
     return f
 
 
@@ -299,7 +371,7 @@ def _hessian(f, phi: torch.Tensor, h: float = 1e-4) -> torch.Tensor:
 
 def fit(model, records, prior: dict | None = None, horizon: int | None = None, stride: int | None = None,
         iters: int = 200, blocks: int = 5, pinned_rel: float = 0.10, progress=None,
-        input_variants=()) -> FitResult:
+        input_variants=(), accel: bool = True) -> FitResult:
     """Fit ``model``'s parameters to ``records`` (module docstring); ``prior``: the start and prior values
     (default the model's own, :meth:`parameter_values`).
 
@@ -307,6 +379,8 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
     e.g. the logged output changes moved within their sampling interval); each is refitted from the optimum and
     the spread of the results is the input-timing standard deviation, a third one beside the Hessian's and
     the jackknife's (a parameter is pinned only when all are below ``pinned_rel``).
+
+    ``accel``: use the records' accelerometer (6-DOF model, module docstring) where they have one.
     """
     import time
 
@@ -323,10 +397,12 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
         if abs(r.dt - model.dt) > 1e-9:
             raise ValueError(f"record {r.name!r} has dt {r.dt} s, the model {model.dt} s")
     par = _Param(model, prior or model.parameter_values())
-    x0, u, y, block = segments(records, horizon, stride)
+    use_acc = accel and model.name == "bluerov2_6dof" and any(r.accel is not None for r in records)
+    x0, u, y, block, *rest = segments(records, horizon, stride, accel=use_acc)
+    acc = rest[0] if use_acc else None
     P, S = len(par), x0.shape[0]
     free = model.name == "bluerov2_6dof" and horizon > 1
-    f = _objective(model, par, x0, u, y, free)
+    f = _objective(model, par, x0, u, y, free, acc)
     z0 = torch.cat((par.start(), _initial_velocity(x0, y, model.dt).reshape(-1) if free else x0.new_zeros(0)))
     z, n_eval = _lbfgs(f, z0, iters)
     phi = z[:P]
@@ -337,7 +413,7 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
     # the Hessian in φ with the segments' start velocities held at their optimum (a conditional curvature: it
     # understates the spread, which is why the jackknife below is the one `pinned` trusts as well)
     fp = _objective(model, par, torch.cat((x0[:, :7], z[P:].reshape(S, 3), x0[:, 10:]), -1) if free else x0, u, y,
-                    False)
+                    False, acc)
     H = _hessian(fp, phi)
     cov = chi2 * torch.linalg.pinv(H)
     # jackknife: leave out one of `blocks` contiguous stretches (in segment order = time order per record)
@@ -347,7 +423,7 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
         for b in range(blocks):
             keep = torch.ones(S, dtype=torch.bool)
             keep[edges[b]:edges[b + 1]] = False
-            fb = _objective(model, par, x0[keep], u[keep], y[keep], free)
+            fb = _objective(model, par, x0[keep], u[keep], y[keep], free, None if acc is None else acc[keep])
             zb0 = torch.cat((phi, z[P:].reshape(S, 3)[keep].reshape(-1))) if free else phi
             zb, _ = _lbfgs(fb, zb0, max(iters // 2, 20))
             jack.append(par.theta(zb[:P]))
@@ -355,9 +431,9 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
                 progress(f"jackknife {b + 1}/{blocks}")
     timing = []
     for k, variant in enumerate(input_variants):
-        recs = [Record(r.state, u_alt, r.valid, r.dt, r.name) for r, u_alt in zip(records, variant)]
-        xv, uv, yv, _ = segments(recs, horizon, stride)
-        fv = _objective(model, par, xv, uv, yv, free)
+        recs = [Record(r.state, u_alt, r.valid, r.dt, r.name, r.accel) for r, u_alt in zip(records, variant)]
+        xv, uv, yv, _, *av = segments(recs, horizon, stride, accel=use_acc)
+        fv = _objective(model, par, xv, uv, yv, free, av[0] if use_acc else None)
         zv, _ = _lbfgs(fv, z, max(iters // 3, 20))
         timing.append(par.theta(zv[:P]))
         if progress:
@@ -389,6 +465,15 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
                        "std_timing": stds[2] if math.isfinite(stds[2]) else None,
                        "rel_std": rel, "most_correlated": par.names[partner], "correlation": round(float(c[partner]), 3),
                        "pinned": bool(rel < pinned_rel)})
+    acc_info = None
+    if acc is not None:
+        with torch.no_grad():
+            start = torch.cat((x0[:, :7], z[P:].reshape(S, 3), x0[:, 10:]), -1) if free else x0
+            ra = model_acceleration(start, predict(model, par.values(phi), start, u), model.dt) - acc
+            seen = torch.isfinite(acc).all(-1)
+            rms = ra[seen].square().mean(0).sqrt()
+        acc_info = {"sigma_m_s2": SIGMAS["accel"], "steps": int(seen.sum()),
+                    "residual_rms_m_s2": [round(float(v), 4) for v in rms]}
     if model.name == "bluerov2_4dof":  # the disturbance's covariance: of the one-step acceleration residuals
         with torch.no_grad():
             pred = predict(model, par.values(phi), x0, u)
@@ -396,7 +481,7 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
         vals["dist_cov"] = [float(v) for v in torch.cov(acc.T).reshape(-1)]
     return FitResult(values=vals, report=report, loss=float(total), prior_loss=prior_total, chi2_reduced=chi2,
                      segments=S, horizon=horizon, iterations=n_eval, seconds=round(time.monotonic() - t_start, 2),
-                     cov_theta=cov_theta.tolist(), names=par.names)
+                     cov_theta=cov_theta.tolist(), names=par.names, accelerometer=acc_info)
 
 
 def prediction_start(model, x0: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

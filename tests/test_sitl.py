@@ -284,9 +284,10 @@ def test_fit_from_ardusub_own_dataflash_log(tmp_path):
     merged = read_log(f"{dive['log']}+{dive['tlog']}")
     assert merged.counts["outputs_match_RCOU"] >= 0.9 and merged.counts["outputs_interval_s"] <= 0.025
     assert float(merged.valid.double().mean()) > 0.95 and abs(merged.duration_s - log.duration_s) < 0.5
-    # at the lead the full dives' scan chose (README "System identification on ArduSub SITL")
-    res = fit_logs([f"{dive['log']}+{dive['tlog']}"], out=tmp_path / "fit.json", leads=(-0.0066,), iters=60,
-                   blocks=0, progress=False)
+    # at the leads the full dives' scans chose (README "System identification on ArduSub SITL")
+    res = fit_logs([f"{dive['log']}+{dive['tlog']}"], out=tmp_path / "fit.json", leads=(-0.0066,), accel_leads=(0.02,),
+                   iters=60, blocks=0, progress=False)
+    assert res["accel_lead_s"] == 0.02 and res["accelerometer"]["steps"] > 1000  # ArduSub's IMU, in the fit
     fitted, tv = load_parameter_file(tmp_path / "fit.json", "bluerov2_6dof"), load_parameter_file(truth, "bluerov2_6dof")
     assert fitted["thrust_scale"] == pytest.approx(tv["thrust_scale"], rel=0.10)
     # surge, sway, heave quadratic drag (the prior is 30 % off on each); heave's bias on the full dives is +8.9 %

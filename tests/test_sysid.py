@@ -13,7 +13,7 @@ import torch
 
 import envs
 from deploy import DeployError
-from deploy.ardulog import LogError, held_outputs, read_log, to_record
+from deploy.ardulog import LogError, held_outputs, read_log, to_record, window_mean
 from deploy.diveplan import AMPLITUDES, dive_plan, plan_duration, plan_json, read_plan
 from envs import sysid
 from envs.vehicles.parameter_file import ParameterFileError, load_parameter_file, save_parameter_file
@@ -143,6 +143,19 @@ def test_read_dataflash_log_of_ardusub_sitl():
     jittered = log.outputs(8, lead_s=0.05, jitter=torch.Generator().manual_seed(1))
     moved = (jittered != log.outputs(8, lead_s=0.05)).any(-1)
     assert 0 < int(moved.sum()) < len(moved) // 2  # only around the changes
+    # the accelerometer: specific force, so -g on z while the bridge holds the vehicle level, and the CG's
+    # acceleration (gravity put back at the logged attitude) zero there and along the EKF's velocity when moving
+    f = log.accel()
+    assert f is not None and bool(torch.isfinite(f[1:-1]).all())
+    assert torch.allclose(f[2:first - 2], torch.tensor([0.0, 0.0, -9.81], dtype=torch.float64), atol=0.05)
+    model = envs.make_model("bluerov2_6dof", frame="vectored_6dof", action_mode="thrusters")
+    rec = to_record(log, model, accel_lead_s=0.0)
+    acc = sysid.measured_acceleration(rec)
+    assert float(acc[2:first - 2].abs().max()) < 0.05
+    dv = (rec.state[2:, 7] - rec.state[:-2, 7]) / (2 * log.dt)  # surge: the EKF's body velocity, differenced
+    a = 0.5 * (acc[1:-1, 0] + acc[:-2, 0])  # the same instants, from the accelerometer
+    ok = log.valid[1:-1] & log.valid[2:] & torch.isfinite(a)
+    assert float(torch.corrcoef(torch.stack((dv[ok], a[ok])))[0, 1]) > 0.9
 
 
 def _tlog_of_rcou(path, bin_path, hz: float = 50.0, shift_s: float = 0.0, offset_s: float = 0.0):
@@ -206,6 +219,18 @@ def test_held_outputs_mean_is_the_hold_s_average():
     mean = held_outputs(ts, v, t, mean_over=0.1).flatten()
     # [0, .1): half 0, half 1; [.04, .14): .01 of 0, .07 of 1, .02 of -1; [.1, .2): .02 of 1, .08 of -1
     assert torch.allclose(mean, torch.tensor([0.0, 0.5, 0.5, -0.6], dtype=torch.float64))
+
+
+def test_window_mean_integrates_the_samples_interpolant():
+    ts = torch.tensor([0.0, 0.04, 0.08, 0.12, 0.16], dtype=torch.float64)
+    v = torch.stack((2.0 * ts + 1.0, ts.square()), -1)  # a line (exact) and a parabola (trapezoid rule)
+    t = torch.tensor([0.0, 0.02, 0.06], dtype=torch.float64)
+    m = window_mean(ts, v, t, 0.1)
+    assert torch.allclose(m[:, 0], 2.0 * (t + 0.05) + 1.0)
+    # the parabola's interpolant over [0, .1): the chords' areas; from the exact integral within the chord error
+    exact = ((t + 0.1) ** 3 - t**3) / 3 / 0.1
+    assert torch.allclose(m[:, 1], exact, atol=0.04**2 / 4)  # the interpolant is within h²/4 of it
+    assert float(window_mean(ts, v, torch.tensor([-0.2], dtype=torch.float64), 0.1)[0, 0]) == 1.0  # before: held
 
 
 def test_read_log_bad_input(tmp_path):
@@ -304,6 +329,45 @@ def test_fit_recovers_the_6dof_vehicle_from_its_motion():
     fit_err = sysid.prediction_errors(model, res.values, [rec], 30, 30)
     prior_err = sysid.prediction_errors(model, model.parameter_values(), [rec], 30, 30)
     assert fit_err["position_rms_m"] < 0.3 * prior_err["position_rms_m"]
+
+
+def test_accelerometer_term_is_the_model_s_own_specific_force():
+    """An IMU simulated as the SITL bridge does (specific force at each 0.01 s physics step, averaged over the
+    0.1 s step) gives, through :func:`sysid.measured_acceleration`, the acceleration :func:`sysid.model_acceleration`
+    computes from the true states; predicted with the true vehicle the fit's accelerometer residual is that small,
+    with the default's added masses it is not."""
+    fine = envs.make_model("bluerov2_6dof", frame="vectored_6dof", parameters=str(TRUTH), dt=0.01)
+    params = fine.default_params([1], dtype=torch.float64)
+    x = fine.initial_state(torch.tensor([[0.0, 0.0, 10.0]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+    states, inputs, accels = [], [], []
+    for _, a in dive_plan("vectored_6dof", 0)[:300]:
+        act = torch.tensor([[a[k] for k in fine.action_names]], dtype=torch.float64)
+        states.append(x[0])
+        inputs.append(fine.thruster_outputs(act)[0])
+        f = []
+        for _ in range(10):  # deploy.sitl_bridge's specific force
+            v0 = x[0, 7:10].clone()
+            x = fine.step(x, act, params)
+            down = fine.motion_features(x)[0, 6:9]
+            f.append((x[0, 7:10] - v0) / fine.dt + torch.linalg.cross(x[0, 10:13], x[0, 7:10]) - 9.81 * down)
+        accels.append(torch.stack(f).mean(0))
+    st, valid = torch.stack(states), torch.ones(len(states), dtype=torch.bool)
+    rec = sysid.Record(st, torch.stack(inputs), valid, 0.1, accel=torch.stack(accels))
+    meas = sysid.measured_acceleration(rec)
+    assert bool(torch.isnan(meas[-1]).all()) and bool(torch.isfinite(meas[:-1]).all())
+    model_a = sysid.model_acceleration(st[:1], st[1:].unsqueeze(0), 0.1)[0]
+    assert float((meas[:-1] - model_a).abs().max()) < 0.05  # m/s²: the trapezoid's error over 0.1 s
+    assert float(meas.nan_to_num().abs().max()) > 1.0  # the plan moves it
+    model = envs.make_model("bluerov2_6dof", frame="vectored_6dof", action_mode="thrusters")
+    x0, u, y, _, acc = sysid.segments([rec], 20, 10, accel=True)
+    truth_vals = {k: torch.as_tensor(v, dtype=torch.float64).reshape(-1)
+                  for k, v in load_parameter_file(TRUTH, "bluerov2_6dof").items()}
+    default_am = dict(truth_vals, added_mass=torch.as_tensor(model.parameter_values()["added_mass"], dtype=torch.float64))
+    rms = {}
+    for name, vals in (("truth", truth_vals), ("default added mass", default_am)):
+        pred = sysid.predict(model, vals, x0, u)
+        rms[name] = float((sysid.model_acceleration(x0, pred, 0.1) - acc).square().mean().sqrt())
+    assert rms["truth"] < 0.03 and rms["default added mass"] > 3 * rms["truth"], rms
 
 
 def test_fit_reproduces_the_report_4dof_identification_from_a_tlog(tmp_path):

@@ -680,6 +680,7 @@ def fit_cmd(
     plot: Optional[Path] = None,
     inputs: Literal["mean", "sample"] = "mean",
     leads: Optional[tuple[float, ...]] = None,
+    accel: bool = True,
     threads: int = 1,
 ) -> None:
     """Fit the vehicle model to ArduSub dive logs (.bin DataFlash, .tlog telemetry, or both); write a parameter file; print JSON.
@@ -707,6 +708,7 @@ def fit_cmd(
         inputs: each model step's input: the logged outputs' mean over the step, or their sample at its start.
         leads: input leads to scan (s; the logged outputs moved this much earlier, negative later; default
             deploy.fit.LEADS); the fit uses the one with the least loss.
+        accel: also fit the accelerometer's acceleration where the log has it (6-DOF; --no-accel: the states alone).
         threads: torch CPU threads.
     """
     _threads(threads)
@@ -721,7 +723,7 @@ def fit_cmd(
         raise ValueError("give one or more dive logs (.bin or .tlog) to fit, or --plan for the dive to fly first")
     result = fit_logs(list(logs), model=model, frame=frame, prior=prior, out=out, validate=list(validate),
                       horizon=horizon, stride=stride, iters=iters, blocks=blocks, dt=dt, predict_s=predict_s, plot=plot,
-                      inputs=inputs, **({"leads": leads} if leads is not None else {}))
+                      inputs=inputs, accel=accel, **({"leads": leads} if leads is not None else {}))
     print(json.dumps(result, indent=2))
 
 
