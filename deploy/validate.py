@@ -432,6 +432,32 @@ def plot_validation(result: dict, path: Path) -> Path:
     return path
 
 
+#: before each flight after the first, the disarmed vehicle must come within this of level, turning no faster than
+#: this (a flight that ended at the tilt limit would otherwise start the next one tilted, and end it at once; its
+#: speed is not waited for: disarmed, its 2.3 N of buoyancy lifts it at about 5 cm/s)
+LEVEL_DEG, STILL_RAD_S, LEVEL_TIMEOUT_S = 5.0, 0.05, 30.0
+
+
+def _wait_level(bridge, label: str, progress: bool, command: str) -> float:
+    """Wait (wall clock; SITL runs in lockstep with it) until the bridge's true roll and pitch are within
+    :data:`LEVEL_DEG` and its body rates below :data:`STILL_RAD_S`, at most :data:`LEVEL_TIMEOUT_S` (then fly anyway,
+    said). Returns the seconds waited."""
+    t0 = time.monotonic()
+    while True:
+        nav = bridge.model.navigation(bridge.state)
+        tilt = float(torch.rad2deg(nav["euler"][0, :2]).abs().max())
+        rate = float(nav["body_rates"][0].norm())
+        waited = time.monotonic() - t0
+        if tilt < LEVEL_DEG and rate < STILL_RAD_S:
+            return waited
+        if waited > LEVEL_TIMEOUT_S:
+            if progress:
+                print(f"{command}: {label}: still {tilt:.1f}° from level, turning at {rate:.2f} rad/s after "
+                      f"{LEVEL_TIMEOUT_S:g} s; flying it from there", file=sys.stderr, flush=True)
+            return waited
+        time.sleep(0.2)
+
+
 def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_options, runner_options, progress: bool,
                    bridge_parameters, command: str) -> tuple[dict, list]:
     """Fly one runner episode per ``flights`` item on ArduSub SITL, then each again in the sim.
@@ -440,7 +466,7 @@ def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_op
     :class:`~deploy.pathtrack.PathTracker` or :class:`~deploy.manoeuvre.ManoeuvreFlight` (the runner builds its own
     from the same overrides). One SITL session (the bridge running the policy's physical parameters, or
     ``bridge_parameters``; no current); each flight arms, flies in the policy's mode until the episode ends, and
-    disarms. The sim flies the same episode from the bridge's true state at the flight's first decision,
+    disarms; each after the first starts once the vehicle has come back to level (:func:`_wait_level`). The sim flies the same episode from the bridge's true state at the flight's first decision,
     started where the runner started it (the EKF's origin is elsewhere, so its position is the truth's and its
     heading the runner's), through the same episode object (observation, measures, end test), on the true state.
     The flight is also scored on the bridge's truth: a third episode object fed the true state at each of the
@@ -464,6 +490,8 @@ def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_op
         for k, (label, overrides, _) in enumerate(flights):
             cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, "exit_on_arrival": True,
                                   **(runner_options or {}), "connect": sitl.url, **overrides})
+            if k > 0:
+                _wait_level(sitl.bridge, label, progress, command)
             if progress:
                 print(f"{command}: {label} ({k + 1}/{len(flights)})" + (", waiting for the EKF (about 45 s)"
                       if k == 0 else "") + " ...", file=sys.stderr, flush=True)

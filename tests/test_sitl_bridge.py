@@ -186,3 +186,30 @@ def test_helix_pitch_and_radius_as_set():
     assert torch.allclose((wp[:, :2] - centre).norm(dim=-1), torch.full((len(wp),), 2.0, dtype=torch.float64), atol=1e-3)
     assert float(wp[1, 3]) == pytest.approx(0.0, abs=0.1)  # starts heading north, turning to starboard
     assert float(wp[5, 3]) > 0
+
+
+def test_sitl_flights_wait_for_the_vehicle_to_level_between_them(monkeypatch):
+    """`sitl-track`'s next flight starts only once the disarmed vehicle is level and still (its last one may have
+    ended at the tilt limit); a vehicle that never levels is flown anyway after the timeout, not waited on forever."""
+    import threading
+    import time
+
+    from deploy import validate
+
+    model = envs.make_model("bluerov2_6dof", frame="vectored")
+    tilted = model.state_from_navigation(torch.zeros(1, 3), torch.zeros(1, 3), torch.tensor([[0.0, 0.5, 0.0]]),
+                                         torch.zeros(1, 3))
+    level = model.state_from_navigation(torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1, 3))
+
+    class Bridge:
+        pass
+
+    b = Bridge()
+    b.model, b.state = model, tilted
+    threading.Timer(0.6, lambda: setattr(b, "state", level)).start()
+    waited = validate._wait_level(b, "line", False, "test")
+    assert 0.5 < waited < 2.0
+    b.state = tilted
+    monkeypatch.setattr(validate, "LEVEL_TIMEOUT_S", 0.3)
+    t0 = time.monotonic()
+    assert validate._wait_level(b, "line", False, "test") > 0.3 and time.monotonic() - t0 < 1.5
