@@ -139,13 +139,20 @@ class DiveLog:
 
         ``lead_s``: the samples moved this much earlier. The logged ``IMU`` is filtered (``INS_ACCEL_FILTER``,
         20 Hz) and logged behind the motion: on ArduSub SITL it trails the simulator's own specific force by
-        about 0.03 s, which :func:`deploy.fit.fit_logs` finds from the data as it finds the outputs' lead.
+        about 0.03 s. :func:`deploy.fit.fit_logs` finds the lead from the data as it finds the outputs' (on the
+        SITL dives: 0.020 s, with the outputs' lead −0.007 s on the same clock).
         """
         if self.accel_times is None:
             return None
         ts, t = self.accel_times, self.t + lead_s
         out = window_mean(ts, self.accel_raw, t, self.dt)
         seen = _covered(ts, t, ACCEL_MAX_GAP_S) & _covered(ts, t + self.dt, ACCEL_MAX_GAP_S)
+        # and no gap inside the window longer than the ends may be from a sample (gaps are never filled)
+        long = (ts[1:] - ts[:-1]) > 2 * ACCEL_MAX_GAP_S
+        if bool(long.any()):
+            g0, g1 = ts[:-1][long].contiguous(), ts[1:][long].contiguous()  # each long gap's ends, in order
+            j = torch.searchsorted(g1, t, right=True).clamp(max=len(g1) - 1)  # the first gap ending after t
+            seen &= ~((g1[j] > t) & (g0[j] < t + self.dt))
         out[~seen] = math.nan
         return out
 
@@ -291,6 +298,14 @@ def _table(rows: list, columns, path: Path, what: str) -> tuple[torch.Tensor, to
     return t[~bad], v[~bad]  # non-finite samples are dropped, so their time becomes a gap (never a value)
 
 
+def _optional_table(rows: list, columns, path: Path, what: str):
+    """:func:`_table` for a source the fit can do without: ``(None, None)`` where it has no usable sample."""
+    try:
+        return _table(rows, columns, path, what)
+    except (LogError, KeyError):  # every sample non-finite, or an older format without these fields
+        return None, None
+
+
 def _interp(t_src: torch.Tensor, v_src: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     i = torch.searchsorted(t_src, t).clamp(1, len(t_src) - 1)
     t0, t1 = t_src[i - 1], t_src[i]
@@ -375,7 +390,7 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
             t_q, e = _table(rows[att], ["Roll", "Pitch", "Yaw"], path, att)
             q = _euler_to_quat(*torch.deg2rad(e).unbind(-1))
         t_g, gyro = _table(rows["IMU"], ["GyrX", "GyrY", "GyrZ"], path, "IMU")
-        t_a, acc = _table(rows["IMU"], ["AccX", "AccY", "AccZ"], path, "IMU accelerometer")
+        t_a, acc = _optional_table(rows["IMU"], ["AccX", "AccY", "AccZ"], path, "IMU accelerometer")
         arm_events = sorted([(r[0], bool(r[1]["ArmState"])) for r in rows.get("ARM", [])])
     else:
         t_out, pwm = _servo_table(rows, path)
@@ -385,8 +400,8 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
         t_g, gyro = t_q, a[:, 3:6]
         t_a, acc = None, None
         if len(rows.get("SCALED_IMU", ())) >= 2:  # mG, body
-            t_a, acc = _table(rows["SCALED_IMU"], ["xacc", "yacc", "zacc"], path, "SCALED_IMU")
-            acc = acc * (1e-3 * 9.80665)
+            t_a, acc = _optional_table(rows["SCALED_IMU"], ["xacc", "yacc", "zacc"], path, "SCALED_IMU")
+            acc = None if acc is None else acc * (1e-3 * 9.80665)  # mG
         arm_events = []
     q = q / q.norm(dim=-1, keepdim=True)
     # consecutive samples on the same hemisphere, so that interpolating them is interpolating the rotation
@@ -417,7 +432,7 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
         j = torch.searchsorted(ev_t, t, right=True) - 1
         armed = torch.where(j >= 0, ev_a[j.clamp(min=0)], torch.tensor(True))  # logs start at arming by default
         valid &= armed
-    has_acc = t_a is not None and len(t_a) >= 2
+    has_acc = t_a is not None and acc is not None and len(t_a) >= 2
     return DiveLog(t=t - start, pwm=pwm[i_out], quat=quat, vel_ned=nav_g[:, 0:3], pos_ned=nav_g[:, 3:6],
                    gyro=_interp(t_g, gyro, t), valid=valid, dt=float(dt),
                    path=str(path) if tlog is None else f"{path}+{tlog}", kind=kind,

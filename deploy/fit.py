@@ -39,6 +39,8 @@ LEADS = (-0.05, 0.0, 0.05, 0.1, 0.2)
 #: accelerometer leads tried (s; the logged IMU moved this much earlier: ArduSub filters it and logs it behind the
 #: motion, :meth:`deploy.ardulog.DiveLog.accel`)
 ACCEL_LEADS = (0.0, 0.02, 0.04, 0.06)
+#: the accelerometer is used only where its windows are finite on at least this share of every log's valid steps
+MIN_ACCEL_SHARE = 0.5
 
 
 def _scan(loss, xs, refine_rounds: int, report) -> tuple[float, dict]:
@@ -141,6 +143,12 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
     lead, lead_losses = _scan(input_loss, leads, refine_rounds, lambda x, f: say(f"input lead {x:.3f} s: loss {f:.1f}"))
     # then the accelerometer's, with it, where the logs have one (6-DOF)
     with_acc = accel and model == "bluerov2_6dof" and all(log.accel_times is not None for log in dives)
+    if with_acc:  # usable: the accelerometer's windows finite on most valid steps of every log
+        shares = [float(torch.isfinite(log.accel(0.0)[log.valid]).all(-1).double().mean()) for log in dives]
+        if min(shares) < MIN_ACCEL_SHARE:
+            say(f"accelerometer on only {min(shares):.0%} of the valid steps of a log (needs {MIN_ACCEL_SHARE:.0%}; "
+                f"a sparse stream?): fitting the states alone")
+            with_acc = False
     acc_lead, acc_losses = None, {}
     if with_acc:
         def accel_loss(x):
@@ -148,7 +156,7 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
 
         acc_lead, acc_losses = _scan(accel_loss, accel_leads, refine_rounds,
                                      lambda x, f: say(f"accelerometer lead {x:.3f} s: loss {f:.1f}"))
-    elif accel and model == "bluerov2_6dof":
+    elif accel and model == "bluerov2_6dof" and any(log.accel_times is None for log in dives):
         say("no accelerometer in " + ", ".join(log.path for log in dives if log.accel_times is None)
             + ": fitting the states alone")
     records = [to_record(log, m, lead, mean=mean, accel_lead_s=acc_lead) for log in dives]

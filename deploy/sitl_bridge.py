@@ -52,6 +52,7 @@ from dataclasses import dataclass
 import torch
 
 from envs.gnc import quat_rotate_inverse
+from envs.vehicles.bluerov2_6dof import GRAVITY  # the model's g: its weight and the IMU's specific force
 
 from ._service import BackgroundServer
 
@@ -60,7 +61,6 @@ __all__ = ["ServoPacket", "SitlPacketError", "decode_servo_packet", "encode_serv
 
 MAGIC_16, MAGIC_32 = 18458, 29569
 _FMT16, _FMT32 = struct.Struct("<HHI16H"), struct.Struct("<HHI32H")
-GRAVITY = 9.81
 
 
 class SitlPacketError(ValueError):

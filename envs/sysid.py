@@ -23,7 +23,7 @@ after the first, with residuals ``r`` and their scales ``σ``:
   rad/s) and the attitude error, the rotation vector of ``q_meas⁻¹ ⊗
   q_pred`` (0.02 rad); and, where the record has the accelerometer, the
   mean acceleration of the centre of gravity in the body frame over each
-  0.5 s block of the segment (:data:`ACCEL_WINDOW` steps; σ 0.05 m/s² per
+  0.5 s block of the segment (:data:`ACCEL_WINDOW_S`; σ 0.05 m/s² per
   axis): the model's ``(v_{k+1} − v_k)/dt + mean(ω × v)`` against the
   accelerometer's mean specific force plus gravity at the measured attitude,
   ``f + g·mean(R(q)ᵀ e₃)``.
@@ -89,6 +89,7 @@ import torch
 from tensordict import TensorDict
 
 from .gnc import quat_conjugate, quat_multiply, quat_rotate_inverse, quat_to_rotvec
+from .vehicles.bluerov2_6dof import GRAVITY  # the model's g, as the SITL bridge's specific force uses it
 
 __all__ = ["Record", "FitResult", "fit", "segments", "predict", "measured_acceleration", "model_acceleration", "prediction_errors", "prediction_start", "body_state_6dof", "excitation", "FIT_KEYS", "SIGMAS"]
 
@@ -97,9 +98,8 @@ FIT_KEYS = {"bluerov2_6dof": ("added_mass", "linear_damping", "quadratic_damping
             "bluerov2_4dof": ("lin", "quad", "cross", "gain", "dist_mean")}
 #: residual scales (module docstring)
 SIGMAS = {"position": 0.03, "velocity": 0.02, "rate": 0.05, "attitude": 0.02, "accel": 0.05}
-GRAVITY = 9.81  # m/s², as the SITL bridge's specific force (deploy.sitl_bridge)
-#: steps per accelerometer residual: the mean acceleration over 0.5 s blocks of each segment (module docstring)
-ACCEL_WINDOW = 5
+#: seconds per accelerometer residual: the mean acceleration over 0.5 s blocks of each segment (module docstring)
+ACCEL_WINDOW_S = 0.5
 _BOUND = math.log(10.0)
 _PRIOR_SIGMA = math.log(3.0)
 _FLOORS = {"linear_damping": (0.5, 0.5, 0.5, 0.02, 0.02, 0.02), "added_mass": (0.5, 0.5, 0.5, 0.01, 0.01, 0.01),
@@ -256,6 +256,11 @@ def predict(model, vals: dict, x0: torch.Tensor, u: torch.Tensor, with_mean: boo
     return torch.stack(out, 1)
 
 
+def accel_block_steps(dt: float, horizon: int) -> int:
+    """Steps per accelerometer block: :data:`ACCEL_WINDOW_S` at step ``dt``, at most the segment's ``horizon``."""
+    return max(1, min(int(round(ACCEL_WINDOW_S / dt)), horizon))
+
+
 def model_acceleration(start: torch.Tensor, pred: torch.Tensor, dt: float) -> torch.Tensor:
     """``[S, H, 3]``: each predicted step's mean acceleration of the CG in the body frame, ``(v_{k+1} − v_k)/dt`` plus
     the trapezoid of ``ω × v`` (6-DOF state layout; ``start [S, 13]``, ``pred [S, H, 13]``)."""
@@ -277,7 +282,7 @@ def _residuals(model, pred: torch.Tensor, y: torch.Tensor, start=None, acc=None)
         if acc is None:
             return r
         S, H = acc.shape[:2]
-        w = ACCEL_WINDOW if H >= ACCEL_WINDOW else H
+        w = accel_block_steps(model.dt, H)
         n = (H // w) * w
         da = (model_acceleration(start, pred, model.dt) - acc)[:, :n].reshape(S, n // w, w, 3).mean(2)
         ra = torch.where(torch.isfinite(da), da / SIGMAS["accel"], torch.zeros_like(da))
@@ -313,7 +318,7 @@ def _objective(model, par: _Param, x0, u, y, free_velocity: bool, acc=None):
     P, S = len(par), x0.shape[0]
     n_acc_missing = 0
     if acc is not None:
-        w = min(ACCEL_WINDOW, acc.shape[1])
+        w = accel_block_steps(model.dt, acc.shape[1])
         n = (acc.shape[1] // w) * w
         blocks = acc[:, :n].reshape(acc.shape[0], n // w, w, 3)
         n_acc_missing = int((~torch.isfinite(blocks).all(2)).sum())
@@ -471,9 +476,10 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
             start = torch.cat((x0[:, :7], z[P:].reshape(S, 3), x0[:, 10:]), -1) if free else x0
             ra = model_acceleration(start, predict(model, par.values(phi), start, u), model.dt) - acc
             seen = torch.isfinite(acc).all(-1)
-            rms = ra[seen].square().mean(0).sqrt()
-        acc_info = {"sigma_m_s2": SIGMAS["accel"], "steps": int(seen.sum()),
-                    "residual_rms_m_s2": [round(float(v), 4) for v in rms]}
+            rms = ra[seen].square().mean(0).sqrt() if bool(seen.any()) else None
+        acc_info = {"sigma_m_s2": SIGMAS["accel"], "block_s": round(accel_block_steps(model.dt, horizon) * model.dt, 3),
+                    "steps": int(seen.sum()),
+                    "residual_rms_m_s2": None if rms is None else [round(float(v), 4) for v in rms]}
     if model.name == "bluerov2_4dof":  # the disturbance's covariance: of the one-step acceleration residuals
         with torch.no_grad():
             pred = predict(model, par.values(phi), x0, u)

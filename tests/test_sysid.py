@@ -370,6 +370,50 @@ def test_accelerometer_term_is_the_model_s_own_specific_force():
     assert rms["truth"] < 0.03 and rms["default added mass"] > 3 * rms["truth"], rms
 
 
+def test_accelerometer_residuals_are_block_means_and_skip_what_is_not_measured():
+    """The loss's accelerometer part: one residual per 0.5 s block and axis, the block's mean error over σ; a block
+    with a step not measured contributes nothing and is not counted."""
+    model = envs.make_model("bluerov2_6dof", frame="vectored_6dof", action_mode="thrusters")
+    pilot = envs.make_model("bluerov2_6dof", frame="vectored_6dof")
+    params = pilot.default_params([1], dtype=torch.float64)
+    x = pilot.initial_state(torch.tensor([[0.0, 0.0, 5.0]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+    states, inputs = [], []
+    for _, a in dive_plan("vectored_6dof", 0)[:40]:
+        act = torch.tensor([[a[k] for k in pilot.action_names]], dtype=torch.float64)
+        states.append(x[0])
+        inputs.append(pilot.thruster_outputs(act)[0])
+        x = pilot.step(x, act, params)
+    st = torch.stack(states)
+    x0, y = st[:1], st[1:21].unsqueeze(0)  # one segment of 20 steps: four blocks
+    bias = torch.tensor([0.1, -0.05, 0.02], dtype=torch.float64)
+    acc = sysid.model_acceleration(x0, y, 0.1) + bias
+    r = sysid._residuals(model, y, y, x0, acc)
+    assert r.shape == (1, 20 * 9 + 4 * 3)
+    assert float(r[0, :180].abs().max()) == 0.0  # the states themselves: no error
+    assert torch.allclose(r[0, 180:].reshape(4, 3), (-bias / sysid.SIGMAS["accel"]).expand(4, 3))
+    acc[0, 7, 1] = math.nan  # step 7 lies in the second block: its sway residual drops out, and from the count
+    r = sysid._residuals(model, y, y, x0, acc).reshape(-1)[180:].reshape(4, 3)
+    assert float(r[1, 1]) == 0.0 and float(r[1, 0]) != 0.0 and float(r[0].abs().min()) > 0.0
+    par = sysid._Param(model, model.parameter_values())
+    _, _, n = sysid._objective(model, par, x0, torch.stack(inputs)[:20].unsqueeze(0), y, False, acc)(par.start())
+    assert n == 180 + 4 * 3 - 1  # the NaN's own block and axis: (block 1, sway) only
+
+
+def test_accelerometer_windows_are_never_filled_across_a_gap():
+    from deploy.ardulog import DiveLog
+
+    t = 0.1 * torch.arange(30, dtype=torch.float64)
+    ts = torch.cat((torch.arange(0.0, 0.97, 0.04, dtype=torch.float64),
+                    torch.arange(1.62, 3.2, 0.04, dtype=torch.float64)))  # a 0.66 s gap, 0.96 to 1.62 s
+    log = DiveLog(t=t, pwm=torch.zeros(30, 16), quat=torch.zeros(30, 4), vel_ned=torch.zeros(30, 3),
+                  pos_ned=torch.zeros(30, 3), gyro=torch.zeros(30, 3), valid=torch.ones(30, dtype=torch.bool), dt=0.1,
+                  path="x", kind="bin", accel_times=ts, accel_raw=torch.ones(len(ts), 3, dtype=torch.float64))
+    f = log.accel()
+    ok = torch.isfinite(f).all(-1)
+    assert bool(ok[:9].all()) and not bool(ok[9:17].any()) and bool(ok[17:].all())  # windows meeting the gap: NaN
+    assert torch.allclose(f[ok], torch.ones_like(f[ok]))
+
+
 def test_fit_reproduces_the_report_4dof_identification_from_a_tlog(tmp_path):
     """The report's 4-DOF model (with its disturbance) flown 120 s, logged as a .tlog, fitted from a prior at
     half the gains and twice the damping: gains and damping come back, and the disturbance's mean and spread."""

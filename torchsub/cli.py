@@ -708,7 +708,7 @@ def fit_cmd(
         inputs: each model step's input: the logged outputs' mean over the step, or their sample at its start.
         leads: input leads to scan (s; the logged outputs moved this much earlier, negative later; default
             deploy.fit.LEADS); the fit uses the one with the least loss.
-        accel: also fit the accelerometer's acceleration where the log has it (6-DOF; --no-accel: the states alone).
+        accel: also fit the accelerometer's acceleration where every log has one (6-DOF; --no-accel: the states alone).
         threads: torch CPU threads.
     """
     _threads(threads)
