@@ -13,7 +13,8 @@ subprocesses so the figures are theirs:
 
 Then per vehicle the mean and spread over the seeds. Usage:
 ``python benchmarks/sysid_sim_to_real.py --fit runs/sysid/fit01t.json --seeds 0 1 2 --out runs/sysid/s2r [--sitl]``
-(about 40 s of training per policy; a SITL flight about 2 min).
+(about 40 s of training per policy; a SITL flight about 2 min). A policy already trained in ``--out``, or a flight
+already flown (its ``.sitl.json``), is reused: an interrupted run resumes.
 """
 
 from __future__ import annotations
@@ -61,10 +62,11 @@ def main() -> None:
                    "sim_mean_length_on_truth": round(ev["mean_length"], 3)}
             if args.sitl:
                 pt = args.out / f"{name}-s{seed}.pt"
-                run([exe, "export", str(rd), "--out", str(pt), "--no-onnx"])
                 js = args.out / f"{name}-s{seed}.sitl.json"
-                run([exe, "sitl-validate", str(pt), "--bridge-parameters", str(args.truth), "--no-steps",
-                     "--instance", str(args.instance), "--json-out", str(js)])
+                if not js.is_file():  # a flight already flown (an interrupted run resumed) is read, not flown again
+                    run([exe, "export", str(rd), "--out", str(pt), "--no-onnx"])
+                    run([exe, "sitl-validate", str(pt), "--bridge-parameters", str(args.truth), "--no-steps",
+                         "--instance", str(args.instance), "--json-out", str(js)])
                 o = json.loads(js.read_text())["overall"]
                 row.update(sitl_success=o["sitl_success_rate"], sitl_mean_time_s=o["sitl_mean_time_s"],
                            own_sim_mean_time_s=o["sim_mean_time_s"], path_rms_m_mean=o.get("path_rms_m_mean"))

@@ -41,6 +41,11 @@ LEADS = (-0.05, 0.0, 0.05, 0.1, 0.2)
 ACCEL_LEADS = (0.0, 0.02, 0.04, 0.06)
 #: the accelerometer is used only where its windows are finite on at least this share of every log's valid steps
 MIN_ACCEL_SHARE = 0.5
+#: L-BFGS iterations of the fit (on SITL's dives 200 stopped short: the loss fell from 11560 to 11449 at 400 and
+#: 11416 at 800, the parameters within 0.4 points of the 800's at 400; README "System identification on ArduSub
+#: SITL"), and of each lead scan's short fit (which ranks leads and needs no convergence)
+ITERS = 400
+SCAN_ITERS = 50
 
 
 def _scan(loss, xs, refine_rounds: int, report) -> tuple[float, dict]:
@@ -80,7 +85,7 @@ def _scan(loss, xs, refine_rounds: int, report) -> tuple[float, dict]:
 
 def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", prior: str | None = None,
              out: Path | None = Path("fitted.json"), validate=(), horizon: int | None = None, stride: int | None = None,
-             iters: int = 200, blocks: int = 5, dt: float = 0.1, predict_s: float = 5.0, plot: Path | None = None,
+             iters: int = ITERS, blocks: int = 5, dt: float = 0.1, predict_s: float = 5.0, plot: Path | None = None,
              leads=LEADS, refine_rounds: int = 2, timing_variants: int = 3, inputs: str = "mean",
              accel: bool = True, accel_leads=ACCEL_LEADS, progress: bool = True) -> dict:
     """Read ``logs``, fit, write ``out`` (a parameter file with the fit's report), check on ``validate`` logs.
@@ -91,7 +96,7 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
 
     The input lead (how much the logged outputs trail the motion they cause) is chosen from ``leads``, then
     ``refine_rounds`` times halfway to the best one's neighbours, then at the vertex of the parabola through the
-    best three, by the loss of a short fit (a quarter of ``iters``) at each; the full fit runs at the best one.
+    best three, by the loss of a short fit (:data:`SCAN_ITERS`) at each; the full fit runs at the best one.
     ``timing_variants`` refits with the logged output changes moved within their sampling interval give the
     input-timing uncertainty (:func:`envs.sysid.fit`; 0: none). ``accel``: fit the accelerometer too, where every log
     has one (:mod:`envs.sysid`), at the lead chosen the same way from ``accel_leads`` (with the input lead fixed).
@@ -134,7 +139,7 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
         raise DeployError(f"accel_leads must be in [-0.5, 1] s, got {accel_leads}")
 
     def short_fit(records):
-        return sysid.fit(m, records, horizon=horizon, stride=stride, iters=max(iters // 4, 10), blocks=0)
+        return sysid.fit(m, records, horizon=horizon, stride=stride, iters=min(SCAN_ITERS, iters), blocks=0)
 
     # the outputs' lead, on the states alone
     def input_loss(x):

@@ -5,19 +5,29 @@ inputs on a uniform clock of step ``dt`` (``deploy.ardulog`` turns dive logs
 into them). The fit is multiple shooting over many short horizons at once:
 every window of ``horizon`` steps whose samples are all valid, starting every
 ``stride`` steps, becomes one batch element. Each starts from the measured
-pose and body rates at its first step and from a start velocity that is a
-free variable of the fit (3 per segment, first guessed from the first two
-measured positions), and is stepped by the model under the logged inputs.
+attitude and body rates at its first step and from a start position (NED)
+and velocity (body) that are free variables of the fit (6 per segment, first
+guessed from the first measured position and the first two positions
+differenced), and is stepped by the model under the logged inputs.
 Anchoring every segment on the log keeps an error from growing over the whole
-dive; freeing the start velocity keeps the fit off the EKF's velocity, which
+dive. Freeing the start velocity keeps the fit off the EKF's velocity, which
 on ArduSub SITL drifts by 0.05-0.15 m/s while its position stays within a
-few centimetres (README "System identification"). All segments step
-together, as one batch of the model's physics, and the parameters are one
-vector shared by the batch (L-BFGS, float64, autograd through the model's
-own RK4).
+few centimetres (README "System identification"). Freeing the start position
+(it keeps a residual against its measurement) fits each segment's offset
+from all of its positions instead of its first alone: on ArduSub SITL the
+EKF's horizontal position follows the GPS's 5 Hz fixes in steps (in two
+dives, 6 % of the 10 Hz ``XKF1`` north samples repeat the one before, and 43 %
+of its moves are whole multiples of the fixes' 1e-7° grid, 1.1 cm;
+``benchmarks/sysid_truth_states.py``), so one
+sample can be a step off the path the others give (README "System
+identification on ArduSub SITL": short fits with the start position held
+and freed). All segments step together, as one batch of the model's
+physics, and the parameters are one vector shared by the batch (L-BFGS,
+float64, autograd through the model's own RK4).
 
 Loss (stated): ``½ Σ (r/σ)² + ½ Σ (θ/σ_prior)²`` over every segment and step
-after the first, with residuals ``r`` and their scales ``σ``:
+after the first (and the free start position against the first), with
+residuals ``r`` and their scales ``σ``:
 
 * ``bluerov2_6dof``: position NED (σ 0.03 m), body rates ``p q r`` (0.05
   rad/s) and the attitude error, the rotation vector of ``q_meas⁻¹ ⊗
@@ -67,7 +77,7 @@ the prior is ``θ ~ N(0, ln 3)`` with a step of ``max(|prior|, floor)`` (floors
 for the mean).
 
 Uncertainty: the Hessian ``H`` of the loss at the optimum in ``θ`` (central
-differences of the autograd gradient, the start velocities held at their
+differences of the autograd gradient, the start states held at their
 optimum) scaled by the reduced χ² of the fit, ``cov_θ = χ²_ν H⁻¹``, and a leave-one-block-out jackknife over ``blocks``
 contiguous stretches of the data (which, unlike ``H``, knows that residuals
 of one segment and of overlapping segments are correlated), and, when the
@@ -311,10 +321,21 @@ class FitResult:
                                               "iterations", "seconds", "names", "accelerometer")}
 
 
-def _objective(model, par: _Param, x0, u, y, free_velocity: bool, acc=None):
-    """``f(z) -> (total, data, n)`` with ``z = [φ, v0]``: the parameters and, when ``free_velocity``, every
-    segment's initial body velocity ``[S, 3]`` (flattened), which the fit estimates with them. ``acc [S, H, 3]``:
-    the measured accelerations (optional, 6-DOF; ``n`` counts only the measured ones)."""
+def _start(x0: torch.Tensor, free: torch.Tensor | None) -> torch.Tensor:
+    """The segments' start states ``[S, 13]``: the measured ``x0`` with, when the fit frees them, the start position and
+    velocity from ``free [S, 6]`` (NED position, body velocity), or the velocity alone from ``free [S, 3]``."""
+    if free is None:
+        return x0
+    if free.shape[1] == 3:
+        return torch.cat((x0[:, :7], free, x0[:, 10:]), -1)
+    return torch.cat((free[:, :3], x0[:, 3:7], free[:, 3:6], x0[:, 10:]), -1)
+
+
+def _objective(model, par: _Param, x0, u, y, n_free: int, acc=None):
+    """``f(z) -> (total, data, n)`` with ``z = [φ, s]``: the parameters and every segment's ``n_free`` start
+    variables ``s [S, n_free]`` (flattened), which the fit estimates with them: 6, the start position (NED) and body
+    velocity, the position with its own residual against the measured one; 3, the velocity alone; 0, none.
+    ``acc [S, H, 3]``: the measured accelerations (optional, 6-DOF; ``n`` counts only the measured ones)."""
     P, S = len(par), x0.shape[0]
     n_acc_missing = 0
     if acc is not None:
@@ -325,20 +346,27 @@ def _objective(model, par: _Param, x0, u, y, free_velocity: bool, acc=None):
 
     def f(z):
         phi = z[:P]
-        start = torch.cat((x0[:, :7], z[P:].reshape(S, 3), x0[:, 10:]), -1) if free_velocity else x0
+        free = z[P:].reshape(S, n_free) if n_free else None
+        start = _start(x0, free)
         r = _residuals(model, predict(model, par.values(phi), start, u), y, start, acc)
         data = 0.5 * r.square().sum()
+        n = r.numel() - n_acc_missing
+        if n_free == 6:  # the start position against its measurement
+            r0 = (free[:, :3] - x0[:, :3]) / SIGMAS["position"]
+            data = data + 0.5 * r0.square().sum()
+            n += r0.numel()
         prior = 0.5 * (par.theta(phi) / _PRIOR_SIGMA).square().sum()
-        return data + prior, data, r.numel() - n_acc_missing
+        return data + prior, data, n
     return f
 
 
-def _initial_velocity(x0: torch.Tensor, y: torch.Tensor, dt: float) -> torch.Tensor:
-    """Each segment's start velocity guess ``[S, 3]`` (body): its first two measured positions, differenced,
-    rotated into the body frame (the fit refines it; the log's EKF velocity is not used, README "System
-    identification": on ArduSub SITL it drifts by 0.05-0.15 m/s while its position stays within centimetres)."""
+def _initial_start(x0: torch.Tensor, y: torch.Tensor, dt: float) -> torch.Tensor:
+    """Each segment's start guess ``[S, 6]``: the measured start position, and the velocity (body) from its first two
+    measured positions, differenced, rotated into the body frame (the fit refines both; the log's EKF velocity is
+    not used, README "System identification": on ArduSub SITL it drifts by 0.05-0.15 m/s while its position stays
+    within centimetres)."""
     v_ned = (y[:, 1, 0:3] - x0[:, 0:3]) / (2 * dt)
-    return quat_rotate_inverse(x0[:, 3:7], v_ned)
+    return torch.cat((x0[:, 0:3], quat_rotate_inverse(x0[:, 3:7], v_ned)), -1)
 
 
 def _lbfgs(f, phi0: torch.Tensor, iters: int) -> tuple[torch.Tensor, int]:
@@ -376,7 +404,7 @@ def _hessian(f, phi: torch.Tensor, h: float = 1e-4) -> torch.Tensor:
 
 def fit(model, records, prior: dict | None = None, horizon: int | None = None, stride: int | None = None,
         iters: int = 200, blocks: int = 5, pinned_rel: float = 0.10, progress=None,
-        input_variants=(), accel: bool = True) -> FitResult:
+        input_variants=(), accel: bool = True, start_position: bool = True) -> FitResult:
     """Fit ``model``'s parameters to ``records`` (module docstring); ``prior``: the start and prior values
     (default the model's own, :meth:`parameter_values`).
 
@@ -386,6 +414,8 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
     the jackknife's (a parameter is pinned only when all are below ``pinned_rel``).
 
     ``accel``: use the records' accelerometer (6-DOF model, module docstring) where they have one.
+    ``start_position``: fit each segment's start position (6-DOF; module docstring); ``False``: start it at its first
+    measured sample, as before (for comparison).
     """
     import time
 
@@ -406,19 +436,20 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
     x0, u, y, block, *rest = segments(records, horizon, stride, accel=use_acc)
     acc = rest[0] if use_acc else None
     P, S = len(par), x0.shape[0]
-    free = model.name == "bluerov2_6dof" and horizon > 1
+    free = (6 if start_position else 3) if model.name == "bluerov2_6dof" and horizon > 1 else 0
     f = _objective(model, par, x0, u, y, free, acc)
-    z0 = torch.cat((par.start(), _initial_velocity(x0, y, model.dt).reshape(-1) if free else x0.new_zeros(0)))
+    z0 = torch.cat((par.start(), _initial_start(x0, y, model.dt)[:, 6 - free:].reshape(-1) if free
+                    else x0.new_zeros(0)))
     z, n_eval = _lbfgs(f, z0, iters)
     phi = z[:P]
     with torch.no_grad():
         total, data, n_res = f(z)
     prior_total = float(total - data)
     chi2 = float(2 * data) / max(n_res - len(z), 1)
-    # the Hessian in φ with the segments' start velocities held at their optimum (a conditional curvature: it
+    # the Hessian in φ with the segments' start states held at their optimum (a conditional curvature: it
     # understates the spread, which is why the jackknife below is the one `pinned` trusts as well)
-    fp = _objective(model, par, torch.cat((x0[:, :7], z[P:].reshape(S, 3), x0[:, 10:]), -1) if free else x0, u, y,
-                    False, acc)
+    start_opt = _start(x0, z[P:].reshape(S, free) if free else None)
+    fp = _objective(model, par, start_opt, u, y, 0, acc)
     H = _hessian(fp, phi)
     cov = chi2 * torch.linalg.pinv(H)
     # jackknife: leave out one of `blocks` contiguous stretches (in segment order = time order per record)
@@ -429,7 +460,7 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
             keep = torch.ones(S, dtype=torch.bool)
             keep[edges[b]:edges[b + 1]] = False
             fb = _objective(model, par, x0[keep], u[keep], y[keep], free, None if acc is None else acc[keep])
-            zb0 = torch.cat((phi, z[P:].reshape(S, 3)[keep].reshape(-1))) if free else phi
+            zb0 = torch.cat((phi, z[P:].reshape(S, free)[keep].reshape(-1))) if free else phi
             zb, _ = _lbfgs(fb, zb0, max(iters // 2, 20))
             jack.append(par.theta(zb[:P]))
             if progress:
@@ -473,7 +504,7 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
     acc_info = None
     if acc is not None:
         with torch.no_grad():
-            start = torch.cat((x0[:, :7], z[P:].reshape(S, 3), x0[:, 10:]), -1) if free else x0
+            start = start_opt
             ra = model_acceleration(start, predict(model, par.values(phi), start, u), model.dt) - acc
             seen = torch.isfinite(acc).all(-1)
             rms = ra[seen].square().mean(0).sqrt() if bool(seen.any()) else None
@@ -492,10 +523,10 @@ def fit(model, records, prior: dict | None = None, horizon: int | None = None, s
 
 def prediction_start(model, x0: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """The start states of open-loop predictions: as measured, but for the 6-DOF model with the velocity from the
-    first measured positions (:func:`_initial_velocity`), not the log's EKF velocity (module docstring)."""
+    first measured positions (:func:`_initial_start`), not the log's EKF velocity (module docstring)."""
     if model.name != "bluerov2_6dof":
         return x0
-    return torch.cat((x0[:, :7], _initial_velocity(x0, y, model.dt), x0[:, 10:]), -1)
+    return torch.cat((x0[:, :7], _initial_start(x0, y, model.dt)[:, 3:], x0[:, 10:]), -1)
 
 
 def prediction_errors(model, vals: dict, records, horizon: int, stride: int) -> dict:

@@ -285,13 +285,13 @@ def test_fit_from_ardusub_own_dataflash_log(tmp_path):
     assert merged.counts["outputs_match_RCOU"] >= 0.9 and merged.counts["outputs_interval_s"] <= 0.025
     assert float(merged.valid.double().mean()) > 0.95 and abs(merged.duration_s - log.duration_s) < 0.5
     # at the leads the full dives' scans chose (README "System identification on ArduSub SITL")
-    res = fit_logs([f"{dive['log']}+{dive['tlog']}"], out=tmp_path / "fit.json", leads=(-0.0066,), accel_leads=(0.02,),
+    res = fit_logs([f"{dive['log']}+{dive['tlog']}"], out=tmp_path / "fit.json", leads=(-0.003,), accel_leads=(0.025,),
                    iters=60, blocks=0, progress=False)
-    assert res["accel_lead_s"] == 0.02 and res["accelerometer"]["steps"] > 1000  # ArduSub's IMU, in the fit
+    assert res["accel_lead_s"] == 0.025 and res["accelerometer"]["steps"] > 1000  # ArduSub's IMU, in the fit
     fitted, tv = load_parameter_file(tmp_path / "fit.json", "bluerov2_6dof"), load_parameter_file(truth, "bluerov2_6dof")
     assert fitted["thrust_scale"] == pytest.approx(tv["thrust_scale"], rel=0.10)
-    # surge, sway, heave quadratic drag (the prior is 30 % off on each); heave's bias on the full dives is +8.9 %
-    # (+7.2 % on SITL's true states), and this short dive's spread adds to it: measured +9.4 % and +15.0 %
+    # surge, sway, heave quadratic drag (the prior is 30 % off on each); heave's bias on the full dives is +8.8 %
+    # (+7.0 % on SITL's true states), and this short dive's spread adds to it: measured +11.2 %
     for j, tol in ((0, 0.15), (1, 0.15), (2, 0.20)):
         assert fitted["quadratic_damping"][j] == pytest.approx(tv["quadratic_damping"][j], rel=tol), j
     assert res["excitation"]["not_excited"] == []

@@ -331,6 +331,38 @@ def test_fit_recovers_the_6dof_vehicle_from_its_motion():
     assert fit_err["position_rms_m"] < 0.3 * prior_err["position_rms_m"]
 
 
+def test_each_segment_s_start_position_is_fitted_against_its_measurement():
+    """A segment's start position and velocity are variables of the fit: a start sample that is off (ArduSub SITL's
+    EKF position moves in 1.1 cm steps at the GPS's 5 Hz, README "System identification on ArduSub SITL") costs its
+    own residual, and does not move the segment's whole predicted path."""
+    model = envs.make_model("bluerov2_6dof", frame="vectored_6dof", action_mode="thrusters")
+    pilot = envs.make_model("bluerov2_6dof", frame="vectored_6dof")
+    params = pilot.default_params([1], dtype=torch.float64)
+    x = pilot.initial_state(torch.tensor([[0.0, 0.0, 5.0]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+    states, inputs = [], []
+    for _, a in dive_plan("vectored_6dof", 0)[200:221]:
+        act = torch.tensor([[a[k] for k in pilot.action_names]], dtype=torch.float64)
+        states.append(x[0])
+        inputs.append(pilot.thruster_outputs(act)[0])
+        x = pilot.step(x, act, params)
+    st = torch.stack(states)
+    x0, u, y = st[:1].clone(), torch.stack(inputs)[:20].unsqueeze(0), st[1:21].unsqueeze(0)
+    off = torch.tensor([0.02, -0.011, 0.0], dtype=torch.float64)
+    x0[:, 0:3] += off  # the start sample off by a GPS step or two
+    par = sysid._Param(model, model.parameter_values())
+    f = sysid._objective(model, par, x0, u, y, 6)
+    true_start = torch.cat((st[0, 0:3], st[0, 7:10]))  # NED position, body velocity
+    _, data, n = f(torch.cat((par.start(), true_start)))
+    assert n == 20 * 9 + 3  # the steps' residuals and the start position's own
+    assert float(data) == pytest.approx(0.5 * float((off / sysid.SIGMAS["position"]).square().sum()), rel=1e-6)
+    anchored = torch.cat((x0[0, 0:3], st[0, 7:10]))  # the start where the sample says: every step pays the offset
+    _, data_anchored, _ = f(torch.cat((par.start(), anchored)))
+    assert float(data_anchored) > 15 * float(data)
+    # the guess: the measured start position, the first two positions differenced (body frame)
+    guess = sysid._initial_start(x0, y, 0.1)
+    assert torch.equal(guess[0, 0:3], x0[0, 0:3])
+
+
 def test_accelerometer_term_is_the_model_s_own_specific_force():
     """An IMU simulated as the SITL bridge does (specific force at each 0.01 s physics step, averaged over the
     0.1 s step) gives, through :func:`sysid.measured_acceleration`, the acceleration :func:`sysid.model_acceleration`
@@ -395,7 +427,7 @@ def test_accelerometer_residuals_are_block_means_and_skip_what_is_not_measured()
     r = sysid._residuals(model, y, y, x0, acc).reshape(-1)[180:].reshape(4, 3)
     assert float(r[1, 1]) == 0.0 and float(r[1, 0]) != 0.0 and float(r[0].abs().min()) > 0.0
     par = sysid._Param(model, model.parameter_values())
-    _, _, n = sysid._objective(model, par, x0, torch.stack(inputs)[:20].unsqueeze(0), y, False, acc)(par.start())
+    _, _, n = sysid._objective(model, par, x0, torch.stack(inputs)[:20].unsqueeze(0), y, 0, acc)(par.start())
     assert n == 180 + 4 * 3 - 1  # the NaN's own block and axis: (block 1, sway) only
 
 
