@@ -13,8 +13,9 @@ subprocesses so the figures are theirs:
 
 Then per vehicle the mean and spread over the seeds. Usage:
 ``python benchmarks/sysid_sim_to_real.py --fit runs/sysid/fit01t.json --seeds 0 1 2 --out runs/sysid/s2r [--sitl]``
-(about 40 s of training per policy; a SITL flight about 2 min). A policy already trained in ``--out``, or a flight
-already flown (its ``.sitl.json``), is reused: an interrupted run resumes.
+(about 40 s of training per policy; a SITL flight about 2 min). A policy already trained in ``--out`` on the same
+parameters, and its flight already flown (its ``.sitl.json``), are reused: an interrupted run resumes. A policy there
+trained on other parameters stops the run with an error.
 """
 
 from __future__ import annotations
@@ -54,16 +55,22 @@ def main() -> None:
     for seed in args.seeds:
         for name, params in vehicles.items():
             rd = args.out / f"{name}-s{seed}"
-            if not (rd / "config.json").is_file():
+            trained = False
+            if (rd / "config.json").is_file():  # trained before: only if on these parameters (else a stale result)
+                was = json.loads((rd / "config.json").read_text())["env"].get("parameters")
+                if was != params:
+                    raise SystemExit(f"{rd} was trained on parameters {was}, not {params}: give another --out")
+            else:
                 run([exe, "train", "waypoint", "--algo", "ppo", "--model", "bluerov2_6dof", "--frame", "vectored_6dof",
                      "--seed", str(seed), "--out", str(rd)] + (["--parameters", params] if params else []))
+                trained = True
             ev = json.loads(run([exe, "eval", str(rd), "--parameters", str(args.truth), "--json"]))
             row = {"trained_on": name, "seed": seed, "sim_success_on_truth": ev["success_rate"],
                    "sim_mean_length_on_truth": round(ev["mean_length"], 3)}
             if args.sitl:
                 pt = args.out / f"{name}-s{seed}.pt"
                 js = args.out / f"{name}-s{seed}.sitl.json"
-                if not js.is_file():  # a flight already flown (an interrupted run resumed) is read, not flown again
+                if trained or not js.is_file():  # a flight of this very policy, already flown, is read (a resumed run)
                     run([exe, "export", str(rd), "--out", str(pt), "--no-onnx"])
                     run([exe, "sitl-validate", str(pt), "--bridge-parameters", str(args.truth), "--no-steps",
                          "--instance", str(args.instance), "--json-out", str(js)])

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from deploy import ardulog
-from deploy.fit import _model
+from deploy.fit import ITERS, _model
 from envs import sysid
 from envs.vehicles.parameter_file import load_parameter_file
 
@@ -71,7 +71,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("fit", type=Path, help="a parameter file written by torchsub fit (its logs and lead are used)")
     ap.add_argument("--truth", type=Path, default=TRUTH)
-    ap.add_argument("--iters", type=int, default=200)
+    ap.add_argument("--iters", type=int, default=ITERS, help="L-BFGS iterations (default: torchsub fit's)")
     ap.add_argument("--positions", choices=("truth", "ekf"), default="truth",
                     help="fit on SITL's SIM2 positions (truth) or on the EKF's XKF1 (the fit's own data)")
     ap.add_argument("--anchor-start", action="store_true",

@@ -42,8 +42,8 @@ ACCEL_LEADS = (0.0, 0.02, 0.04, 0.06)
 #: the accelerometer is used only where its windows are finite on at least this share of every log's valid steps
 MIN_ACCEL_SHARE = 0.5
 #: L-BFGS iterations of the fit (on SITL's dives 200 stopped short: the loss fell from 11560 to 11449 at 400 and
-#: 11416 at 800, the parameters within 1.0 point of the 800's at 400; README "System identification on ArduSub
-#: SITL"), and of each lead scan's short fit (which ranks leads and needs no convergence)
+#: 11416 at 800, every parameter with a non-zero truth within 1.0 point of the 800's at 400; README "System
+#: identification on ArduSub SITL"), and of each lead scan's short fit (which ranks leads and needs no convergence)
 ITERS = 400
 SCAN_ITERS = 50
 

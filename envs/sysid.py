@@ -8,20 +8,20 @@ every window of ``horizon`` steps whose samples are all valid, starting every
 attitude and body rates at its first step and from a start position (NED)
 and velocity (body) that are free variables of the fit (6 per segment, first
 guessed from the first measured position and the first two positions
-differenced), and is stepped by the model under the logged inputs.
+differenced; with ``start_position=False`` the velocity alone, 3), and is
+stepped by the model under the logged inputs.
 Anchoring every segment on the log keeps an error from growing over the whole
 dive. Freeing the start velocity keeps the fit off the EKF's velocity, which
 on ArduSub SITL drifts by 0.05-0.15 m/s while its position stays within a
 few centimetres (README "System identification"). Freeing the start position
 (it keeps a residual against its measurement) fits each segment's offset
 from all of its positions instead of its first alone: on ArduSub SITL the
-EKF's horizontal position follows the GPS's 5 Hz fixes in steps (in two
-dives, 6 % of the 10 Hz ``XKF1`` north samples repeat the one before, and 43 %
-of its moves are whole multiples of the fixes' 1e-7° grid, 1.1 cm;
-``benchmarks/sysid_truth_states.py``), so one
-sample can be a step off the path the others give (README "System
-identification on ArduSub SITL": short fits with the start position held
-and freed). All segments step together, as one batch of the model's
+EKF's horizontal position is quantised and at times held (in two dives, 43 %
+of the ``XKF1`` north moves are whole multiples of the GPS's 1e-7° latitude
+grid, 1.1 cm, against 10 % at random, and 6 % of its 10 Hz samples repeat the
+one before; ``benchmarks/sysid_truth_states.py``), so one sample can be a
+step off the path the others give (README "System identification on ArduSub
+SITL": refits with the start position held and freed). All segments step together, as one batch of the model's
 physics, and the parameters are one vector shared by the batch (L-BFGS,
 float64, autograd through the model's own RK4).
 
@@ -403,7 +403,7 @@ def _hessian(f, phi: torch.Tensor, h: float = 1e-4) -> torch.Tensor:
 
 
 def fit(model, records, prior: dict | None = None, horizon: int | None = None, stride: int | None = None,
-        iters: int = 200, blocks: int = 5, pinned_rel: float = 0.10, progress=None,
+        iters: int = 400, blocks: int = 5, pinned_rel: float = 0.10, progress=None,
         input_variants=(), accel: bool = True, start_position: bool = True) -> FitResult:
     """Fit ``model``'s parameters to ``records`` (module docstring); ``prior``: the start and prior values
     (default the model's own, :meth:`parameter_values`).

@@ -291,7 +291,7 @@ def test_fit_from_ardusub_own_dataflash_log(tmp_path):
     fitted, tv = load_parameter_file(tmp_path / "fit.json", "bluerov2_6dof"), load_parameter_file(truth, "bluerov2_6dof")
     assert fitted["thrust_scale"] == pytest.approx(tv["thrust_scale"], rel=0.10)
     # surge, sway, heave quadratic drag (the prior is 30 % off on each); heave's bias on the full dives is +8.7 %
-    # (+7.0 % on SITL's true states), and this short dive's spread adds to it: measured +11.2 %
+    # (+6.9 % on SITL's true states), and this short dive's spread adds to it: +11.2 % in one run
     for j, tol in ((0, 0.15), (1, 0.15), (2, 0.20)):
         assert fitted["quadratic_damping"][j] == pytest.approx(tv["quadratic_damping"][j], rel=tol), j
     assert res["excitation"]["not_excited"] == []

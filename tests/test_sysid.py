@@ -16,6 +16,7 @@ from deploy import DeployError
 from deploy.ardulog import LogError, held_outputs, read_log, to_record, window_mean
 from deploy.diveplan import AMPLITUDES, dive_plan, plan_duration, plan_json, read_plan
 from envs import sysid
+from envs.gnc import quat_rotate_inverse
 from envs.vehicles.parameter_file import ParameterFileError, load_parameter_file, save_parameter_file
 
 DATA = Path(__file__).parent / "data"
@@ -333,8 +334,8 @@ def test_fit_recovers_the_6dof_vehicle_from_its_motion():
 
 def test_each_segment_s_start_position_is_fitted_against_its_measurement():
     """A segment's start position and velocity are variables of the fit: a start sample that is off (ArduSub SITL's
-    EKF position moves in 1.1 cm steps at the GPS's 5 Hz, README "System identification on ArduSub SITL") costs its
-    own residual, and does not move the segment's whole predicted path."""
+    EKF position is quantised to the GPS's 1.1 cm grid and at times held, README "System identification on ArduSub
+    SITL") costs its own residual, and does not move the segment's whole predicted path."""
     model = envs.make_model("bluerov2_6dof", frame="vectored_6dof", action_mode="thrusters")
     pilot = envs.make_model("bluerov2_6dof", frame="vectored_6dof")
     params = pilot.default_params([1], dtype=torch.float64)
@@ -361,6 +362,14 @@ def test_each_segment_s_start_position_is_fitted_against_its_measurement():
     # the guess: the measured start position, the first two positions differenced (body frame)
     guess = sysid._initial_start(x0, y, 0.1)
     assert torch.equal(guess[0, 0:3], x0[0, 0:3])
+    v_ned = (y[0, 1, 0:3] - x0[0, 0:3]) / 0.2
+    assert torch.allclose(guess[0, 3:6], quat_rotate_inverse(x0[:, 3:7], v_ned.unsqueeze(0))[0])
+    # the whole fit, its jackknife included, with the start position free and anchored (start_position=False)
+    rec = sysid.Record(st, torch.stack(inputs), torch.ones(len(states), dtype=torch.bool), 0.1)
+    for free in (True, False):
+        res = sysid.fit(model, [rec], horizon=10, stride=1, iters=3, blocks=2, start_position=free)
+        assert res.segments == 11 and math.isfinite(res.loss) and math.isfinite(res.chi2_reduced)
+        assert all(r["std_jackknife"] is not None for r in res.report)
 
 
 def test_accelerometer_term_is_the_model_s_own_specific_force():
