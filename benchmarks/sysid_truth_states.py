@@ -24,8 +24,9 @@ from pathlib import Path
 import torch
 
 from deploy import ardulog
-from deploy.fit import ITERS, _model
+from deploy.fit import _model
 from envs import sysid
+from envs.sysid import ITERS
 from envs.vehicles.parameter_file import load_parameter_file
 
 TRUTH = Path(__file__).parent / "sysid" / "heavy_truth.json"

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import torch
 
+from envs.sysid import ITERS
+
 from . import DeployError
 from .diveplan import plan_json
 
@@ -41,10 +43,8 @@ LEADS = (-0.05, 0.0, 0.05, 0.1, 0.2)
 ACCEL_LEADS = (0.0, 0.02, 0.04, 0.06)
 #: the accelerometer is used only where its windows are finite on at least this share of every log's valid steps
 MIN_ACCEL_SHARE = 0.5
-#: L-BFGS iterations of the fit (on SITL's dives 200 stopped short: the loss fell from 11560 to 11449 at 400 and
-#: 11416 at 800, every parameter with a non-zero truth within 1.0 point of the 800's at 400; README "System
-#: identification on ArduSub SITL"), and of each lead scan's short fit (which ranks leads and needs no convergence)
-ITERS = 400
+#: L-BFGS iterations of each lead scan's short fit (it ranks leads and needs no convergence; the fit itself runs
+#: :data:`envs.sysid.ITERS`)
 SCAN_ITERS = 50
 
 

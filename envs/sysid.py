@@ -21,9 +21,10 @@ of the ``XKF1`` north moves are whole multiples of the GPS's 1e-7° latitude
 grid, 1.1 cm, against 10 % at random, and 6 % of its 10 Hz samples repeat the
 one before; ``benchmarks/sysid_truth_states.py``), so one sample can be a
 step off the path the others give (README "System identification on ArduSub
-SITL": refits with the start position held and freed). All segments step together, as one batch of the model's
-physics, and the parameters are one vector shared by the batch (L-BFGS,
-float64, autograd through the model's own RK4).
+SITL": refits with the start position held and freed). All segments step
+together, as one batch of the model's physics, and the parameters are one
+vector shared by the batch (L-BFGS, float64, autograd through the model's
+own RK4).
 
 Loss (stated): ``½ Σ (r/σ)² + ½ Σ (θ/σ_prior)²`` over every segment and step
 after the first (and the free start position against the first), with
@@ -108,6 +109,10 @@ FIT_KEYS = {"bluerov2_6dof": ("added_mass", "linear_damping", "quadratic_damping
             "bluerov2_4dof": ("lin", "quad", "cross", "gain", "dist_mean")}
 #: residual scales (module docstring)
 SIGMAS = {"position": 0.03, "velocity": 0.02, "rate": 0.05, "attitude": 0.02, "accel": 0.05}
+#: L-BFGS iterations of a fit (on SITL's dives 200 stopped short: the loss fell from 11560 to 11449 at 400 and 11416
+#: at 800, every parameter with a non-zero truth within 1.0 point of the 800's at 400; README "System identification
+#: on ArduSub SITL")
+ITERS = 400
 #: seconds per accelerometer residual: the mean acceleration over 0.5 s blocks of each segment (module docstring)
 ACCEL_WINDOW_S = 0.5
 _BOUND = math.log(10.0)
@@ -403,7 +408,7 @@ def _hessian(f, phi: torch.Tensor, h: float = 1e-4) -> torch.Tensor:
 
 
 def fit(model, records, prior: dict | None = None, horizon: int | None = None, stride: int | None = None,
-        iters: int = 400, blocks: int = 5, pinned_rel: float = 0.10, progress=None,
+        iters: int = ITERS, blocks: int = 5, pinned_rel: float = 0.10, progress=None,
         input_variants=(), accel: bool = True, start_position: bool = True) -> FitResult:
     """Fit ``model``'s parameters to ``records`` (module docstring); ``prior``: the start and prior values
     (default the model's own, :meth:`parameter_values`).

@@ -698,7 +698,7 @@ def fit_cmd(
         validate: held-out logs: open-loop prediction errors of the fitted and of the prior model on them.
         horizon: steps per segment (default 20 = 2 s for the 6-DOF model, 1 for the 4-DOF model).
         stride: steps between segment starts (default 3; 1 for the 4-DOF model).
-        iters: L-BFGS iterations of the fit (the lead scans' short fits run 50; deploy.fit.ITERS).
+        iters: L-BFGS iterations of the fit (envs.sysid.ITERS; the lead scans' short fits run 50).
         blocks: jackknife blocks for the uncertainty (0: Hessian only).
         dt: the log's resampling step and the model's control period (s).
         predict_s: the --validate prediction horizon (s).
