@@ -32,8 +32,8 @@ from pathlib import Path
 
 import torch
 
-from deploy.export import export_run, load_policy, policy_latency
-from deploy.runner import Runner, RunnerConfig
+from torchsub.deploy.export import export_run, load_policy, policy_latency
+from torchsub.deploy.runner import Runner, RunnerConfig
 
 
 def onnx_latency(path: Path, obs_dim: int, calls: int = 2000) -> dict | None:

@@ -14,7 +14,7 @@ the median of ``--repeats`` measurements (``*_runs`` lists them all):
 * with ``--compile``: ``physics_compiled``, ``torch.compile`` of the model's
   pure step (``model.advance``), and ``env_auto_reset_compiled``, the env
   built with ``compile=True`` (step, reset and auto-reset merge compiled,
-  :mod:`envs.tasks.base`); ``auto_reset_vs_physics_compiled`` is their
+  :mod:`torchsub.envs.tasks.base`); ``auto_reset_vs_physics_compiled`` is their
   ratio. Compile time is excluded and reported as ``compile_s``.
 
 Alongside, in the same run, ``report_style_loop``: one vehicle in numpy doing
@@ -61,7 +61,7 @@ def _median(xs) -> int:
 def report_style_loop(seconds: float) -> float:
     from scipy import stats
 
-    from envs.vehicles.bluerov2_4dof import DISTURBANCE_COV, DISTURBANCE_MEAN, REPORT_COEFFICIENTS as p
+    from torchsub.envs.vehicles.bluerov2_4dof import DISTURBANCE_COV, DISTURBANCE_MEAN, REPORT_COEFFICIENTS as p
 
     dist = stats.multivariate_normal(mean=DISTURBANCE_MEAN, cov=DISTURBANCE_COV)
     rng = np.random.default_rng(0)
@@ -102,7 +102,7 @@ def report_style_loop(seconds: float) -> float:
 
 
 def bench_model(model_name: str, batch: int, seconds: float, repeats: int, compiled: bool = False, **opts) -> dict:
-    import envs
+    from torchsub import envs
 
     env = envs.make("waypoint", model=model_name, batch_size=[batch], seed=0, preset="report_code", compile=compiled, **opts)
     torch.manual_seed(0)

@@ -17,8 +17,8 @@ import math
 
 import torch
 
-from deploy.flightlog import read_flight_log
-from envs.trajectories import trajectory
+from torchsub.deploy.flightlog import read_flight_log
+from torchsub.envs.trajectories import trajectory
 
 
 def main() -> None:

@@ -6,15 +6,15 @@ Each figure is the median of ``--repeats`` measurements of ``--seconds``
 (``runs`` lists them), one torch thread, episodes ending and resetting as
 they do in training:
 
-* ``single``: ``gym.make(id)`` (:class:`envs.gym.TorchsubGymEnv`) measured by
+* ``single``: ``gym.make(id)`` (:class:`torchsub.envs.gym.TorchsubGymEnv`) measured by
   Gymnasium's ``gymnasium.utils.performance.benchmark_step`` (a sampled
   action each step, ``reset()`` when an episode ends); eager and ``compile=True``.
-* ``vector``: ``gym.make_vec(id, num_envs=N)`` (:class:`envs.gym.TorchsubVectorEnv`)
+* ``vector``: ``gym.make_vec(id, num_envs=N)`` (:class:`torchsub.envs.gym.TorchsubVectorEnv`)
   measured by Gymnasium's ``benchmark_vector_step`` (which counts, in
   ``next_step`` mode, only the elements that stepped), auto-reset
   ``next_step`` (Gymnasium's default) and ``same_step``, eager and
   ``compile=True``; numpy in and out, ``info`` built every step.
-* ``sb3``: :func:`envs.sb3.make_vec_env` (``VecMonitor`` over the adapter), and
+* ``sb3``: :func:`torchsub.envs.sb3.make_vec_env` (``VecMonitor`` over the adapter), and
   SB3's own ``DummyVecEnv`` of 16 single envs, as SB3's ``make_vec_env`` builds
   it; random actions drawn beforehand and cycled.
 * ``report_style_loop``: one vehicle in numpy doing the report env's per-step
@@ -83,7 +83,7 @@ def bench_sb3(env_id: str, n: int, seconds: float, repeats: int, dummy: bool) ->
     if dummy:
         from stable_baselines3.common.env_util import make_vec_env
     else:
-        from envs.sb3 import make_vec_env
+        from torchsub.envs.sb3 import make_vec_env
     env = make_vec_env(env_id, n_envs=n, seed=0)
     env.reset()
     acts, i = _actions(16, (n, env.action_space.shape[0])), [0]
@@ -107,7 +107,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     import warnings
 
-    import envs  # noqa: F401  (registers the ids)
+    from torchsub import envs  # noqa: F401  (registers the ids)
 
     warnings.filterwarnings("ignore", message=".*render_mode.*")  # SB3's make_vec_env asks every env for rgb_array
     compiles = (False,) if args.no_compile else (False, True)

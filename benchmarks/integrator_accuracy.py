@@ -13,7 +13,7 @@ import json
 
 import torch
 
-from envs.vehicles.bluerov2_6dof import BlueROV2_6DOF
+from torchsub.envs.vehicles.bluerov2_6dof import BlueROV2_6DOF
 
 
 def trajectory(substeps: int, parameters: str, frame: str, mode: str, batch: int = 256) -> torch.Tensor:

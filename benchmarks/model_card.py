@@ -23,8 +23,8 @@ from pathlib import Path
 
 import torch
 
-from envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS, PARAMETER_SETS, PUBLISHED_SETS, BlueROV2_6DOF
-from envs.vehicles.thrusters import THRUST_CURVES
+from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS, PARAMETER_SETS, PUBLISHED_SETS, BlueROV2_6DOF
+from torchsub.envs.vehicles.thrusters import THRUST_CURVES
 
 SETS = (DEFAULT_PARAMETERS, *PUBLISHED_SETS)
 FRAMES = ("vectored", "vectored_6dof")

@@ -26,8 +26,8 @@ import torch
 
 def hold_test(pol, man, model, lags, goals: int = 200, hold_s: float = 1.0, seconds: float = 8.0, seed: int = 0) -> dict:
     """Per lag (decisions): the share of ``goals`` seeded goals held ``hold_s`` within the policy's success thresholds
-    by ``model`` (module docstring), and the late depth error's spread. ``pol``/``man``: :func:`deploy.export.load_policy`."""
-    from envs.tasks.waypoint import observe
+    by ``model`` (module docstring), and the late depth error's spread. ``pol``/``man``: :func:`torchsub.deploy.export.load_policy`."""
+    from torchsub.envs.tasks.waypoint import observe
 
     sd, sh = float(man["success_distance_m"]), float(man["success_heading_rad"])
     B = goals
@@ -68,8 +68,8 @@ def main() -> None:
     ap.add_argument("--parameters", default=None, help="the vehicle flown (default: the policy's own)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    import envs
-    from deploy.export import load_policy
+    from torchsub import envs
+    from torchsub.deploy.export import load_policy
 
     pol, man = load_policy(args.policy)
     opts = dict(man.get("model_options", {}))

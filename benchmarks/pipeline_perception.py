@@ -2,7 +2,7 @@
 
     python benchmarks/pipeline_perception.py
 
-Runs the heuristic on :class:`envs.tasks.pipeline.PipelineEnv` (seed 0):
+Runs the heuristic on :class:`torchsub.envs.tasks.pipeline.PipelineEnv` (seed 0):
 5 episodes of the analysis track (random start) and one run of the
 validation track (exact start, up to 200 decisions), first with the
 geometric camera rectangle, then with ``perception=True`` (rendered frames
@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from envs.tasks.pipeline import PipelineEnv
+from torchsub.envs.tasks.pipeline import PipelineEnv
 
 
 def heuristic_run(track: str, batch: int, steps: int, perception: bool) -> dict:

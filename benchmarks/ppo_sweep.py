@@ -35,8 +35,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/ppo_sweep"))
     args = ap.parse_args()
 
-    from policies.configs import PPOConfig, TrainConfig
-    from policies.train import read_progress, train
+    from torchsub.policies.configs import PPOConfig, TrainConfig
+    from torchsub.policies.train import read_progress, train
 
     results = {}
     for name, overrides in CONFIGS.items():

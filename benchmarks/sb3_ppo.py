@@ -5,13 +5,13 @@
 Arms in one run, one torch thread, SB3's ``PPO("MlpPolicy", env)``:
 
 * ``batched``: SB3's default hyper-parameters (``n_steps=2048`` per env,
-  ``batch_size=64``, ``n_epochs=10``) on :func:`envs.sb3.make_vec_env` (one
+  ``batch_size=64``, ``n_epochs=10``) on :func:`torchsub.envs.sb3.make_vec_env` (one
   batched torch env of ``--n-envs`` vehicles, in ``VecMonitor``);
 * ``dummy``: the same on SB3's own ``make_vec_env`` (``DummyVecEnv`` of
   ``--n-envs`` copies of our single Gymnasium env, each in ``Monitor``);
 * ``wide`` (not SB3's defaults, what many vehicles allow): 256 vehicles with
   ``n_steps=128`` (the same 32 768-step rollout as 16 × 2048) and
-  ``batch_size=512`` (``--wide-batch-size``), the rest default, on :func:`envs.sb3.make_vec_env`.
+  ``batch_size=512`` (``--wide-batch-size``), the rest default, on :func:`torchsub.envs.sb3.make_vec_env`.
 
 For each: wall time of ``learn``, the part of it spent inside the env's
 ``step_wait``/``reset`` (a timing ``VecEnvWrapper``), and the success rate
@@ -87,11 +87,11 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    import envs  # noqa: F401  (registers the ids)
+    from torchsub import envs  # noqa: F401  (registers the ids)
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
 
-    from envs.sb3 import make_vec_env
+    from torchsub.envs.sb3 import make_vec_env
 
     result = {"benchmark": "sb3_ppo", "env_id": args.env_id, "steps": args.steps, "n_envs": args.n_envs,
               "threads": args.threads, "seed": args.seed, "machine": platform.machine(), "arms": {}}

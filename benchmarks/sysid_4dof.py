@@ -24,11 +24,11 @@ from pathlib import Path
 
 import torch
 
-import envs
-from deploy.diveplan import dive_plan, fly_plan
-from deploy.fit import fit_logs
-from deploy.loopback import LoopbackVehicle
-from envs.vehicles.parameter_file import load_parameter_file, save_parameter_file
+from torchsub import envs
+from torchsub.deploy.diveplan import dive_plan, fly_plan
+from torchsub.deploy.fit import fit_logs
+from torchsub.deploy.loopback import LoopbackVehicle
+from torchsub.envs.vehicles.parameter_file import load_parameter_file, save_parameter_file
 
 
 def main() -> None:

@@ -41,8 +41,8 @@ CORNERS = {"weak": (0.7, 1.3, 1.3), "agile": (1.3, 0.7, 0.7), "sluggish": (0.7, 
 
 def corner_files(directory: Path) -> dict[str, str]:
     """Write each :data:`CORNERS` vehicle as a parameter file in ``directory``; ``{name: path}``."""
-    import envs
-    from envs.vehicles.parameter_file import save_parameter_file
+    from torchsub import envs
+    from torchsub.envs.vehicles.parameter_file import save_parameter_file
 
     base = envs.make_model("bluerov2_6dof", frame="vectored_6dof").parameter_values()
     plain = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in base.items()}
@@ -69,8 +69,8 @@ def main() -> None:
     ap.add_argument("--hold-s", type=float, default=1.0)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    import envs
-    from deploy.export import load_policy
+    from torchsub import envs
+    from torchsub.deploy.export import load_policy
 
     if not args.truth.is_file():
         raise SystemExit(f"{args.truth} does not exist")

@@ -8,7 +8,7 @@ what a log gives: the outputs sampled at a real DataFlash dive log's own
 ``RCOU`` time stamps (their intervals: median 0.1 s, up to 0.5 s), or with
 ``--interval S`` every S seconds (a ``.tlog``'s ``SERVO_OUTPUT_RAW`` stream), then
 held onto the 0.1 s grid with each input lead of ``--leads`` (``--mean``: the
-hold's mean over each step, :func:`deploy.ardulog.held_outputs`). Every fitted
+hold's mean over each step, :func:`torchsub.deploy.ardulog.held_outputs`). Every fitted
 parameter's error against the truth is printed per lead.
 
 Usage: ``python benchmarks/sysid_sampling.py --log runs/sysid/dive0.bin`` (the log whose RCOU timing is
@@ -23,11 +23,11 @@ from pathlib import Path
 
 import torch
 
-import envs
-from deploy import ardulog
-from deploy.diveplan import dive_plan
-from envs import sysid
-from envs.vehicles.parameter_file import load_parameter_file
+from torchsub import envs
+from torchsub.deploy import ardulog
+from torchsub.deploy.diveplan import dive_plan
+from torchsub.envs import sysid
+from torchsub.envs.vehicles.parameter_file import load_parameter_file
 
 TRUTH = Path(__file__).parent / "sysid" / "heavy_truth.json"
 

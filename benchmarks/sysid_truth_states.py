@@ -23,11 +23,11 @@ from pathlib import Path
 
 import torch
 
-from deploy import ardulog
-from deploy.fit import _model
-from envs import sysid
-from envs.sysid import ITERS
-from envs.vehicles.parameter_file import load_parameter_file
+from torchsub.deploy import ardulog
+from torchsub.deploy.fit import _model
+from torchsub.envs import sysid
+from torchsub.envs.sysid import ITERS
+from torchsub.envs.vehicles.parameter_file import load_parameter_file
 
 TRUTH = Path(__file__).parent / "sysid" / "heavy_truth.json"
 

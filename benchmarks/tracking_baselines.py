@@ -3,7 +3,7 @@
     python benchmarks/tracking_baselines.py [--model bluerov2_6dof] [--current-max 0.3] [--randomise 0.1] [--episodes 8]
 
 One batch of ``--episodes`` episodes per shape and controller on
-:class:`envs.tasks.tracking.TrackingEnv` (seed 0). Prints JSON: per shape
+:class:`torchsub.envs.tasks.tracking.TrackingEnv` (seed 0). Prints JSON: per shape
 and controller, the success rate (path completed), the mean completion
 (fraction of the path reached before the episode ended), the cross-track
 RMS (m) and the mean episode length (decisions).
@@ -16,9 +16,9 @@ import json
 
 import torch
 
-import envs
-from policies.baselines import make_baseline
-from policies.evaluate import tracking_metrics
+from torchsub import envs
+from torchsub.policies.baselines import make_baseline
+from torchsub.envs.tasks.tracking import tracking_metrics
 
 
 def stats(env, policy) -> dict:

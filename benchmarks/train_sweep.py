@@ -7,7 +7,7 @@
 
 Each combination of the ``--grid`` values (dotted ``TrainConfig`` field
 names, as the CLI's flags but with underscores) is one ``torchsub train``
-run through :func:`policies.train.train`, one after another (runs side by
+run through :func:`torchsub.policies.train.train`, one after another (runs side by
 side on this 2-core machine would time each other), one torch thread, with
 a deterministic evaluation every ``--eval-every`` frames on the same 256
 goals. For each run it prints one JSON line: the settings, the frames and
@@ -28,8 +28,8 @@ import json
 import tempfile
 from pathlib import Path
 
-from policies.configs import ALGOS, EnvConfig, TrainConfig
-from policies.train import read_progress, train
+from torchsub.policies.configs import ALGOS, EnvConfig, TrainConfig
+from torchsub.policies.train import read_progress, train
 
 
 def _parse_value(text: str):

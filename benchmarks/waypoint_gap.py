@@ -33,15 +33,16 @@ import torch
 from waypoint_min_time import shortest_episodes
 from waypoint_time_bound import HEADING_BINS, bin_masks, binned, goals_and_bound
 
-import envs
+from torchsub import envs
 
 
 def policy_lengths(run: Path, goals: int, seed: int, disturbance: bool):
     """(length [G] int64, success [G] bool, goal [G, 4]) of a run's deterministic policy, one episode per goal."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from policies.evaluate import episode_outcomes, run_episodes
-    from policies.train import build_env, load_run
+    from torchsub.envs.tasks.base import episode_outcomes
+    from torchsub.policies.evaluate import run_episodes
+    from torchsub.policies.train import build_env, load_run
 
     cfg, policy, loc, scale = load_run(run)
     if cfg.env.model != "bluerov2_4dof" or cfg.env.preset != "report_code":

@@ -29,8 +29,8 @@ import time
 
 import torch
 
-import envs
-from envs.gnc import ssa
+from torchsub import envs
+from torchsub.envs.gnc import ssa
 
 
 def _optimise(model, s0, g, p, noise, init, iters: int, dist: float, head: float):

@@ -48,8 +48,8 @@ import math
 
 import torch
 
-import envs
-from envs.gnc import ssa
+from torchsub import envs
+from torchsub.envs.gnc import ssa
 
 DIST_BINS = (0.0, 0.25, 0.5, 0.75, 1.0)  # m, goal-distance bins of the printed table
 HEADING_BINS = (0.0, 0.4, 0.8, 1.2, math.pi / 2 + 1e-9)  # rad, |goal heading| bins (report_code: up to π/2)

@@ -111,7 +111,7 @@ class DiveLog:
 
         ``lead_s``: each grid point takes the last output logged at or before ``t + lead_s``. The log shows an
         output change only at its first sample after it (``RCOU`` at ~10 Hz), and the logged motion may lag the
-        outputs, so the logged outputs trail the thrust; :func:`deploy.fit.fit_logs` picks the lead that fits
+        outputs, so the logged outputs trail the thrust; :func:`torchsub.deploy.fit.fit_logs` picks the lead that fits
         the data best (measured on ArduSub SITL: README "System identification"). ``mean``: the held outputs'
         time average over ``[t + lead_s, t + lead_s + dt)`` instead, the step's mean input (:func:`held_outputs`).
         ``jitter``: every sample that shows a change moved anywhere within ± half its interval (seeded), for the
@@ -139,7 +139,7 @@ class DiveLog:
 
         ``lead_s``: the samples moved this much earlier. The logged ``IMU`` is filtered (``INS_ACCEL_FILTER``,
         20 Hz) and logged behind the motion: on ArduSub SITL it trails the simulator's own specific force by
-        about 0.03 s. :func:`deploy.fit.fit_logs` finds the lead from the data as it finds the outputs' (on the
+        about 0.03 s. :func:`torchsub.deploy.fit.fit_logs` finds the lead from the data as it finds the outputs' (on the
         SITL dives: 0.020 s, with the outputs' lead −0.007 s on the same clock).
         """
         if self.accel_times is None:
@@ -208,7 +208,7 @@ def split_log_arg(arg) -> tuple[Path, Path | None]:
 
 
 def _euler_to_quat(roll, pitch, yaw):
-    from envs.gnc import euler_to_quat
+    from torchsub.envs.gnc import euler_to_quat
 
     return euler_to_quat(torch.stack((roll, pitch, yaw), -1))
 
@@ -442,7 +442,7 @@ def read_log(path, dt: float = 0.1, max_gap_s: float = 0.5, min_duration_s: floa
 
 def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator | None = None, mean: bool = True,
               accel_lead_s: float | None = None):
-    """The :class:`envs.sysid.Record` of a dive for ``model`` (its state layout and action space).
+    """The :class:`torchsub.envs.sysid.Record` of a dive for ``model`` (its state layout and action space).
 
     ``accel_lead_s``: the 6-DOF record carries the accelerometer with this lead (:meth:`DiveLog.accel`); None: none.
 
@@ -454,8 +454,8 @@ def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator 
     pilot axes the standard frame's mixer turned into those outputs (least squares over its six motors: exact
     while no motor saturates), the state from the same navigation (:meth:`state_from_navigation`).
     """
-    from envs.gnc import quat_to_euler
-    from envs.sysid import Record, body_state_6dof
+    from torchsub.envs.gnc import quat_to_euler
+    from torchsub.envs.sysid import Record, body_state_6dof
 
     if model.name == "bluerov2_6dof":
         n = model.frame_spec.n_thrusters
@@ -463,7 +463,7 @@ def to_record(log: DiveLog, model, lead_s: float = 0.0, jitter: torch.Generator 
         return Record(state=state, inputs=log.outputs(n, lead_s, jitter, mean), valid=log.valid, dt=log.dt, name=log.path,
                       accel=None if accel_lead_s is None else log.accel(accel_lead_s))
     if model.name == "bluerov2_4dof":
-        from envs.vehicles.thrusters import FRAMES
+        from torchsub.envs.vehicles.thrusters import FRAMES
 
         frame = FRAMES["vectored"]
         A = frame.axis_matrix().to(torch.float64)  # [4 axes, 6 motors]: outputs = axes @ A

@@ -1,8 +1,8 @@
 """ArduSub's MAVLink conventions, in one place (docs/ardusub.md).
 
-Both sides of our loopback use these: the runner (:mod:`deploy.runner`)
+Both sides of our loopback use these: the runner (:mod:`torchsub.deploy.runner`)
 encodes pilot axes into ``RC_CHANNELS_OVERRIDE`` or ``MANUAL_CONTROL``, the
-test vehicle (:mod:`deploy.loopback`) decodes them as ArduSub does. Sources
+test vehicle (:mod:`torchsub.deploy.loopback`) decodes them as ArduSub does. Sources
 (ArduPilot/ardupilot, ArduSub 4.7): ``ArduSub/joystick.cpp``
 (``init_joystick``, ``transform_manual_control_to_rc_override``),
 ``ArduSub/GCS_MAVLink_Sub.cpp`` (pilot input only from ``MAV_GCS_SYSID``),
@@ -19,7 +19,7 @@ directly, which is why the runner uses it by default (full authority, no
 reboot, no button mapping). Both count as pilot input for ArduSub's
 failsafe (``failsafe.last_pilot_input_ms``).
 
-Pilot axes (the models' ``pilot`` actions, :mod:`envs.vehicles.thrusters`),
+Pilot axes (the models' ``pilot`` actions, :mod:`torchsub.envs.vehicles.thrusters`),
 each in [-1, 1]: ``forward`` (+ ahead), ``lateral`` (+ starboard),
 ``throttle`` (+ up), ``yaw`` (+ clockwise from above), ``roll``
 (+ starboard down), ``pitch`` (+ nose up).
@@ -131,7 +131,7 @@ def joystick_gain(params: dict[str, float]) -> float | None:
     """The joystick gain ArduSub starts with: ``JS_GAIN_DEFAULT`` limited to ``[JS_GAIN_MIN, JS_GAIN_MAX]``.
 
     ``None`` when ``JS_GAIN_DEFAULT`` is unknown. (Gain buttons pressed since
-    boot change the runtime gain; only :func:`deploy.runner` 's measurement
+    boot change the runtime gain; only :func:`torchsub.deploy.runner` 's measurement
     from ``SERVO_OUTPUT_RAW`` sees that.)
     """
     if "JS_GAIN_DEFAULT" not in params:

@@ -13,11 +13,11 @@ would not fit is sent at a lower quality)::
     payload JPEG (OpenCV's imencode/imdecode)
 
 The altitude travels with the frame because the detector needs it at capture time to put the pipe's
-endpoints on the seabed (:func:`perception.pipeline.detect`); on a vehicle it is the echo sounder's (a
+endpoints on the seabed (:func:`torchsub.perception.pipeline.detect`); on a vehicle it is the echo sounder's (a
 Blue Robotics Ping2) latest reading, stamped by the companion.
 
 :class:`CameraSimulator` renders the view of a truth source (the SITL bridge's true pose) with
-:func:`perception.render.render` at ``rate_hz`` of the truth's own clock, over a pipeline given in the
+:func:`torchsub.perception.render.render` at ``rate_hz`` of the truth's own clock, over a pipeline given in the
 truth's NED frame on a flat seabed. The renderer draws a level camera at the vehicle's heading (roll and
 pitch are not rendered; an ALT_HOLD vehicle stays within a few degrees). :class:`CameraReceiver` listens on a
 UDP port and returns the newest frame that decodes; a datagram that does not (wrong size, magic or version,
@@ -104,7 +104,7 @@ class CameraSimulator(BackgroundServer):
         address: ``(host, port)`` the frames go to.
         track: ``[P, 2]`` the pipeline (north, east; m) in the truth's frame.
         seabed_depth: NED down of the flat seabed (m).
-        camera, water, marine_snow: the renderer's (:func:`perception.render.render`).
+        camera, water, marine_snow: the renderer's (:func:`torchsub.perception.render.render`).
         rate_hz: frames per second of the truth's clock.
         keep_every: keep every k-th frame sent (with its pose) in :attr:`kept`, for a strip of the flight; 0: none.
         seed: the renderer's noise stream.
@@ -113,8 +113,8 @@ class CameraSimulator(BackgroundServer):
     def __init__(self, truth: Callable[[], tuple | None], address: tuple[str, int], track, seabed_depth: float, *,
                  camera=None, water: str = "clear", marine_snow: int = 20, rate_hz: float = 10.0, keep_every: int = 0,
                  seed: int = 0):
-        from perception.camera import PinholeCamera
-        from perception.render import WATER
+        from torchsub.perception.camera import PinholeCamera
+        from torchsub.perception.render import WATER
 
         if water not in WATER:
             raise ValueError(f"unknown water type {water!r}; known: {sorted(WATER)}")
@@ -141,7 +141,7 @@ class CameraSimulator(BackgroundServer):
 
     def frame(self, position, euler) -> tuple[np.ndarray, float]:
         """The rendered view ``(image, altitude)`` from ``position`` (NED, m) at ``euler`` (rad)."""
-        from perception.render import render
+        from torchsub.perception.render import render
 
         # to the centimetre: the renderer caches its per-pixel geometry per altitude, and recomputing it for every
         # millimetre of depth the autopilot wanders by costs several times a frame's render (measured: it starved the

@@ -25,7 +25,7 @@ Flying it: :func:`manual_control_fields` gives each row's ``MANUAL_CONTROL``
 at joystick gain 1 (set ``JS_GAIN_DEFAULT`` 1 on the vehicle, or the sticks
 are halved); :func:`fly_plan` flies it through any pymavlink connection on
 the wall clock (a real vehicle or SITL), :func:`fly_plan_sitl` on SITL's own
-clock (the harness of :mod:`deploy.sitl`).
+clock (the harness of :mod:`torchsub.deploy.sitl`).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ import torch
 
 from . import DeployError
 from .ardusub import PILOT_AXES, encode_manual_control
-from envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS
+from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS
 
 __all__ = ["dive_plan", "plan_duration", "plan_json", "read_plan", "fly_plan", "fly_plan_sitl",
            "record_dive_sitl", "start_tlog", "PLAN_HZ", "AMPLITUDES"]
@@ -213,7 +213,7 @@ def fly_plan(url: str, plan, telemetry_timeout_s: float = 1.0, connect_timeout_s
 
 
 def fly_plan_sitl(sitl, plan, settle_s: float = 20.0, progress: bool = True, record=None) -> dict:
-    """Fly ``plan`` in MANUAL on a running :class:`deploy.sitl.ArduSubSitl`, timed on SITL's clock.
+    """Fly ``plan`` in MANUAL on a running :class:`torchsub.deploy.sitl.ArduSubSitl`, timed on SITL's clock.
 
     Waits ``settle_s`` of SITL time for the EKF, sets MANUAL, arms, flies each row with ``MANUAL_CONTROL``
     (``JS_GAIN_DEFAULT`` should be 1: the harness's ``params``), disarms. ``record``: also keep a ``.tlog`` of

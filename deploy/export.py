@@ -104,7 +104,7 @@ class ExportedPolicy(nn.Module):
 
 
 def _actor_network(actor) -> tuple[nn.Sequential, bool]:
-    """The plain ``nn.Sequential`` inside a TorchRL actor of :mod:`policies.models`."""
+    """The plain ``nn.Sequential`` inside a TorchRL actor of :mod:`torchsub.policies.models`."""
     from tensordict.nn import NormalParamExtractor
 
     mod = actor
@@ -152,14 +152,14 @@ def export_run(run_dir: Path, out: Path, onnx: bool = True, check_samples: int =
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from policies.tasks import task_entry
-    from policies.train import load_run
+    from torchsub.envs.registry import task_spec
+    from torchsub.policies.train import load_run
 
     out = Path(out)
     if out.suffix != ".pt":
         raise PolicyFileError(f"--out must end in .pt (the TorchScript file), got {out}")
     cfg, actor, loc, scale = load_run(Path(run_dir))
-    refusal = task_entry(cfg.env.task).export_refusal
+    refusal = task_spec(cfg.env.task).export_refusal
     if refusal is not None:
         raise PolicyFileError(f"{run_dir} is a {cfg.env.task!r} run: {refusal}")
     env = cfg.env.make(1, cfg.seed)
@@ -350,14 +350,14 @@ def policy_latency(module, obs_dim: int, calls: int = 2000) -> dict:
 
 def evaluate_exported(path: Path, *, episodes: int = 1000, seed: int = 12345, baselines=(), trajectory=None,
                       **overrides) -> dict:
-    """:func:`policies.evaluate.evaluate_policy` of an exported policy file (.pt or its .json manifest).
+    """:func:`torchsub.policies.evaluate.evaluate_policy` of an exported policy file (.pt or its .json manifest).
 
     The observation normalisation is inside the file; the env is the manifest's ``env_config``.
     """
     from tensordict.nn import TensorDictModule
 
-    from policies.configs import EnvConfig
-    from policies.evaluate import eval_setup, evaluate_policy
+    from torchsub.policies.configs import EnvConfig
+    from torchsub.policies.evaluate import eval_setup, evaluate_policy
 
     module, manifest = load_policy(path)
     try:

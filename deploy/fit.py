@@ -1,8 +1,8 @@
 """``torchsub fit``: dive logs -> a fitted parameter file, with its uncertainty and a held-out check.
 
-The pieces: :mod:`deploy.ardulog` reads the logs onto one clock,
-:mod:`envs.sysid` fits the batched model to them (method, loss, priors and
-bounds in its docstring), :mod:`envs.vehicles.parameter_file` writes the
+The pieces: :mod:`torchsub.deploy.ardulog` reads the logs onto one clock,
+:mod:`torchsub.envs.sysid` fits the batched model to them (method, loss, priors and
+bounds in its docstring), :mod:`torchsub.envs.vehicles.parameter_file` writes the
 result where ``envs.make(..., parameters=PATH)``, ``torchsub train
 --parameters`` and ``torchsub sitl-bridge --parameters`` read it.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from envs.sysid import ITERS
+from torchsub.envs.sysid import ITERS
 
 from . import DeployError
 from .diveplan import plan_json
@@ -23,7 +23,7 @@ __all__ = ["fit_logs", "plan_json", "plot_predictions"]
 
 
 def _model(model: str, frame: str, prior: str | None, dt: float):
-    import envs
+    from torchsub import envs
 
     opts = {"dt": dt}
     if model == "bluerov2_6dof":
@@ -33,18 +33,18 @@ def _model(model: str, frame: str, prior: str | None, dt: float):
     return envs.make_model(model, **opts)
 
 
-#: input leads tried (s): the log's outputs are moved this much earlier (:meth:`deploy.ardulog.DiveLog.outputs`;
+#: input leads tried (s): the log's outputs are moved this much earlier (:meth:`torchsub.deploy.ardulog.DiveLog.outputs`;
 #: negative: later, as a thruster that spins up behind its command)
 LEADS = (-0.05, 0.0, 0.05, 0.1, 0.2)
 
 
 #: accelerometer leads tried (s; the logged IMU moved this much earlier: ArduSub filters it and logs it behind the
-#: motion, :meth:`deploy.ardulog.DiveLog.accel`)
+#: motion, :meth:`torchsub.deploy.ardulog.DiveLog.accel`)
 ACCEL_LEADS = (0.0, 0.02, 0.04, 0.06)
 #: the accelerometer is used only where its windows are finite on at least this share of every log's valid steps
 MIN_ACCEL_SHARE = 0.5
 #: L-BFGS iterations of each lead scan's short fit (it ranks leads and needs no convergence; the fit itself runs
-#: :data:`envs.sysid.ITERS`)
+#: :data:`torchsub.envs.sysid.ITERS`)
 SCAN_ITERS = 50
 
 
@@ -91,18 +91,18 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
     """Read ``logs``, fit, write ``out`` (a parameter file with the fit's report), check on ``validate`` logs.
 
     A log is a ``.bin``, a ``.tlog``, or ``DIVE.bin+DIVE.tlog`` (the motor outputs from the telemetry's faster
-    stream, :mod:`deploy.ardulog`). ``inputs``: each model step's input is the logged outputs' ``mean`` over the
+    stream, :mod:`torchsub.deploy.ardulog`). ``inputs``: each model step's input is the logged outputs' ``mean`` over the
     step, or their ``sample`` at its start.
 
     The input lead (how much the logged outputs trail the motion they cause) is chosen from ``leads``, then
     ``refine_rounds`` times halfway to the best one's neighbours, then at the vertex of the parabola through the
     best three, by the loss of a short fit (:data:`SCAN_ITERS`) at each; the full fit runs at the best one.
     ``timing_variants`` refits with the logged output changes moved within their sampling interval give the
-    input-timing uncertainty (:func:`envs.sysid.fit`; 0: none). ``accel``: fit the accelerometer too, where every log
-    has one (:mod:`envs.sysid`), at the lead chosen the same way from ``accel_leads`` (with the input lead fixed).
+    input-timing uncertainty (:func:`torchsub.envs.sysid.fit`; 0: none). ``accel``: fit the accelerometer too, where every log
+    has one (:mod:`torchsub.envs.sysid`), at the lead chosen the same way from ``accel_leads`` (with the input lead fixed).
     """
-    from envs import sysid
-    from envs.vehicles.parameter_file import save_parameter_file
+    from torchsub.envs import sysid
+    from torchsub.envs.vehicles.parameter_file import save_parameter_file
 
     from .ardulog import read_log, to_record
 
@@ -204,7 +204,7 @@ def plot_predictions(model, variants: dict, record, horizon: int, path: Path, wi
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs import sysid
+    from torchsub.envs import sysid
 
     x0, u, y, _ = sysid.segments([record], horizon, horizon)
     x0 = sysid.prediction_start(model, x0, y)

@@ -1,6 +1,6 @@
 """A MAVLink test vehicle on loopback, on this project's physics. **It is not ArduSub.**
 
-It answers, for what :mod:`deploy.runner` uses, the way ArduSub 4.7 does
+It answers, for what :mod:`torchsub.deploy.runner` uses, the way ArduSub 4.7 does
 (docs/ardusub.md), so that the runner can be tested, and tried by users
 without an ArduPilot build, over a real UDP socket. The real firmware is the
 reference: ``tests/test_sitl.py`` plays one scripted MAVLink
@@ -27,9 +27,9 @@ inputs on both frames, the failsafes, the GCS-sysid check).
   vehicle; like ArduPilot, ``PARAM_SET`` does not enforce ranges).
 * ``MANUAL_CONTROL`` accepted only from the GCS system id (``MAV_GCS_SYSID``,
   255) with ``target`` = this vehicle, scaled as ArduSub does
-  (:func:`deploy.ardusub.decode_manual_control`, at the boot gain);
+  (:func:`torchsub.deploy.ardusub.decode_manual_control`, at the boot gain);
   ``RC_CHANNELS_OVERRIDE`` from the GCS sysid to this vehicle sets the
-  channels' PWM directly (:func:`deploy.ardusub.decode_rc_override`); others
+  channels' PWM directly (:func:`torchsub.deploy.ardusub.decode_rc_override`); others
   are counted in :attr:`rejected`. Either is held for ``RC_OVERRIDE_TIME``
   (3 s), then neutral.
 * Failsafes: pilot input (no accepted pilot input for ``FS_PILOT_TIMEOUT`` =
@@ -47,7 +47,7 @@ Transport: a UDP server socket (like a BlueOS / mavlink-router UDP server
 endpoint): every address that sends it a valid MAVLink packet becomes a peer
 and receives the telemetry; ``peers=`` adds fixed ones (like SITL's output to
 a GCS on 14550). One parser per peer; malformed bytes are counted, never
-fatal. Physics: any model of :mod:`envs` in pilot-axis mode, stepped at its
+fatal. Physics: any model of :mod:`torchsub.envs` in pilot-axis mode, stepped at its
 ``dt`` in real time on a background thread.
 """
 
@@ -122,7 +122,7 @@ class LoopbackVehicle(BackgroundServer):
             read :attr:`address`). Loopback by default; binding elsewhere is
             the caller's choice.
         peers: fixed addresses to send telemetry to from the start.
-        model: a model name of :mod:`envs` (pilot-axis actions).
+        model: a model name of :mod:`torchsub.envs` (pilot-axis actions).
         model_options: options of that model (e.g. ``{"disturbance": False}``).
         sysid: this vehicle's ``MAV_SYSID``.
         params: overrides of :data:`PARAMS` (e.g. ``{"FS_PILOT_TIMEOUT": 1}``).
@@ -139,8 +139,8 @@ class LoopbackVehicle(BackgroundServer):
                  model_options: dict | None = None, sysid: int = 1, params: dict | None = None,
                  start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0, seed: int = 0, board: str = "hardware",
                  firmware: str = "4.7", absent=()):
-        import envs
-        from envs.vehicles.thrusters import FRAMES
+        from torchsub import envs
+        from torchsub.envs.vehicles.thrusters import FRAMES
 
         self.model = envs.make_model(model, **(model_options or {}))
         if getattr(self.model, "action_mode", "pilot") != "pilot":
@@ -227,7 +227,7 @@ class LoopbackVehicle(BackgroundServer):
 
     def servo_pwm(self) -> list[int]:
         """Motor PWM now (µs): ``1500 + 400·mix(pilot axes)`` armed and commanded, 1500 otherwise (AP_Motors6DOF)."""
-        from envs.vehicles.thrusters import mix
+        from torchsub.envs.vehicles.thrusters import mix
 
         with self._lock:
             axes = self._effective_axes(self.now())
@@ -516,7 +516,7 @@ class LoopbackVehicle(BackgroundServer):
             return self._mav.scaled_pressure2_encode(t_ms, (SURFACE_PA + RHO_G * max(z, 0.0)) / 100.0, 0.0, 1500)
         if msg_id == M.MAVLINK_MSG_ID_SCALED_IMU:
             # the IMU's specific force R(φ,θ,ψ)ᵀ(a − g e₃) in mG and body rates in mrad/s (the step's mean acceleration)
-            from envs.gnc import euler_to_quat, quat_rotate_inverse
+            from torchsub.envs.gnc import euler_to_quat, quat_rotate_inverse
 
             a = torch.tensor([getattr(self, "accel_ned", [0.0, 0.0, 0.0])], dtype=torch.float64)
             a[0, 2] -= 9.80665

@@ -1,6 +1,6 @@
 """A hydrobatics policy's manoeuvre on the vehicle: commanded from its start, measured from telemetry.
 
-The runner (:mod:`deploy.runner`) flies a ``hydrobatics`` policy (:class:`envs.tasks.hydrobatics.HydrobaticsEnv`)
+The runner (:mod:`torchsub.deploy.runner`) flies a ``hydrobatics`` policy (:class:`torchsub.envs.tasks.hydrobatics.HydrobaticsEnv`)
 through one manoeuvre: a barrel roll (``roll``), a loop (``pitch``) or a spin (``yaw``), at a peak rate and
 in a direction the pilot picks (default: the first manoeuvre it trained on, the middle of its trained rate
 range, positive). The manifest's ``hydrobatics`` block (``torchsub export``) gives the reference's ramp and
@@ -50,7 +50,7 @@ class ManoeuvreFlight:
 
     def __init__(self, model, manifest: dict, manoeuvre: str | None = None, rate: float | None = None,
                  direction: int = 1):
-        from envs.tasks.hydrobatics import MANOEUVRES, HydrobaticsEnv
+        from torchsub.envs.tasks.hydrobatics import MANOEUVRES, HydrobaticsEnv
 
         spec = manifest.get("hydrobatics")
         if not isinstance(spec, dict) or not spec.get("manoeuvres"):
@@ -95,7 +95,7 @@ class ManoeuvreFlight:
 
     def anchor(self, position_ned, yaw: float) -> None:
         """Start the manoeuvre at ``position_ned`` (3 floats, m), level at heading ``yaw`` (rad)."""
-        from envs.gnc import euler_to_quat
+        from torchsub.envs.gnc import euler_to_quat
 
         if not (len(position_ned) == 3 and all(math.isfinite(v) for v in position_ned) and math.isfinite(yaw)):
             raise DeployError(f"cannot start the manoeuvre at a non-finite pose {position_ned}, {yaw}")
@@ -149,7 +149,7 @@ class ManoeuvreFlight:
         return obs
 
     def summary(self) -> dict:
-        """The sim's hydrobatics figures (:func:`policies.evaluate.hydrobatics_metrics`) for this flight."""
+        """The sim's hydrobatics figures (:func:`torchsub.envs.tasks.hydrobatics.hydrobatics_metrics`) for this flight."""
         deg = math.degrees
         out = self.out or {}
         val = (lambda key, f=deg: round(f(float(out[key])), 3) if key in out else None)

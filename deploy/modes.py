@@ -1,6 +1,6 @@
 """ArduSub's assisted modes, firmware against our batched layer (``torchsub sitl-modes``).
 
-For one frame, in one SITL session (:class:`deploy.sitl.ArduSubSitl`, our
+For one frame, in one SITL session (:class:`torchsub.deploy.sitl.ArduSubSitl`, our
 bridge as its physics, true state recorded at 100 Hz of SITL time):
 
 1. Wait for the EKF (``settle_s`` of SITL time), then set STABILIZE, arm, and
@@ -9,7 +9,7 @@ bridge as its physics, true state recorded at 100 Hz of SITL time):
    neutral sticks, timed on SITL's clock.
 2. Switch to ALT_HOLD and fly :data:`SEQUENCES` ``["alt_hold"]``.
 3. In the sim: from the bridge's true state at each mode's entry, the 6-DOF
-   model in that mode (:mod:`envs.vehicles.autopilot`) flies the same
+   model in that mode (:mod:`torchsub.envs.vehicles.autopilot`) flies the same
    sticks, one controller tick per step (``dt = 1/rate_hz``, the sticks
    sampled at each tick), for each rate in ``rates``.
 4. Per step (the step and the neutral after it), the RMS difference of
@@ -122,7 +122,7 @@ def _sticks_at(marks: list[tuple], t: torch.Tensor) -> torch.Tensor:
 
 def _simulate(frame: str, mode: str, rate_hz: float, start_row: torch.Tensor, marks, t0: float, t1: float) -> torch.Tensor:
     """Rows ``[N, 13]`` like the bridge's truth (t, NED, euler, v NED, body rates) of the sim from ``t0`` to ``t1``."""
-    import envs
+    from torchsub import envs
 
     model = envs.make_model("bluerov2_6dof", frame=frame, mode=mode, autopilot_hz=rate_hz, dt=1.0 / rate_hz)
     params = model.default_params([1], dtype=torch.float64)

@@ -1,6 +1,6 @@
 """The perception package's navigation filter on the vehicle: ArduSub's IMU, depth and attitude plus USBL fixes.
 
-:class:`OnboardNavigation` runs :class:`perception.estimation.NavigationEKF` (the filterpy EKF the sim's
+:class:`OnboardNavigation` runs :class:`torchsub.perception.estimation.NavigationEKF` (the filterpy EKF the sim's
 ``estimate=True`` runs) on the vehicle's clock, from what a BlueROV2's companion computer has:
 
 * ``SCALED_IMU`` (the autopilot's first IMU: specific force in mG and body rates in mrad/s, body axes
@@ -11,7 +11,7 @@
   ``(p − p_surface)/(ρ g)`` with ``p_surface`` given (``surface_pressure_pa``) or calibrated at the first
   reading from a known start depth ``d₀``: ``p_first − ρ g d₀`` (``start_depth_m``), ρ from ``water_density``;
 * heading: ``ATTITUDE.yaw`` (the AHRS/compass), σ from the sensor figures;
-* USBL fixes (:mod:`deploy.usbl`), fused at their measurement time (the filter's delay buffer replays
+* USBL fixes (:mod:`torchsub.deploy.usbl`), fused at their measurement time (the filter's delay buffer replays
   the IMU since then), gated by χ², with the filter's re-initialisation after repeated rejections.
 
 Process noise: the sim's filter's (an acceleration random walk of 0.05 m/s²/√Hz,
@@ -25,7 +25,7 @@ gives. The filter starts at a fix that the next one confirms (within 3 σ plus 1
 is never the start), at rest, heading from the AHRS. A fix stamped more than 1 s ahead of the vehicle's
 clock or older than the filter's 2 s history is dropped (counted). :meth:`status` is ``"stale"`` when
 no fix has been fused for ``fix_timeout_s`` (acoustic silence) or no IMU sample has come for 0.5 s;
-the runner then flies neutral and, after ``nav_hold_after_s``, holds depth (:mod:`deploy.runner`). The
+the runner then flies neutral and, after ``nav_hold_after_s``, holds depth (:mod:`torchsub.deploy.runner`). The
 vehicle's clock going back by more than 1 s (an autopilot reboot) restarts the filter.
 """
 
@@ -44,13 +44,13 @@ class OnboardNavigation:
     """The filter of the module docstring.
 
     Args:
-        spec: sensor figures (:class:`perception.estimation.SensorSpec`; the filter's noise).
+        spec: sensor figures (:class:`torchsub.perception.estimation.SensorSpec`; the filter's noise).
         fix_timeout_s: no fused fix this long: the estimate is stale (s on the vehicle's clock).
         accel_walk: the filter's acceleration random-walk density (m/s²/√Hz; module docstring).
     """
 
     def __init__(self, spec=None, fix_timeout_s: float = 5.0, accel_walk: float = 0.05):
-        from perception.estimation import SensorSpec
+        from torchsub.perception.estimation import SensorSpec
 
         self.spec = spec or SensorSpec()
         if not (math.isfinite(fix_timeout_s) and fix_timeout_s > 0):
@@ -114,7 +114,7 @@ class OnboardNavigation:
 
     def on_usbl(self, t_now: float, t_meas: float, fix, sigma: float) -> bool:
         """A fix measured at ``t_meas`` arriving at ``t_now`` (vehicle s); True when fused."""
-        from perception.estimation import NavigationEKF
+        from torchsub.perception.estimation import NavigationEKF
 
         self.counts["usbl"] += 1
         if not (math.isfinite(t_now) and t_now - 2.0 <= t_meas <= t_now + 1.0):

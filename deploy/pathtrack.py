@@ -1,6 +1,6 @@
 """A tracking policy's reference path on the vehicle: anchored at its start, observed from telemetry.
 
-The runner (:mod:`deploy.runner`) flies a ``tracking`` policy (:class:`envs.tasks.tracking.TrackingEnv`)
+The runner (:mod:`torchsub.deploy.runner`) flies a ``tracking`` policy (:class:`torchsub.envs.tasks.tracking.TrackingEnv`)
 along the reference its manifest describes (the ``tracking`` block that ``torchsub export`` writes: the
 trained shapes, size, spacing, look-ahead, window, failure and completion distances, the step limit).
 
@@ -21,7 +21,7 @@ Ending, as an episode ends in the sim: ``complete`` (the last point reached, cro
 completion distance), ``off_track`` (cross-track above the failure distance), ``tilted`` (|roll| or |pitch|
 above the env's limit, where it has one: ArduSub's assisted modes), ``timeout`` (the step limit). The
 runner then sends neutral sticks and stops. The figures (:meth:`PathTracker.summary`) are those of
-:func:`policies.evaluate.tracking_metrics`, here from the autopilot's position estimate rather than the
+:func:`torchsub.envs.tasks.tracking.tracking_metrics`, here from the autopilot's position estimate rather than the
 sim's true state.
 """
 
@@ -42,8 +42,8 @@ class PathTracker:
     kind = "tracking"
 
     def __init__(self, model, manifest: dict, shape: str | None = None):
-        from envs.tasks.tracking import TrackingEnv
-        from envs.trajectories import SHAPES
+        from torchsub.envs.tasks.tracking import TrackingEnv
+        from torchsub.envs.trajectories import SHAPES
 
         spec = manifest.get("tracking")
         if not isinstance(spec, dict) or not spec.get("shapes"):
@@ -130,7 +130,7 @@ class PathTracker:
         return obs
 
     def summary(self) -> dict:
-        """The sim's tracking figures (:func:`policies.evaluate.tracking_metrics`) for this flight."""
+        """The sim's tracking figures (:func:`torchsub.envs.tasks.tracking.tracking_metrics`) for this flight."""
         ct, he = self.cross_track, self.heading_error
         rms = (lambda v: round(math.sqrt(sum(x * x for x in v) / len(v)), 4) if v else None)
         # actions taken: each decision but the one that saw the end (a flight stopped otherwise: each)

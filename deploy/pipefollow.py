@@ -1,17 +1,17 @@
 """A BlueROV2 pipeline policy on the vehicle: camera frames in, the detector, the observation, the lost-pipe behaviour.
 
-The runner (:mod:`deploy.runner`) flies a ``pipeline_rov`` policy (:class:`envs.tasks.pipeline_rov.PipelineROVEnv`)
-with this episode object. Each decision it reads the newest camera frame (:class:`deploy.camera.CameraReceiver`),
-runs the OpenCV detector on it (:func:`perception.pipeline.detect`, at the altitude the frame carries) and builds
+The runner (:mod:`torchsub.deploy.runner`) flies a ``pipeline_rov`` policy (:class:`torchsub.envs.tasks.pipeline_rov.PipelineROVEnv`)
+with this episode object. Each decision it reads the newest camera frame (:class:`torchsub.deploy.camera.CameraReceiver`),
+runs the OpenCV detector on it (:func:`torchsub.perception.pipeline.detect`, at the altitude the frame carries) and builds
 the env's observation ``[x1, y1, x2, y2, seen, u, v, r, dz]``: the detection's endpoints
-(:meth:`~envs.tasks.pipeline_rov.PipelineROVEnv.observation_from_detection`), surge and sway from the
+(:meth:`~torchsub.envs.tasks.pipeline_rov.PipelineROVEnv.observation_from_detection`), surge and sway from the
 navigation's velocity rotated into the body, the yaw rate from ``ATTITUDE``, ``dz`` the frame's altitude minus the
 altitude the policy trained at. A frame is used once; between frames the last detection stands (a policy at
 10 Hz over a camera at 5 Hz sees each detection twice).
 
 When the policy cannot see the pipe, three stages, on the loop's clock:
 
-1. **search**: the env's own search (:func:`envs.tasks.pipeline_rov.search_action`: sticks centred but the
+1. **search**: the env's own search (:func:`torchsub.envs.tasks.pipeline_rov.search_action`: sticks centred but the
    yaw stick at ``search_yaw`` towards the side the pipe was last seen on), for the ``max_lost`` decisions
    the policy trained with (5 s: in the sim the episode fails then);
 2. **neutral**: sticks centred for ``neutral_s`` (2 s): the vehicle coasts to a stop, still looking;
@@ -54,7 +54,7 @@ class PipelineFlight:
 
     def __init__(self, model, manifest: dict, camera: str = "0.0.0.0:27100", frame_timeout_s: float = 1.0,
                  neutral_s: float = 2.0):
-        from envs.tasks.pipeline_rov import OBSERVATION_NAMES, camera_from_spec
+        from torchsub.envs.tasks.pipeline_rov import OBSERVATION_NAMES, camera_from_spec
 
         spec = manifest.get("pipeline_rov")
         if not isinstance(spec, dict) or "altitude" not in spec:
@@ -134,7 +134,7 @@ class PipelineFlight:
     def _read_camera(self, t_vehicle: float) -> None:
         import time
 
-        from perception.pipeline import FrameError, detect
+        from torchsub.perception.pipeline import FrameError, detect
 
         frame = self.receiver.poll()
         if frame is None:
@@ -155,7 +155,7 @@ class PipelineFlight:
 
     def step(self, state: torch.Tensor, t_vehicle: float) -> torch.Tensor:
         """The observation ``[1, 9]`` at ``state`` (vehicle clock ``t_vehicle`` s) and the stage it leaves the loop in."""
-        from envs.tasks.pipeline_rov import PipelineROVEnv
+        from torchsub.envs.tasks.pipeline_rov import PipelineROVEnv
 
         self._read_camera(t_vehicle)
         self.t_first = t_vehicle if self.t_first is None else self.t_first
@@ -207,7 +207,7 @@ class PipelineFlight:
         if self.stage == "follow":
             return None, None
         if self.stage == "search":
-            from envs.tasks.pipeline_rov import search_action
+            from torchsub.envs.tasks.pipeline_rov import search_action
 
             values = search_action(torch.tensor([self.last_side]), self.model.action_names, self.search_yaw)[0].tolist()
             return dict(zip(self.model.action_names, values)), None

@@ -9,7 +9,7 @@ computer; ArduSub ignores pilot input from any other system id):
 2. asks for ``ATTITUDE``, ``LOCAL_POSITION_NED`` and ``SERVO_OUTPUT_RAW``
    at ``telemetry_hz`` (``MAV_CMD_SET_MESSAGE_INTERVAL``), reads the GCS
    sysid, ``FRAME_CONFIG`` and the joystick gain parameters (4.7 names, or
-   the 4.1-4.6 ones of :data:`deploy.ardusub.PARAM_ALIASES`; a missing one is
+   the 4.1-4.6 ones of :data:`torchsub.deploy.ardusub.PARAM_ALIASES`; a missing one is
    a warning that names it), sets the mode (default MANUAL: pilot axes
    straight to the mixer, what the policy was trained on) and arms on request;
 3. runs the policy at its control rate, paced on the **autopilot's clock**
@@ -17,16 +17,16 @@ computer; ArduSub ignores pilot input from any other system id):
    can run slower than real time, and the policy was trained on 0.1 s of
    vehicle time. Each cycle drains telemetry, builds the model state from the
    navigation solution
-   (:meth:`envs.vehicles.base.VehicleModel.state_from_navigation`), the
+   (:meth:`torchsub.envs.vehicles.base.VehicleModel.state_from_navigation`), the
    observation with the task's own function
-   (:func:`envs.tasks.waypoint.observe`), runs the policy, and sends the pilot
+   (:func:`torchsub.envs.tasks.waypoint.observe`), runs the policy, and sends the pilot
    axes: ``RC_CHANNELS_OVERRIDE`` at ``1500 + 400·axis`` µs by default (full
-   authority whatever ArduSub's joystick gain; :mod:`deploy.ardusub`), or
+   authority whatever ArduSub's joystick gain; :mod:`torchsub.deploy.ardusub`), or
    ``MANUAL_CONTROL`` (``pilot_input="manual_control"``, scaled by that gain);
 4. advances to the next goal when the current one is reached (the task's
-   success thresholds), logs every cycle to a CSV (:mod:`deploy.flightlog`);
+   success thresholds), logs every cycle to a CSV (:mod:`torchsub.deploy.flightlog`);
 5. measures the gain in effect: it fits ``SERVO_OUTPUT_RAW`` against ArduSub's
-   mixer (:func:`envs.vehicles.thrusters.mix`) of the axes it sent, in MANUAL
+   mixer (:func:`torchsub.envs.vehicles.thrusters.mix`) of the axes it sent, in MANUAL
    mode, and writes it in the summary (``gain_in_effect``).
 
 Goals: north, east, down (m) are **offsets from the vehicle's position when
@@ -36,7 +36,7 @@ from north). ArduSub zeroes its depth sensor at boot, so its
 to the start is the one frame the vehicle and every start depth agree on.
 The summary gives the start (``origin_ned``) and the goals flown, absolute.
 
-Failsafes (all tested against :class:`deploy.loopback.LoopbackVehicle`):
+Failsafes (all tested against :class:`torchsub.deploy.loopback.LoopbackVehicle`):
 
 * telemetry older than ``telemetry_timeout_s`` (either message) or no vehicle
   heartbeat for ``heartbeat_timeout_s`` -> the *next* cycle sends neutral
@@ -283,8 +283,8 @@ class Runner:
     """
 
     def __init__(self, policy: Path | str, goals: Sequence[Sequence[float]], cfg: RunnerConfig = RunnerConfig()):
-        import envs
-        from envs.tasks.waypoint import PRESETS, observe
+        from torchsub import envs
+        from torchsub.envs.tasks.waypoint import PRESETS, observe
 
         self.cfg = cfg.validate()
         try:
@@ -770,7 +770,7 @@ class Runner:
         return summary
 
     def _fly(self) -> dict:
-        from envs.gnc import ssa
+        from torchsub.envs.gnc import ssa
 
         period = 1.0 / self.rate_hz
         goal_i, arrived_at = 0, None
@@ -1030,7 +1030,7 @@ class Runner:
         counted as ``outliers`` (more than 10 µs off at the fitted gain).
         ``None`` when the frame is unknown or no command was non-neutral.
         """
-        from envs.vehicles.thrusters import FRAMES, mix
+        from torchsub.envs.vehicles.thrusters import FRAMES, mix
 
         frame = {1: "vectored", 2: "vectored_6dof"}.get(int(self.frame_config or 0))
         if frame is None or not self._sent or not self._servo_samples:

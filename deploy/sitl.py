@@ -2,7 +2,7 @@
 
 ``ArduSubSitl`` runs, in a scratch directory it owns:
 
-* the :class:`deploy.sitl_bridge.SitlBridge` (our 6-DOF model as SITL's JSON
+* the :class:`torchsub.deploy.sitl_bridge.SitlBridge` (our 6-DOF model as SITL's JSON
   physics backend) on a thread of this process, on UDP ``9002 + 10·instance``;
 * the ArduSub SITL executable (``ardusub --model JSON``) as a child process,
   with ArduPilot's defaults for the frame (``sub.parm`` for ``vectored``,
@@ -48,7 +48,7 @@ Facts this relies on (ArduSub 4.7 SITL, measured here; docs/ardusub.md):
   1 s), the bridge after it.
 
 Bad input is refused before anything starts, with one clear line
-(:class:`deploy.DeployError`): the binary missing or not executable, a
+(:class:`torchsub.deploy.DeployError`): the binary missing or not executable, a
 defaults file missing, a port in use. A firmware that exits at start, or
 that gets no physics reply (``physics=False`` and nothing answering), is
 reported within ``boot_timeout_s`` with the tail of its log, and leaves no
@@ -118,7 +118,7 @@ class ArduSubSitl:
         params: extra parameters (name -> value), after ArduPilot's and :data:`EXTRA_PARAMS`.
         speedup: SITL's ``--speedup`` (lockstep keeps it correct when the bridge is slower).
         physics: start the bridge (False: someone else answers on the physics port).
-        bridge_options: more :class:`deploy.sitl_bridge.SitlBridge` options (parameters, current, ...).
+        bridge_options: more :class:`torchsub.deploy.sitl_bridge.SitlBridge` options (parameters, current, ...).
         workdir: scratch directory (default: a new temporary one, removed at stop).
         boot_timeout_s: how long to wait for SITL to take physics and open its MAVLink port.
     """

@@ -34,7 +34,7 @@ and every flight would start there.
 Speed, measured here (one thread): about 1.2 ms per physics step and 1.4 ms
 per packet, so a 1200 Hz SITL ran at a third of real time (SITL waits for
 each reply, so it stays correct, only slower); at ``SIM_RATE_HZ`` 400
-(:mod:`deploy.sitl`) it keeps real time.
+(:mod:`torchsub.deploy.sitl`) it keeps real time.
 
 How the three pieces run together (SITL, bridge, runner) is in the README.
 """
@@ -51,8 +51,8 @@ from dataclasses import dataclass
 
 import torch
 
-from envs.gnc import quat_rotate_inverse
-from envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS, GRAVITY  # the model's g: its weight and the IMU's specific force
+from torchsub.envs.gnc import quat_rotate_inverse
+from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS, GRAVITY  # the model's g: its weight and the IMU's specific force
 
 from ._service import BackgroundServer
 
@@ -131,7 +131,7 @@ class SitlBridge(BackgroundServer):
                  parameters: str = DEFAULT_PARAMETERS, thrust_curve: str = "von_benzon_2022",
                  current=(0.0, 0.0, 0.0), start_position_ned=(0.0, 0.0, 0.0), start_yaw: float = 0.0,
                  record_hz: float = 0.0, hold_start: bool = True):
-        import envs
+        from torchsub import envs
 
         self.model = envs.make_model("bluerov2_6dof", frame=frame, parameters=parameters, thrust_curve=thrust_curve,
                                      current=tuple(current), action_mode="thrusters", dt=1.0 / 1200, substeps=1)

@@ -13,7 +13,7 @@ transceiver's origin); ``sigma``: the fix's stated 1-σ error (m); ``HH``: the N
 the characters between ``$`` and ``*``, two hex digits). The fix arrives ``latency`` after ``t_meas``.
 
 :class:`UsblSimulator` draws the fixes from a truth source with the figures of
-:class:`perception.estimation.SensorSpec` (1 Hz, σ from the slant range to a transceiver at the origin
+:class:`torchsub.perception.estimation.SensorSpec` (1 Hz, σ from the slant range to a transceiver at the origin
 ``topside_depth`` down, 0.3 s latency, 10 % dropouts, 2 % jumps of 20 m): the same sensor model the
 sim's filtered navigation uses. :class:`UsblReceiver` listens on a UDP port and returns the fixes that
 parse; a malformed datagram (bad checksum, wrong field count, a non-finite or non-positive σ) is counted
@@ -89,13 +89,13 @@ class UsblSimulator(BackgroundServer):
         truth: returns ``(t, [north, east, down])`` now (s on the vehicle's clock, m in the USBL's frame),
             or ``None`` while there is none yet; polled from this object's thread.
         address: ``(host, port)`` the fixes go to.
-        spec: the sensor figures (:class:`perception.estimation.SensorSpec`).
+        spec: the sensor figures (:class:`torchsub.perception.estimation.SensorSpec`).
         seed: the noise stream.
     """
 
     def __init__(self, truth: Callable[[], tuple[float, list[float]] | None], address: tuple[str, int], spec=None,
                  seed: int = 0):
-        from perception.estimation import SensorSpec
+        from torchsub.perception.estimation import SensorSpec
 
         self.truth, self.address = truth, (str(address[0]), int(address[1]))
         self.spec = spec or SensorSpec()

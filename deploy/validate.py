@@ -7,10 +7,10 @@ What it does, for a 6-DOF waypoint policy (its manifest names the frame):
    the ``report_code`` preset's goal distribution (the preset these policies
    train on), kept inside a box around the start so the chain never reaches
    the surface.
-2. **SITL.** :class:`deploy.sitl.ArduSubSitl` starts ArduSub SITL with our
+2. **SITL.** :class:`torchsub.deploy.sitl.ArduSubSitl` starts ArduSub SITL with our
    bridge (true state recorded at 50 Hz of SITL time; the bridge runs the
    policy's physical parameters, or ``bridge_parameters``); the
-   :class:`deploy.runner.Runner` flies the chain on the autopilot's
+   :class:`torchsub.deploy.runner.Runner` flies the chain on the autopilot's
    ``LOCAL_POSITION_NED`` (its EKF), holding each goal ``hold_s`` before the
    next, giving up a leg after ``goal_timeout_s``, in the flight mode the
    policy trained through (MANUAL, or STABILIZE/ALT_HOLD: the manifest's).
@@ -48,7 +48,7 @@ from pathlib import Path
 import torch
 
 from . import DeployError
-from envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS
+from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS
 
 __all__ = ["validation_goals", "sitl_validate", "plot_validation", "sitl_track", "plot_tracking_validation", "sitl_hydro",
            "plot_hydro_validation", "sitl_nav", "plot_nav_validation", "STEP_AXES", "SitlPilot"]
@@ -118,9 +118,9 @@ def _state_from_truth(model, rows: torch.Tensor) -> torch.Tensor:
 
 def _sim_legs(policy, manifest, starts: torch.Tensor, goals: torch.Tensor, steps: int, hold_steps: int):
     """Every leg in one batch: positions ``[L, steps+1, 3]``, arrival step (or -1), max |roll|, |pitch| per leg."""
-    import envs
-    from envs.gnc import ssa
-    from envs.tasks.waypoint import observe
+    from torchsub import envs
+    from torchsub.envs.gnc import ssa
+    from torchsub.envs.tasks.waypoint import observe
 
     model = envs.make_model(manifest["model"], **manifest.get("model_options", {}))
     params = model.default_params([starts.shape[0]])
@@ -197,8 +197,8 @@ def _step_tests(sitl, runner_cfg, frame: str, amplitudes=(0.5, 1.0), seconds: fl
     """2 s pilot-axis steps on SITL, each against the model stepped from the same true state (module docstring)."""
     from pymavlink import mavutil
 
-    import envs
-    from envs.gnc import quat_rotate_inverse
+    from torchsub import envs
+    from torchsub.envs.gnc import quat_rotate_inverse
 
     L = mavutil.mavlink
     pilot = SitlPilot(sitl, runner_cfg.pilot_input)
@@ -313,7 +313,7 @@ def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: f
         first.setdefault(gi, tv / 1e3)
     t0 = torch.tensor([first[i] for i in range(n_goals)], dtype=torch.float64)
     origin_truth = _interp(truth, torch.tensor([runner.trace[0][0] / 1e3], dtype=torch.float64))[0, :3]
-    import envs
+    from torchsub import envs
 
     model = envs.make_model(man["model"], **man.get("model_options", {}))
     rows = _interp(truth, t0)
@@ -464,7 +464,7 @@ def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_op
     """Fly one runner episode per ``flights`` item on ArduSub SITL, then each again in the sim.
 
     ``flights``: ``(label, runner-config overrides, make_episode)`` with ``make_episode()`` a fresh
-    :class:`~deploy.pathtrack.PathTracker` or :class:`~deploy.manoeuvre.ManoeuvreFlight` (the runner builds its own
+    :class:`~torchsub.deploy.pathtrack.PathTracker` or :class:`~torchsub.deploy.manoeuvre.ManoeuvreFlight` (the runner builds its own
     from the same overrides). One SITL session (the bridge running the policy's physical parameters, or
     ``bridge_parameters``; no current); each flight arms, flies in the policy's mode until the episode ends, and
     disarms; each after the first starts once the vehicle has come back to level (:func:`_wait_level`). The sim flies the same episode from the bridge's true state at the flight's first decision,
@@ -543,8 +543,8 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
                repeats: int = 1) -> dict:
     """Fly a 6-DOF tracking policy along each of ``shapes`` on ArduSub SITL, and the same flight in the sim.
 
-    One :class:`deploy.runner.Runner` flight per shape (``--track``: the path laid from where the vehicle is,
-    :mod:`deploy.pathtrack`), flown on the autopilot's ``LOCAL_POSITION_NED`` in the policy's flight mode, each
+    One :class:`torchsub.deploy.runner.Runner` flight per shape (``--track``: the path laid from where the vehicle is,
+    :mod:`torchsub.deploy.pathtrack`), flown on the autopilot's ``LOCAL_POSITION_NED`` in the policy's flight mode, each
     ending as an episode ends (completion, off track, tilt, step limit); the sim flies the same anchored path
     (:func:`_sitl_episodes`). Per shape: both sides' tracking figures (completion, cross-track RMS and max,
     heading RMS, time), their relative differences, the SITL flight's figures on the bridge's truth
@@ -566,7 +566,7 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
     if not shapes:
         raise DeployError(f"{policy}: no shapes to fly (give --shapes, or export the policy with this version: its "
                           f"manifest lists the shapes it trained on)")
-    import envs
+    from torchsub import envs
 
     model = envs.make_model(man["model"], **man.get("model_options", {}))
     for shape in shapes:
@@ -631,7 +631,7 @@ def sitl_hydro(policy: Path, manoeuvres=None, rate: float | None = None, directi
                bridge_parameters: str | None = None) -> dict:
     """Fly a Heavy-frame hydrobatics policy's manoeuvres on ArduSub SITL (MANUAL), and the same in the sim.
 
-    One :class:`deploy.runner.Runner` flight per manoeuvre (``--manoeuvre``, :mod:`deploy.manoeuvre`: started
+    One :class:`torchsub.deploy.runner.Runner` flight per manoeuvre (``--manoeuvre``, :mod:`torchsub.deploy.manoeuvre`: started
     level where the vehicle is, the roll and pitch axes sent as RC channels 1-2, or ``MANUAL_CONTROL``'s s/t
     extensions), at peak ``rate`` (rad/s; default the middle of the trained range) in ``direction``, ending as
     the episode ends; the sim flies the same manoeuvre (:func:`_sitl_episodes`). Per manoeuvre: both sides'
@@ -645,7 +645,7 @@ def sitl_hydro(policy: Path, manoeuvres=None, rate: float | None = None, directi
     if not manoeuvres:
         raise DeployError(f"{policy}: no manoeuvres to fly (give --manoeuvres, or export the policy with this "
                           f"version: its manifest lists the manoeuvres it trained on)")
-    import envs
+    from torchsub import envs
 
     model = envs.make_model(man["model"], **man.get("model_options", {}))
     for name in manoeuvres:
@@ -671,7 +671,7 @@ def sitl_hydro(policy: Path, manoeuvres=None, rate: float | None = None, directi
 
 def plot_hydro_validation(result: dict, path: Path) -> Path:
     """Each manoeuvre on SITL and in the sim: rotation about its axis against the reference, tilt, drift."""
-    from policies.plots import save_figure  # first: it selects the Agg backend
+    from torchsub.policies.plots import save_figure  # first: it selects the Agg backend
 
     import matplotlib.pyplot as plt
 
@@ -711,7 +711,7 @@ def plot_hydro_validation(result: dict, path: Path) -> Path:
 
 def plot_tracking_validation(result: dict, path: Path) -> Path:
     """Each shape's anchored reference and the SITL flight (the autopilot's position), top view and depth."""
-    from policies.plots import save_figure  # first: it selects the Agg backend
+    from torchsub.policies.plots import save_figure  # first: it selects the Agg backend
 
     import matplotlib.pyplot as plt
 
@@ -788,9 +788,9 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
              runner_options: dict | None = None, progress: bool = True, bridge_parameters: str | None = None) -> dict:
     """Fly a 6-DOF waypoint policy on ArduSub SITL for ``minutes`` on this package's navigation filter; score it.
 
-    The bridge's truth feeds a :class:`deploy.usbl.UsblSimulator` (the sim's USBL figures: 1 Hz, σ from the slant
+    The bridge's truth feeds a :class:`torchsub.deploy.usbl.UsblSimulator` (the sim's USBL figures: 1 Hz, σ from the slant
     range, 0.3 s latency, dropouts, 20 m jumps) sending ``$PTSUB`` fixes over UDP to the runner, which runs
-    :class:`deploy.onboard_nav.OnboardNavigation` on ArduSub's ``SCALED_IMU``, water pressure (SITL's is
+    :class:`torchsub.deploy.onboard_nav.OnboardNavigation` on ArduSub's ``SCALED_IMU``, water pressure (SITL's is
     ``SCALED_PRESSURE``, calibrated at the known start depth) and ``ATTITUDE``, and flies the policy on its
     estimate (``navigation="filter"``) through a seeded chain of goals (:func:`validation_goals`, drawn as the
     policy's preset draws them, within ±5 m and ±1.2 m of the start for ``usbl``, as far from the USBL's
@@ -804,7 +804,7 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
     truth by the sim's episode rules (:func:`_true_episode`), ``true_success_rate`` their success rate: the
     figure to set beside ``torchsub eval --estimate``. The runner judges arrival on its estimate, which ends a
     leg before the truth may have got there; ``fixed_legs`` flies each goal for the whole episode instead
-    (:attr:`deploy.runner.RunnerConfig.fixed_legs`), as the sim does, so that the two success rates compare.
+    (:attr:`torchsub.deploy.runner.RunnerConfig.fixed_legs`), as the sim does, so that the two success rates compare.
     """
     from .runner import Runner, RunnerConfig
     from .sitl import ArduSubSitl
@@ -815,13 +815,13 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
         raise DeployError(f"minutes must be in (0, 120], got {minutes!r}")
     frame = man.get("model_options", {}).get("frame", "vectored")
     vehicle = bridge_parameters or man.get("model_options", {}).get("parameters", DEFAULT_PARAMETERS)
-    from envs.tasks.waypoint import PRESETS
+    from torchsub.envs.tasks.waypoint import PRESETS
 
     preset = PRESETS.get(man.get("preset", ""), PRESETS["report_code"])
     rules = man.get("waypoint")
     if rules is None:  # a manifest from before the block: the env's defaults for its model and mode
-        import envs
-        from envs.tasks.base import resolve_max_tilt
+        from torchsub import envs
+        from torchsub.envs.tasks.base import resolve_max_tilt
 
         tilt = resolve_max_tilt(envs.make_model(man["model"], **man.get("model_options", {})), None)
         rules = {"max_steps": preset.max_steps, "success_distance": float(man["success_distance_m"]),
@@ -942,7 +942,7 @@ def _true_episode(trace, truth_rows: torch.Tensor, goal_ned, goal_i: int, rules:
     judges arrival on its estimate, so a leg can end (reached on the estimate) before the truth got there:
     that counts as a failure here.
     """
-    from envs.gnc import ssa
+    from torchsub.envs.gnc import ssa
 
     mine = [i for i, r in enumerate(trace) if r[1] == goal_i]
     if not mine:
@@ -969,7 +969,7 @@ def _true_episode(trace, truth_rows: torch.Tensor, goal_ned, goal_i: int, rules:
 
 def plot_nav_validation(result: dict, path: Path) -> Path:
     """The filter's estimate against the bridge's truth: top view, the horizontal error with its σ, depth."""
-    from policies.plots import save_figure  # first: it selects the Agg backend
+    from torchsub.policies.plots import save_figure  # first: it selects the Agg backend
 
     import matplotlib.pyplot as plt
 
@@ -1014,7 +1014,7 @@ def plot_nav_validation(result: dict, path: Path) -> Path:
 
 def _pipe_env(man, track: str, **options):
     """A one-vehicle ``pipeline_rov`` env on ``track`` with the rules the manifest's policy trained with."""
-    import envs
+    from torchsub import envs
 
     spec = man["pipeline_rov"]
     rules = {k: spec[k] for k in ("altitude", "seabed_depth", "max_range", "max_steps", "min_speed", "max_lost",
@@ -1026,10 +1026,11 @@ def _pipe_env(man, track: str, **options):
 
 def _sim_pipeline(pol, man, track: str, perception: bool = False, seed: int = 0) -> tuple[dict, list]:
     """The exported pipeline policy flown in the sim along ``track`` from the sim's exact start (on the pipe, at
-    rest): its figures (:func:`policies.evaluate.pipeline_rov_metrics` and the episode's) and the path (north, east)."""
+    rest): its figures (:func:`torchsub.envs.tasks.pipeline_rov.pipeline_rov_metrics` and the episode's) and the path (north, east)."""
     from tensordict.nn import TensorDictModule
 
-    from policies.evaluate import episode_metrics, pipeline_rov_metrics
+    from torchsub.envs.tasks.pipeline_rov import pipeline_rov_metrics
+    from torchsub.policies.evaluate import episode_metrics
 
     env = _pipe_env(man, track, start_noise=0.0, perception=perception, seed=seed)
     actor = TensorDictModule(lambda obs: pol(obs).clamp(-1.0, 1.0), in_keys=["observation"], out_keys=["action"])
@@ -1047,9 +1048,9 @@ def sitl_pipe(policy: Path, track: str = "paper_validation", sitl_options: dict 
     """Fly a BlueROV2 pipeline policy along ``track`` on ArduSub SITL with the camera in the loop; the sim beside it.
 
     The bridge's vehicle starts on the pipeline's first segment, ``altitude`` above the seabed as in training
-    (``seabed_depth − altitude`` deep), heading along the pipe. A :class:`deploy.camera.CameraSimulator` renders
+    (``seabed_depth − altitude`` deep), heading along the pipe. A :class:`torchsub.deploy.camera.CameraSimulator` renders
     its view from the bridge's true pose at ``camera_hz`` of SITL's clock and sends the frames over UDP; the
-    runner (:mod:`deploy.pipefollow`) detects the pipe in each, builds the observation, runs the exported policy
+    runner (:mod:`torchsub.deploy.pipefollow`) detects the pipe in each, builds the observation, runs the exported policy
     and sends the sticks, in the policy's flight mode, on the autopilot's velocities and yaw rate. The flight ends
     when the truth reaches the pipeline's end (the env's completion) or at the env's step limit.
 
@@ -1061,7 +1062,7 @@ def sitl_pipe(policy: Path, track: str = "paper_validation", sitl_options: dict 
     from .camera import CameraSimulator
     from .runner import Runner, RunnerConfig
     from .sitl import ArduSubSitl
-    from envs.tasks.pipeline import TRACKS
+    from torchsub.envs.tasks.pipeline import TRACKS
 
     pol, man = _load_6dof_policy(policy, "pipeline_rov", "sitl-pipe")
     if track not in TRACKS:
@@ -1167,9 +1168,9 @@ def _pipe_strip(kept, track_ned, spec, columns: int = 4, rows: int = 2, scale: f
     import cv2
     import numpy as np
 
-    from envs.tasks.pipeline_rov import camera_from_spec
-    from perception.pipeline import detect, draw_detection
-    from perception.render import visible_endpoints
+    from torchsub.envs.tasks.pipeline_rov import camera_from_spec
+    from torchsub.perception.pipeline import detect, draw_detection
+    from torchsub.perception.render import visible_endpoints
 
     if not kept:
         return None
@@ -1190,7 +1191,7 @@ def _pipe_strip(kept, track_ned, spec, columns: int = 4, rows: int = 2, scale: f
 
 def plot_pipe_validation(result: dict, path: Path) -> Path:
     """The pipeline, the SITL flight (the bridge's truth) and the sim's flights (geometry, perception): top view."""
-    from policies.plots import save_figure  # first: it selects the Agg backend
+    from torchsub.policies.plots import save_figure  # first: it selects the Agg backend
 
     import matplotlib.pyplot as plt
 

@@ -2,12 +2,12 @@
 
 ``envs.make(task, model=..., batch_size=[B], device=..., **overrides)`` builds a
 TorchRL env; ``envs.list_tasks()`` / ``envs.list_models()`` list the registry.
-Importing :mod:`envs` registers the Gymnasium ids of :mod:`envs.gym`, so
+Importing :mod:`torchsub.envs` registers the Gymnasium ids of :mod:`torchsub.envs.gym`, so
 ``import envs`` then ``gym.make("torchsub/Waypoint-BlueROV2-4DOF-v0")`` works,
-and so does ``gym.make("envs:torchsub/Waypoint-BlueROV2-4DOF-v0")`` with no
+and so does ``gym.make("torchsub.envs:torchsub/Waypoint-BlueROV2-4DOF-v0")`` with no
 import of ours (Gymnasium imports the module named before the colon).
 ``gym.make_vec(id, num_envs=N)`` builds a native Gymnasium vector env over one
-batched torch env, and :mod:`envs.sb3` an SB3 ``VecEnv`` (optional extra).
+batched torch env, and :mod:`torchsub.envs.sb3` an SB3 ``VecEnv`` (optional extra).
 Gymnasium 1.x has no entry-point plugin loading (the ``gymnasium.envs``
 group of Gymnasium 0.2x was removed in 1.0), so nothing registers the ids
 before one of these imports.

@@ -39,7 +39,7 @@ def norm(v: torch.Tensor) -> torch.Tensor:
     """Euclidean norm over the last dimension, ``[..., k] -> [...]``, summed component by component.
 
     The same value as ``v.norm(dim=-1)``; on the batch-innermost layout of the
-    task envs (:mod:`envs.tasks.base`) a reduction over a short last
+    task envs (:mod:`torchsub.envs.tasks.base`) a reduction over a short last
     dimension runs ~100x slower on CPU than these ``k`` contiguous products.
     """
     return sum(c * c for c in v.unbind(-1)).sqrt()

@@ -7,9 +7,9 @@
 >>> vec = gym.make_vec("torchsub/Waypoint-BlueROV2-4DOF-v0", num_envs=4096)  # one batched torch env
 >>> obs, info = vec.reset(seed=0)                                             # obs: (4096, 8) float32
 
-(``gym.make("envs:torchsub/Waypoint-BlueROV2-4DOF-v0")`` imports the package
+(``gym.make("torchsub.envs:torchsub/Waypoint-BlueROV2-4DOF-v0")`` imports the package
 itself.) Keyword arguments of ``gym.make``/``gym.make_vec`` go to
-:func:`envs.make` (``preset=``, ``reward=``, ``frame=``, ``compile=``, ...).
+:func:`torchsub.envs.make` (``preset=``, ``reward=``, ``frame=``, ``compile=``, ...).
 
 Registered ids (v0 = first release; a behaviour change gets a new version):
 
@@ -22,9 +22,9 @@ Registered ids (v0 = first release; a behaviour change gets a new version):
 ============================================  ======================================
 
 Single env (:class:`TorchsubGymEnv`): a TorchRL env of batch size 1 stepped
-through its plain-tensor path (:meth:`envs.tasks.base.TaskEnv.step_entries`,
+through its plain-tensor path (:meth:`torchsub.envs.tasks.base.TaskEnv.step_entries`,
 no TensorDict per step). ``compile=True`` compiles that step
-(:meth:`envs.tasks.base.TaskEnv.compile`; on the first step ~5 s for the
+(:meth:`torchsub.envs.tasks.base.TaskEnv.compile`; on the first step ~5 s for the
 4-DOF model, ~25–35 s for the 6-DOF one) and is the fastest way to
 step one vehicle.
 
@@ -44,7 +44,7 @@ env of ``N`` vehicles, not ``N`` copies. Its auto-reset follows Gymnasium
   (an object array, ``None`` where no episode ended) and that step's info in
   ``info["final_info"]``, with masks ``info["_final_obs"]`` and
   ``info["_final_info"]``. This is TorchRL's ``step_and_maybe_reset`` and
-  SB3's ``VecEnv`` convention (:mod:`envs.sb3`), and the cheapest.
+  SB3's ``VecEnv`` convention (:mod:`torchsub.envs.sb3`), and the cheapest.
 * ``"disabled"``: no auto-reset; ``reset(options={"reset_mask": mask})``
   resets the elements where ``mask`` holds (refused in the other modes).
 
@@ -58,18 +58,18 @@ A ``seed=`` given to ``gym.make``/``gym.make_vec`` seeds the episodes; the
 first ``reset()`` without a seed then keeps it.
 
 Seeds: one integer seeds the whole batch (the torch env's two generators,
-:mod:`envs.tasks.base`); a list of per-element seeds is refused, because
+:mod:`torchsub.envs.tasks.base`); a list of per-element seeds is refused, because
 the elements share those generators.
 
 Both envs: observation and action spaces are ``Box`` float32 with the
-layouts of the task env (:mod:`envs.tasks`). ``info`` carries ``success``,
+layouts of the task env (:mod:`torchsub.envs.tasks`). ``info`` carries ``success``,
 ``success_position`` and the task's figures: ``distance`` (m, waypoint),
 ``cross_track`` and ``heading_error`` (tracking), ``twist``, ``tilt``,
 ``heading``, ``drift`` and ``attitude_error`` (hydrobatics); in the vector
 env one array per figure over the batch, each with Gymnasium's ``_name``
 mask. A wrongly shaped action raises ``ValueError``; NaN action components
 are neutralised and out-of-range ones saturated, as in every torch env
-(:func:`envs.vehicles.base.sanitize_action`).
+(:func:`torchsub.envs.vehicles.base.sanitize_action`).
 """
 
 from __future__ import annotations
@@ -211,10 +211,10 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
 
     Args:
         num_envs: vehicles stepped together (an integer >= 1).
-        task: a task of :func:`envs.make`.
+        task: a task of :func:`torchsub.envs.make`.
         autoreset_mode: ``"next_step"`` (default), ``"same_step"``, ``"disabled"`` or an
             :class:`gymnasium.vector.AutoresetMode`.
-        **make_kwargs: the rest of :func:`envs.make`'s options (``model=``, ``preset=``,
+        **make_kwargs: the rest of :func:`torchsub.envs.make`'s options (``model=``, ``preset=``,
             ``device=`` (default CPU), ``compile=``, ...).
 
     Steps return numpy arrays: observations ``(num_envs, obs_dim)`` float32,

@@ -25,7 +25,8 @@ from .vehicles.base import VehicleModel
 from .vehicles.bluerov2_4dof import BlueROV2_4DOF
 from .vehicles.bluerov2_6dof import BlueROV2_6DOF
 
-__all__ = ["make", "make_model", "MODELS", "TASKS", "list_models", "list_tasks", "register_task"]
+__all__ = ["make", "make_model", "MODELS", "TASKS", "SPECS", "TaskSpec", "task_spec", "list_models", "list_tasks",
+           "register_task"]
 
 #: vehicle model name -> class (a frozen dataclass of its options)
 MODELS: dict[str, type[VehicleModel]] = {
@@ -34,22 +35,67 @@ MODELS: dict[str, type[VehicleModel]] = {
 }
 #: task name -> env class taking ``(model, batch_size, device, **options)``; filled by :func:`register_task`
 TASKS: dict[str, Callable[..., object]] = {}
+#: task name -> its :class:`TaskSpec`; filled by :func:`register_task` (the one list of tasks: everything reads it)
+SPECS: dict[str, "TaskSpec"] = {}
 #: tasks tied to one vehicle of their own (not a :data:`MODELS` entry); options go to the task
 OWN_MODEL_TASKS: dict[str, str] = {}
 
 
-def register_task(name: str, own_model: str | None = None):
-    """Class decorator: register a task env under ``name`` (``own_model``: the vehicle it builds itself)."""
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """What the tools know about a task, declared once, beside its env, in its own module of :mod:`torchsub.envs.tasks`.
+
+    ``cfg`` below is any object with the task's option names as attributes (the training config,
+    :class:`torchsub.policies.configs.EnvConfig`, is one); this layer reads it without importing it.
+    """
+
+    name: str
+    env_class: type
+    #: config options only this task (and others listing them) accepts; set for another task, they are an error
+    options: tuple[str, ...] = ()
+    #: ``cfg -> {env keyword: value}``: the env's task options from a validated config
+    env_options: Callable[[object], dict] = lambda cfg: {}
+    #: names of the classic controllers that can drive it (:mod:`torchsub.policies.baselines`)
+    baselines: tuple[str, ...] = ()
+    #: ``(rollout [B, T], base env) -> dict`` of figures beyond the generic episode metrics
+    metrics: Callable[[object, object], dict] | None = None
+    #: evaluation overrides (config options) ``torchsub eval`` may change for this task
+    eval_options: tuple[str, ...] = ()
+    #: None when its policies export to the MAVLink runner, else the one-line reason they do not
+    export_refusal: str | None = None
+    #: the vehicle model it flies when it has its own (not a :data:`MODELS` entry)
+    own_model: str | None = None
+    #: training defaults per vehicle model: ``{model: {"frames": {algo: n}, algo: {field: value}}}``;
+    #: a ``(model, preset)`` key lays its own entries over the model's for that preset (:meth:`defaults_for`)
+    train_defaults: dict = dataclasses.field(default_factory=dict)
+
+    def defaults_for(self, model: str, preset: str | None = None) -> dict:
+        """The training defaults of ``model``, with its ``(model, preset)`` entry laid over them."""
+        base = self.train_defaults.get(model, {})
+        over = self.train_defaults.get((model, preset), {})
+        return {k: {**base.get(k, {}), **over.get(k, {})} for k in (*base, *(k for k in over if k not in base))}
+
+
+def register_task(name: str, **spec):
+    """Class decorator: register a task env under ``name``, with its :class:`TaskSpec` fields as keywords."""
 
     def decorate(cls):
         if name in TASKS and TASKS[name] is not cls:
             raise ValueError(f"task {name!r} is registered twice ({TASKS[name].__name__}, {cls.__name__})")
         TASKS[name] = cls
-        if own_model is not None:
-            OWN_MODEL_TASKS[name] = own_model
+        SPECS[name] = TaskSpec(name=name, env_class=cls, **spec)
+        if SPECS[name].own_model is not None:
+            OWN_MODEL_TASKS[name] = SPECS[name].own_model
         return cls
 
     return decorate
+
+
+def task_spec(name: str) -> TaskSpec:
+    """The :class:`TaskSpec` of task ``name``, with a one-line error naming the known tasks for an unknown one."""
+    if name not in SPECS:
+        raise ValueError(f"unknown task {name!r}; known: {list_tasks()}")
+    return SPECS[name]
 
 
 def _discover_tasks() -> None:

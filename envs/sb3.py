@@ -4,7 +4,7 @@ An SB3 user's script changes in one line, the import of ``make_vec_env``::
 
     from stable_baselines3 import PPO
     # from stable_baselines3.common.env_util import make_vec_env   # before: N copies of one env
-    from envs.sb3 import make_vec_env                                # after: N vehicles in one torch batch
+    from torchsub.envs.sb3 import make_vec_env                                # after: N vehicles in one torch batch
 
     env = make_vec_env("torchsub/Waypoint-BlueROV2-4DOF-v0", n_envs=16, seed=0)
     model = PPO("MlpPolicy", env).learn(1_000_000)
@@ -23,7 +23,7 @@ Semantics (SB3's ``VecEnv`` contract, https://stable-baselines3.readthedocs.io/e
   marks a time limit, for SB3's bootstrapping;
 * a finished element's info also carries the task's figures of its last step
   (``success``, ``is_success`` (SB3's name, logged as ``rollout/success_rate``),
-  ``distance``, ...; :mod:`envs.gym`); the others' infos are empty dicts
+  ``distance``, ...; :mod:`torchsub.envs.gym`); the others' infos are empty dicts
   (building the figures for every element every step would cost more than
   the step);
 * ``seed(s)`` then ``reset()`` seeds the whole batch with ``s`` (the
@@ -31,7 +31,7 @@ Semantics (SB3's ``VecEnv`` contract, https://stable-baselines3.readthedocs.io/e
   therefore not used); reset options (``set_options``) are refused, and
   ``reset_infos`` are empty dicts;
 * the sub-envs are not separate objects: ``get_attr``/``set_attr`` reach the
-  one :class:`~envs.gym.TorchsubVectorEnv` (same value for every index),
+  one :class:`~torchsub.envs.gym.TorchsubVectorEnv` (same value for every index),
   ``env_method`` calls its batched TorchRL env's method once (for all
   elements), ``env_is_wrapped`` is False.
 """
@@ -57,9 +57,9 @@ class TorchsubVecEnv(VecEnv):
     """``num_envs`` vehicles of one registered id (or task) as an SB3 ``VecEnv`` (module docstring).
 
     Args:
-        env_id: a Gymnasium id of :mod:`envs.gym` (``"torchsub/..."``) or a task name of :func:`envs.make`.
+        env_id: a Gymnasium id of :mod:`torchsub.envs.gym` (``"torchsub/..."``) or a task name of :func:`torchsub.envs.make`.
         num_envs: vehicles stepped together.
-        **make_kwargs: options of :func:`envs.make` (``preset=``, ``compile=``, ...), over the id's own.
+        **make_kwargs: options of :func:`torchsub.envs.make` (``preset=``, ``compile=``, ...), over the id's own.
     """
 
     def __init__(self, env_id: str = "torchsub/Waypoint-BlueROV2-4DOF-v0", num_envs: int = 1, **make_kwargs):
@@ -146,7 +146,7 @@ def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None, start_in
                  wrapper_kwargs: dict | None = None) -> VecMonitor:
     """SB3's ``make_vec_env`` for the torchsub ids: one batched env of ``n_envs`` vehicles, in ``VecMonitor``.
 
-    The same parameters, in SB3's order. ``env_kwargs`` go to :func:`envs.make`; the batch is seeded
+    The same parameters, in SB3's order. ``env_kwargs`` go to :func:`torchsub.envs.make`; the batch is seeded
     with ``seed + start_index`` (its elements share the env's generators). ``monitor_dir`` and
     ``monitor_kwargs``' ``info_keywords`` go to ``VecMonitor`` (which always allows early resets, so
     ``allow_early_resets`` has nothing to change). The per-copy and process arguments

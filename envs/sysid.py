@@ -51,7 +51,7 @@ residuals ``r`` and their scales ``σ``:
     on SITL's dives (short fits, each at the accelerometer lead its loss
     prefers): per-step residuals put the surge added mass 23 % off, 0.5 s
     blocks 9 %. The remaining delay is a lead the caller finds from the data
-    (:meth:`deploy.ardulog.DiveLog.accel`).
+    (:meth:`torchsub.deploy.ardulog.DiveLog.accel`).
   - Why σ 0.05 m/s²: g·0.3°, the attitude estimate's error, which enters the
     gravity term; the fit's own residual RMS per 0.1 s step is 0.05-0.08.
   - Not modelled: the accelerometer's bias (ArduSub SITL has none,

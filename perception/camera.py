@@ -15,7 +15,7 @@ Frames:
 With the defaults (tilt 70°, at 2 m altitude) the footprint on a flat
 seabed runs from 0.48 m behind the camera to 2.71 m ahead, ±1.88 m wide
 across the image's middle row (0.73 m ahead) — close to the pipeline task's
-camera rectangle (0–3 m ahead, ±1 m, :data:`envs.tasks.pipeline.CAMERA`).
+camera rectangle (0–3 m ahead, ±1 m, :data:`torchsub.envs.tasks.pipeline.CAMERA`).
 A steeper tilt keeps the far edge of the view near enough for its colour to
 survive the water (60° reached 4 m ahead, where the detector lost the far
 end of the pipe in clear water).

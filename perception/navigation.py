@@ -1,13 +1,13 @@
 """A batch of navigation filters that an env can observe instead of the true state.
 
-:class:`FilteredNavigation` keeps one :class:`~perception.estimation.NavigationEKF`
+:class:`FilteredNavigation` keeps one :class:`~torchsub.perception.estimation.NavigationEKF`
 per batch element. Every control period it simulates that element's
-sensors from the true motion (:class:`~perception.estimation.SensorSpec`:
+sensors from the true motion (:class:`~torchsub.perception.estimation.SensorSpec`:
 IMU at its rate with the period's mean specific force and yaw rate, depth,
 heading, USBL fixes once a second with latency, dropouts and outliers) and
 runs the filter, then hands back the estimated navigation solution. Roll,
 pitch and the body rates come from the (trusted) AHRS, with gyro noise on
-the rates. Used by :class:`envs.tasks.waypoint.WaypointEnv` with
+the rates. Used by :class:`torchsub.envs.tasks.waypoint.WaypointEnv` with
 ``estimate=True``; numpy on the CPU, so meant for evaluation and small
 batches (about 0.3 ms per element and decision).
 """

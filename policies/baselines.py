@@ -14,10 +14,10 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from envs.gnc import ssa
-from envs.vehicles.base import VehicleModel
+from torchsub.envs.gnc import ssa
+from torchsub.envs.vehicles.base import VehicleModel
 
-__all__ = ["ReportPID", "LOSTracker", "AttitudePD", "PipelineSupervisor", "make_baseline", "BASELINES", "BASELINE_TASKS"]
+__all__ = ["ReportPID", "LOSTracker", "AttitudePD", "PipelineSupervisor", "make_baseline", "BASELINES", "baseline_tasks"]
 
 
 class ReportPIDCore(nn.Module):
@@ -70,7 +70,7 @@ def ReportPID(model: VehicleModel, **gains) -> TensorDictModule:
 class LOSTrackerCore(nn.Module):
     """Line-of-sight guidance with proportional surge, sway, heave and yaw loops (our tracking baseline).
 
-    Reads the tracking env's observation (:class:`envs.tasks.tracking.TrackingEnv`):
+    Reads the tracking env's observation (:class:`torchsub.envs.tasks.tracking.TrackingEnv`):
     the look-ahead point ``point`` (index into its look-ahead list; default 2,
     1 m ahead) in the heading frame, ``(x, y, z)``. Heading command towards
     it, ``yaw = K_ψ atan2(y, x)`` (line-of-sight), surge ``K_u x`` limited
@@ -108,7 +108,7 @@ def LOSTracker(model: VehicleModel, **gains) -> TensorDictModule:
 class AttitudePDCore(nn.Module):
     """Quaternion-error PD attitude control plus body-frame PD position hold (our hydrobatics baseline).
 
-    Reads the hydrobatics env's observation (:class:`envs.tasks.hydrobatics.HydrobaticsEnv`,
+    Reads the hydrobatics env's observation (:class:`torchsub.envs.tasks.hydrobatics.HydrobaticsEnv`,
     all body frame): the attitude error one decision ahead ``e₁`` (3:6), the
     reference rate ``ω_ref`` (9:12), the hold point ``Δp`` (12:15), and the
     motion features ``v`` (15:18), ``ω`` (18:21). Pilot axes of the Heavy
@@ -152,7 +152,7 @@ def AttitudePD(model: VehicleModel, **gains) -> TensorDictModule:
 class PipelineSupervisorCore(nn.Module):
     """The paper's heuristic supervisor (docs/spec.md §A4) on the BlueROV2's sticks (our pipeline baseline).
 
-    Reads the BlueROV2 pipeline env's observation (:class:`envs.tasks.pipeline_rov.PipelineROVEnv`:
+    Reads the BlueROV2 pipeline env's observation (:class:`torchsub.envs.tasks.pipeline_rov.PipelineROVEnv`:
     ``x1, y1, x2, y2, seen, u, v, r, dz``). As the paper's supervisor it heads for the visible endpoint
     furthest from the vehicle: ``α = atan2(lateral, forward)`` of that end, yaw stick ``K_ψ α``;
     forward stick ``u_max cos α`` (no surge while it points more than 90° off), lateral stick
@@ -193,16 +193,19 @@ BASELINES = {"report_pid": ReportPID, "los": LOSTracker, "attitude_pd": Attitude
 
 #: baseline name -> the tasks whose tensordicts it reads (the PID: ``state`` and ``goal``; LOS and the
 #: attitude PD: their task's observation layout)
-BASELINE_TASKS = {"report_pid": ("waypoint", "tracking"), "los": ("tracking",), "attitude_pd": ("hydrobatics",),
-                  "supervisor": ("pipeline_rov",)}
+def baseline_tasks(name: str) -> list[str]:
+    """The tasks baseline ``name`` drives: those whose spec lists it (:data:`torchsub.envs.registry.SPECS`)."""
+    from torchsub.envs.registry import SPECS
+
+    return [task for task, spec in SPECS.items() if name in spec.baselines]
 
 
 def make_baseline(name: str, model: VehicleModel, task: str | None = None) -> TensorDictModule:
     """Baseline ``name`` for ``model``; with ``task``, refuse a task whose tensordicts it cannot read."""
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; known: {sorted(BASELINES)}")
-    if task is not None and task not in BASELINE_TASKS[name]:
-        raise ValueError(f"baseline {name!r} drives the {' and '.join(BASELINE_TASKS[name])} task(s), not {task!r}")
+    if task is not None and task not in baseline_tasks(name):
+        raise ValueError(f"baseline {name!r} drives the {' and '.join(baseline_tasks(name))} task(s), not {task!r}")
     return BASELINES[name](model)
 
 
@@ -211,7 +214,7 @@ def make_controller(name: str, env):
     import torch
     from torchrl.envs.utils import RandomPolicy
 
-    import envs
+    from torchsub import envs
 
     if name == "random":
         return RandomPolicy(env.action_spec)

@@ -16,7 +16,11 @@ from typing import Annotated, Literal, Optional
 
 import tyro
 
-from envs.checks import check_range
+from torchsub.envs.checks import check_range
+from torchsub.envs.registry import list_tasks
+
+#: a task name, from the one list of tasks (:data:`torchsub.envs.registry.SPECS`); tyro offers these choices
+TaskName = Literal[tuple(list_tasks())]  # type: ignore[valid-type]
 
 __all__ = [
     "EnvConfig", "NetConfig", "OnPolicyConfig", "PPOConfig", "A2CConfig", "OffPolicyConfig", "SACConfig", "TD3Config", "DDPGConfig",
@@ -31,7 +35,7 @@ DEFAULT_FRAMES = {"ppo": 1_000_000, "a2c": 5_000_000, "sac": 1_000_000, "td3": 1
 DEFAULT_NUM_ENVS = {"ppo": 1024, "a2c": 1024, "sac": 256, "td3": 256, "ddpg": 256}
 #: frames between checkpoints by default (TrainConfig.checkpoint_every)
 CHECKPOINT_FRAMES = 163_840
-#: the on-policy settings a task's entry (policies.tasks) does not set
+#: the on-policy settings a task's spec (its module's register_task) does not set
 ALGO_FALLBACKS = {"ppo": {"gamma": 0.99, "steps_per_env": 32, "epochs": 4}, "a2c": {"gamma": 0.99, "steps_per_env": 8}}
 
 
@@ -42,7 +46,7 @@ _check = check_range  # the one option validator (envs.checks)
 class EnvConfig:
     """Task and vehicle."""
 
-    task: Literal["waypoint", "pipeline", "pipeline_rov", "tracking", "hydrobatics"] = "waypoint"
+    task: TaskName = "waypoint"
     """task name (envs.list_tasks())"""
     model: Literal["bluerov2_4dof", "bluerov2_6dof", "auv_3dof"] = "bluerov2_4dof"
     """vehicle model (envs.list_models()); the pipeline task flies the paper's auv_3dof"""
@@ -96,7 +100,7 @@ class EnvConfig:
             return {}
         params = {}
         if self.parameters is not None:  # a file is recorded absolute, so a run (and its export) finds it from anywhere
-            from envs.vehicles.parameter_file import is_parameter_file, load_parameter_file
+            from torchsub.envs.vehicles.parameter_file import is_parameter_file, load_parameter_file
 
             value = self.parameters
             if is_parameter_file(value):
@@ -120,7 +124,7 @@ class EnvConfig:
         """The TorchRL env (no transforms) with ``batch_size`` vehicles."""
         import torch
 
-        import envs
+        from torchsub import envs
 
         _check("batch size", batch_size, 1, 10_000_000, integer=True)
         try:
@@ -129,13 +133,13 @@ class EnvConfig:
             raise ValueError(f"--device {self.device!r} is not a torch device") from None
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"--device {self.device!r}: CUDA is not available on this machine")
-        from .tasks import TASKS, task_entry
+        from torchsub.envs.registry import SPECS, task_spec
 
-        entry = task_entry(self.task)
+        entry = task_spec(self.task)
         defaults = {f.name: f.default for f in dataclasses.fields(self)}
-        for name in sorted({o for e in TASKS.values() for o in e.options}):  # another task's option would be lost
+        for name in sorted({o for e in SPECS.values() for o in e.options}):  # another task's option would be lost
             if getattr(self, name) != defaults[name] and name not in entry.options:
-                tasks = [t for t, e in TASKS.items() if name in e.options]
+                tasks = [t for t, e in SPECS.items() if name in e.options]
                 names = tasks[0] if len(tasks) == 1 else ", ".join(tasks[:-1]) + " and " + tasks[-1]
                 raise ValueError(f"--{name.replace('_', '-')} applies to the {names} task{'s' * (len(tasks) > 1)} only")
         for name in ("track", "shapes", "manoeuvres"):
@@ -177,7 +181,7 @@ class OnPolicyConfig:
 
     lr: float = 3e-3
     gamma: Optional[float] = None
-    """discount; default the task's (policies.tasks: 0.98 on the 4-DOF waypoint task), else 0.99"""
+    """discount; default the task's (its register_task: 0.98 on the 4-DOF waypoint task), else 0.99"""
     lmbda: float = 0.95
     """GAE lambda"""
     entropy_coeff: float = 1e-3
@@ -193,7 +197,7 @@ class OnPolicyConfig:
 class PPOConfig(OnPolicyConfig):
     """PPO (TorchRL ClipPPOLoss + GAE).
 
-    ``None`` fields take the task's defaults (:data:`policies.tasks.TASKS`,
+    ``None`` fields take the task's defaults (:data:`torchsub.envs.registry.SPECS`,
     ``train_defaults``), else :data:`ALGO_FALLBACKS`.
     """
 
@@ -325,9 +329,9 @@ class TrainConfig:
         """Check every value; return the config with defaults resolved (frames)."""
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; known: {list(ALGOS)}")
-        from .tasks import task_entry
+        from torchsub.envs.registry import task_spec
 
-        task_defaults = task_entry(self.env.task).defaults_for(self.env)
+        task_defaults = task_spec(self.env.task).defaults_for(self.env.model, self.env.preset)
         if self.num_envs is None:
             return dataclasses.replace(self, num_envs=DEFAULT_NUM_ENVS[self.algo]).validate()
         if self.frames is None:

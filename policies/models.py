@@ -1,7 +1,7 @@
 """Actor and critic networks as TorchRL modules.
 
 Networks are plain ``nn.Sequential`` stacks (not torchrl's ``MLP``) so that
-:mod:`deploy.export` can script them with TorchScript.
+:mod:`torchsub.deploy.export` can script them with TorchScript.
 
 * :func:`make_stochastic_actor`: ``ProbabilisticActor`` with a ``TanhNormal``
   head (PPO, A2C, SAC); deterministic mode is the tanh of the mean.

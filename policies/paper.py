@@ -1,17 +1,17 @@
 """The paper's learners (docs/spec.md §A3–A4) as batched update modules on TensorDicts, and its experiments.
 
 Every learner is one row of a batch: ``L`` learners (5 repeats × several
-variants) fly ``L`` vehicles of one :class:`~envs.tasks.pipeline.PipelineEnv`
+variants) fly ``L`` vehicles of one :class:`~torchsub.envs.tasks.pipeline.PipelineEnv`
 together, each with its own weights, so the paper's whole experiment is one
 batched loop. Networks are linear in normalised RBF features
-(:class:`policies.rbf.NormalisedRBF`, the paper's grid of 1764 centres), so
+(:class:`torchsub.policies.rbf.NormalisedRBF`, the paper's grid of 1764 centres), so
 every update is the paper's rule on the weights ``[L, n]``:
 
 * :class:`CACLA` (van Hasselt & Wiering): critic ``θ += α_V δ ψ(s)``, actor
   ``φ += α_A [k·max(sgn δ, 0)(a_RL − A(s)) + (1 − k)(a_sup − A(s))] ψ(s)``
   (eq. 12; with ``k ≡ 1`` it is plain CACLA, eq. 7). Exploration: a
   skew-normal around ``A(s)`` with scale σ and shape ``γ(s)``
-  (:class:`policies.skewnormal.SkewNormal`; γ ≡ 0 is the Gaussian), whose
+  (:class:`torchsub.policies.skewnormal.SkewNormal`; γ ≡ 0 is the Gaussian), whose
   network is updated so that ``γ(s)`` moves by ``sgn(δ) sgn(a_RL − A(s)) Δγ``
   (weights ``+= step·ψ(s)/‖ψ(s)‖²``), clipped to ``|γ| ≤ γ_max = 1``
   (weights clipped; features sum to 1). Supervised learners execute
@@ -49,7 +49,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from envs.tasks.pipeline import SEARCHES
+from torchsub.envs.tasks.pipeline import SEARCHES
 
 from .rbf import PAPER_STATE_CENTRES, NormalisedRBF, default_widths, paper_action_centres_rad
 from .skewnormal import SkewNormal
@@ -94,7 +94,7 @@ class Reading:
     lost pipe enters learning: ``bootstrap`` (h, then bootstrap from the lost state; the critic also learns on
     search decisions), ``terminal`` (reward h, no bootstrap; search decisions not learnt from) or
     ``ignore`` (not learnt from; h only in the return); ``k_cap`` the cap of k(s); ``widths`` the RBF widths
-    (:data:`WIDTHS`). Environment (:class:`~envs.tasks.pipeline.PipelineEnv`): ``radius`` the waypoint circle
+    (:data:`WIDTHS`). Environment (:class:`~torchsub.envs.tasks.pipeline.PipelineEnv`): ``radius`` the waypoint circle
     (m), ``camera`` the camera rectangle's half-width (m), ``search`` the safety behaviour.
     """
 

@@ -2,13 +2,13 @@
 
 The paper (docs/spec.md §A) leaves many choices open (§A2): the unit of σ, action clipping, the ``a`` of
 eq. 12, how lost-pipe steps are learnt, the cap of k, the waypoint radius, the camera footprint, the search
-behaviour and the RBF widths (:class:`~policies.paper.Reading`). :func:`run_ablation` runs the whole
-5-repeat experiment (:func:`~policies.paper_experiment.run_readings`: all seven learners, the right-turn
+behaviour and the RBF widths (:class:`~torchsub.policies.paper.Reading`). :func:`run_ablation` runs the whole
+5-repeat experiment (:func:`~torchsub.policies.paper_experiment.run_readings`: all seven learners, the right-turn
 continuation and the validation runs) under many readings **in one batch of vehicles** (each row of the
 batch learns and flies under its own reading), and tabulates which of the paper's results hold under each
-(:func:`~policies.paper_experiment.assess`): Fig. 5, Fig. 6, Fig. 7 and Table 1's ordering.
+(:func:`~torchsub.policies.paper_experiment.assess`): Fig. 5, Fig. 6, Fig. 7 and Table 1's ordering.
 
-Readings are one factor at a time from a base reading (default :data:`~policies.paper.DEFAULT_READING`),
+Readings are one factor at a time from a base reading (default :data:`~torchsub.policies.paper.DEFAULT_READING`),
 or with ``grid=True`` every combination of the values given. Writes ``DIR/ablation.json`` (every curve and
 validation run), ``DIR/ablation.md`` (the table) and ``DIR/ablation.png`` (Table 1 per reading, whole track and first 20 decisions).
 """

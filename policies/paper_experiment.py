@@ -11,7 +11,7 @@
    training continues from the left-turn policy), their weights and k(s)
    kept, the σ schedule restarting at 1 (a new 500-episode trial).
 3. **Validation** on the two unseen tracks of
-   :data:`~envs.tasks.pipeline.VALIDATION_TRACKS` (``paper_validation``: 90°
+   :data:`~torchsub.envs.tasks.pipeline.VALIDATION_TRACKS` (``paper_validation``: 90°
    turns of both signs, as the paper trained on; ``validation``: ours, with
    45° turns), from exactly on the pipe until the track's end or 200
    decisions: the greedy actor of each repeat (actor alone, and still
@@ -20,10 +20,10 @@
    trained on left and right tracks). ``table1.json`` holds the accumulated
    rewards, over the whole run and over its first 20 decisions.
 
-Every choice the text leaves open is a :class:`~policies.paper.Reading`;
+Every choice the text leaves open is a :class:`~torchsub.policies.paper.Reading`;
 each row of the batch learns and flies under its own, so
 :func:`run_readings` runs the experiment under many readings at once
-(``torchsub paper --ablate``, :mod:`policies.paper_ablation`), and
+(``torchsub paper --ablate``, :mod:`torchsub.policies.paper_ablation`), and
 :func:`assess` states which of the paper's results hold under each.
 
 Writes ``DIR/curves.json`` (per-episode returns and lost decisions of every
@@ -100,7 +100,7 @@ class Learners:
         return out
 
     def env_options(self) -> dict:
-        """Per-row :class:`~envs.tasks.pipeline.PipelineEnv` options of the readings."""
+        """Per-row :class:`~torchsub.envs.tasks.pipeline.PipelineEnv` options of the readings."""
         return env_options(self.readings)
 
     def take(self, rows: list[int]) -> "Learners":
@@ -121,7 +121,7 @@ class Learners:
 
 
 def env_options(readings) -> dict:
-    """Per-row :class:`~envs.tasks.pipeline.PipelineEnv` options (name -> list) of one reading per row."""
+    """Per-row :class:`~torchsub.envs.tasks.pipeline.PipelineEnv` options (name -> list) of one reading per row."""
     opts = [r.env_options() for r in readings]
     return {k: [o[k] for o in opts] for k in opts[0]}
 
@@ -149,7 +149,7 @@ def make_learners(variants: list[str], repeats: int, cfg: PaperConfig, readings=
 
 
 def lost_masks(bootstrap, ignore, alive, lost, next_lost, ended):
-    """``(terminal, active, actor_active)`` per row, each ``[L]`` bool, for :class:`~policies.paper.Reading` ``lost``.
+    """``(terminal, active, actor_active)`` per row, each ``[L]`` bool, for :class:`~torchsub.policies.paper.Reading` ``lost``.
 
     ``bootstrap``/``ignore``: the rows reading so (the others read ``terminal``); ``lost``: the decision was
     flown by the search; ``next_lost``: it ended with the pipe lost; ``ended``: at the track's end.
@@ -171,7 +171,7 @@ def run_learners(learners: Learners, episodes: int, track: str, seed: int, cfg: 
     with the pipe lost). ``schedule_episodes``: the length the σ schedule runs over (default ``episodes``);
     a shorter run with a longer schedule is the start of a full-length trial.
     """
-    from envs.tasks.pipeline import PipelineEnv
+    from torchsub.envs.tasks.pipeline import PipelineEnv
 
     L, Lc = len(learners.names), learners.n_cacla
     env = PipelineEnv([L], track=track, seed=seed, dtype=torch.float64, **learners.env_options())
@@ -234,11 +234,11 @@ def validate(policy, track: str = "validation", max_steps: int = 200, seed: int 
     """Run ``policy(td) -> angle [B] (rad)`` greedily from the exact start; accumulated reward and path.
 
     ``env``: a ready env to run instead (e.g. wrapped in the transforms a TorchRL policy needs);
-    by default a float64 :class:`~envs.tasks.pipeline.PipelineEnv` on ``track`` with ``env_options``
+    by default a float64 :class:`~torchsub.envs.tasks.pipeline.PipelineEnv` on ``track`` with ``env_options``
     (e.g. per-row readings, :meth:`Learners.env_options`). Besides the whole run's accumulated reward,
     ``accumulated_reward_20`` is that of its first 20 decisions (one training episode's length).
     """
-    from envs.tasks.pipeline import PipelineEnv
+    from torchsub.envs.tasks.pipeline import PipelineEnv
 
     if env is None:
         env = PipelineEnv([batch], track=track, max_steps=max_steps, start_noise=0.0, seed=seed, dtype=torch.float64,
@@ -293,10 +293,10 @@ def run_readings(readings, repeats: int = 5, episodes: int = 500, seed: int = 0,
     Returns ``{"readings": [...], "time_s": {...}}``: per reading its ``curves`` and ``lost`` (per variant,
     ``[repeats][episodes]`` returns and lost decisions; the right-turn continuation under
     ``sup_cacla_skew_22.5_mirror``), and ``validation``: per track of
-    :data:`~envs.tasks.pipeline.VALIDATION_TRACKS`, per controller, :func:`validate`'s result
+    :data:`~torchsub.envs.tasks.pipeline.VALIDATION_TRACKS`, per controller, :func:`validate`'s result
     (``left_only``: also the greedy tabula-rasa learners trained on left turns only).
     """
-    from envs.tasks.pipeline import VALIDATION_TRACKS
+    from torchsub.envs.tasks.pipeline import VALIDATION_TRACKS
 
     if repeats < 1 or episodes < 1:
         raise ValueError(f"--repeats and --episodes must be >= 1, got {repeats}, {episodes}")
@@ -458,7 +458,7 @@ def plot_validation(paths: dict[str, list], out: Path, track: str = "validation"
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.tasks.pipeline import TRACKS
+    from torchsub.envs.tasks.pipeline import TRACKS
 
     fig, ax = plt.subplots(figsize=(6.5, 6.5))
     t = TRACKS[track]
@@ -485,7 +485,7 @@ def _ppo_validation(out: Path, frames: int, seed: int, progress: bool) -> dict:
     from torchrl.envs import ObservationNorm, TransformedEnv
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from envs.tasks.pipeline import VALIDATION_TRACKS, PipelineEnv
+    from torchsub.envs.tasks.pipeline import VALIDATION_TRACKS, PipelineEnv
 
     from .configs import EnvConfig, TrainConfig
     from .train import load_run, train
@@ -511,7 +511,7 @@ def _ppo_validation(out: Path, frames: int, seed: int, progress: bool) -> dict:
 def run_paper(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, ppo_frames: int = 300_000,
               progress: bool = True, cfg: PaperConfig = PaperConfig(), reading: Reading = DEFAULT_READING) -> dict:
     """All of docs/spec.md §A5 (module docstring) under ``reading``; returns the summary (also ``out/summary.json``)."""
-    from envs.tasks.pipeline import TRACKS, VALIDATION_TRACKS
+    from torchsub.envs.tasks.pipeline import TRACKS, VALIDATION_TRACKS
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

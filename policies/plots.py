@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-from .evaluate import episode_outcomes  # noqa: E402
+from torchsub.envs.tasks.base import episode_outcomes  # noqa: E402
 
 __all__ = ["plot_waypoint_trajectories", "plot_learning_curve", "plot_tracking", "plot_hydrobatics", "save_figure"]
 

@@ -1,6 +1,7 @@
-"""Pictures of trained runs: each task's plot (one entry of :mod:`policies.tasks` each) and :func:`plot_run`.
+"""What a run directory written by ``torchsub train`` gives: its evaluation (:func:`evaluate_run`) and its
+pictures (each task's plot, :data:`PLOTS`, and :func:`plot_run`).
 
-Every function returns ``{name: path}`` of the PNG files it wrote.
+Every plot function returns ``{name: path}`` of the PNG files it wrote.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from .evaluate import run_episodes
 
-__all__ = ["plot_run", "plot_waypoint_run", "plot_tracking_run", "plot_hydrobatics_run", "plot_learning_curve_only"]
+__all__ = ["evaluate_run", "plot_run", "plot_waypoint_run", "plot_tracking_run", "plot_hydrobatics_run", "plot_learning_curve_only"]
 
 
 def _learning_curve(run: Path, title: str) -> dict:
@@ -78,7 +79,7 @@ def plot_tracking_run(run: Path, cfg, actor, loc, scale, seed: int, episodes: in
 
 def plot_hydrobatics_run(run: Path, cfg, actor, loc, scale, seed: int, episodes: int) -> dict:
     """One episode per manoeuvre for the policy and the attitude PD (pilot axes only) -> hydrobatics.png."""
-    from envs.gnc import quat_to_rotmat
+    from torchsub.envs.gnc import quat_to_rotmat
 
     from .plots import plot_hydrobatics
 
@@ -112,10 +113,30 @@ def plot_learning_curve_only(run: Path, cfg, actor, loc, scale, seed: int, episo
 
 def plot_run(run: Path, episodes: int = 12, seed: int = 12345) -> dict:
     """The registry's plot of a run directory written by ``torchsub train``."""
-    from .tasks import task_entry
     from .train import load_run
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     cfg, actor, loc, scale = load_run(run)
-    return task_entry(cfg.env.task).plot(Path(run), cfg, actor, loc, scale, seed, episodes)
+    return PLOTS.get(cfg.env.task, plot_learning_curve_only)(Path(run), cfg, actor, loc, scale, seed, episodes)
+
+
+#: task -> its runs' plot ``(run dir, cfg, actor, loc, scale, seed, episodes) -> {name: png path}``; a task
+#: without one gets its learning curve
+PLOTS = {"waypoint": plot_waypoint_run, "tracking": plot_tracking_run, "hydrobatics": plot_hydrobatics_run}
+
+
+def evaluate_run(run, *, episodes: int = 1000, seed: int = 12345, baselines=(), trajectory: str | None = None,
+                 **overrides) -> dict:
+    """:func:`evaluate_policy` of a run directory written by ``torchsub train`` (overrides: :func:`eval_setup`)."""
+    import dataclasses
+
+    from .evaluate import eval_setup, evaluate_policy
+    from .train import build_env, load_run
+
+    cfg, policy, loc, scale = load_run(run)
+    env_cfg, baselines = eval_setup(cfg.env, episodes=episodes, baselines=baselines, trajectory=trajectory, **overrides)
+    cfg = dataclasses.replace(cfg, env=env_cfg)
+    env = build_env(cfg, episodes, seed, loc, scale, train=False)
+    return evaluate_policy(env, cfg.env, policy, f"{cfg.algo} ({run})", episodes=episodes, seed=seed,
+                           baselines=baselines, trajectory=trajectory)

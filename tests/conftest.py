@@ -13,8 +13,8 @@ def ppo_run(tmp_path_factory):
 
     The learning test asserts on it and the deployment tests export and fly it.
     """
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     run = tmp_path_factory.mktemp("ppo") / "run"
     cfg = TrainConfig(algo="ppo", frames=400_000, num_envs=512, eval_episodes=500, seed=0, env=EnvConfig(preset="report_code"))

@@ -6,9 +6,9 @@ import math
 import pytest
 import torch
 
-import envs
-from envs.vehicles import autopilot as ap
-from envs.vehicles.thrusters import FRAMES, ROW_AXES, Frame, mix, mix_rows
+from torchsub import envs
+from torchsub.envs.vehicles import autopilot as ap
+from torchsub.envs.vehicles.thrusters import FRAMES, ROW_AXES, Frame, mix, mix_rows
 
 P = ap.ARDUSUB_DEFAULTS
 
@@ -139,8 +139,8 @@ def test_the_memory_travels_with_the_state_and_mode_entry_is_bumpless():
 
 
 def test_tasks_end_an_episode_past_the_attitude_limit_in_assisted_modes():
-    from envs.tasks.base import DEFAULT_MAX_TILT
-    from envs.gnc import euler_to_quat
+    from torchsub.envs.tasks.base import DEFAULT_MAX_TILT
+    from torchsub.envs.gnc import euler_to_quat
 
     for mode, limit in (("alt_hold", DEFAULT_MAX_TILT), ("manual", None)):
         env = envs.make("waypoint", model="bluerov2_6dof", frame="vectored_6dof", mode=mode, batch_size=[2], seed=0,
@@ -182,7 +182,7 @@ def test_hydrobatics_refuses_an_assisted_mode():
 
 
 def test_training_config_passes_the_mode_and_export_records_it():
-    from policies.configs import EnvConfig
+    from torchsub.policies.configs import EnvConfig
 
     cfg = EnvConfig(model="bluerov2_6dof", frame="vectored", mode="alt_hold")
     assert cfg.model_options() == {"frame": "vectored", "mode": "alt_hold"}
@@ -222,7 +222,7 @@ def test_observation_latency_randomisation_delays_what_the_policy_sees():
 def test_the_sitl_comparison_of_a_flight_with_itself_is_zero():
     """deploy.modes.compare on a 'SITL' flight that the layer itself flew (100 Hz truth rows): every relative RMS ~0,
     and each step compares the responses it drives."""
-    from deploy.modes import compare
+    from torchsub.deploy.modes import compare
 
     marks, rows, t = [], [], 0.0
     model = {m: _model("vectored_6dof", m, autopilot_hz=100.0, dt=0.01) for m in ("stabilize", "alt_hold")}
@@ -265,7 +265,7 @@ def test_gymnasium_ids_take_the_mode_and_pass_the_checker():
     import gymnasium as gym
     from gymnasium.utils.env_checker import check_env
 
-    import envs.gym  # noqa: F401  (registers the ids)
+    import torchsub.envs.gym  # noqa: F401  (registers the ids)
 
     env = gym.make("torchsub/Waypoint-BlueROV2Heavy-6DOF-v0", mode="alt_hold")
     assert env.action_space.shape == (4,) and env.observation_space.shape == (13,)

@@ -1,9 +1,9 @@
 import pytest
 import torch
 
-import envs
-from policies import ReportPID, make_baseline
-from policies.evaluate import evaluate
+from torchsub import envs
+from torchsub.policies import ReportPID, make_baseline
+from torchsub.policies.evaluate import evaluate
 
 
 def test_report_pid_commands_follow_the_body_frame_error():

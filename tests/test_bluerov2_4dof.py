@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from envs.vehicles.bluerov2_4dof import DISTURBANCE_COV, DISTURBANCE_MEAN, BlueROV2_4DOF
+from torchsub.envs.vehicles.bluerov2_4dof import DISTURBANCE_COV, DISTURBANCE_MEAN, BlueROV2_4DOF
 
 # docs/spec.md §B1, typed in again here (not imported) so that a wrong constant in the
 # model cannot also be wrong in the reference.

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from envs.gnc import m2c
-from envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS, GRAVITY, PARAMETER_SETS, BlueROV2_6DOF
-from envs.vehicles.thrusters import FRAMES, THRUST_CURVES, mix
+from torchsub.envs.gnc import m2c
+from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS, GRAVITY, PARAMETER_SETS, BlueROV2_6DOF
+from torchsub.envs.vehicles.thrusters import FRAMES, THRUST_CURVES, mix
 
 F64 = torch.float64
 
@@ -258,8 +258,8 @@ def test_the_default_standard_frame_flies_level_at_full_forward_and_the_munk_mom
 
 
 def test_bad_physical_values_are_refused_with_one_line_naming_them(tmp_path):
-    import envs
-    from envs.vehicles.parameter_file import save_parameter_file
+    from torchsub import envs
+    from torchsub.envs.vehicles.parameter_file import save_parameter_file
 
     values = BlueROV2_6DOF().parameter_values()
     with pytest.raises(ValueError, match=r"thruster_positions\[2\]"):
@@ -286,8 +286,8 @@ def test_bad_physical_values_are_refused_with_one_line_naming_them(tmp_path):
 
 
 def test_the_published_spread_draws_each_episode_inside_the_envelope():
-    import envs
-    from envs.vehicles.bluerov2_6dof import published_spread
+    from torchsub import envs
+    from torchsub.envs.vehicles.bluerov2_6dof import published_spread
 
     env = envs.make("tracking", model="bluerov2_6dof", batch_size=[256], spread=True, seed=3)
     env.reset()
@@ -307,8 +307,8 @@ def test_the_published_spread_draws_each_episode_inside_the_envelope():
 
 
 def test_evaluating_a_spread_run_on_one_vehicle_turns_the_spread_off():
-    from policies.configs import EnvConfig
-    from policies.evaluate import eval_overrides
+    from torchsub.policies.configs import EnvConfig
+    from torchsub.policies.evaluate import eval_overrides
 
     assert eval_overrides("waypoint", parameters="wu_2018") == {"parameters": "wu_2018", "spread": False}
     assert eval_overrides("waypoint") == {}

@@ -38,9 +38,9 @@ def test_rollout_prints_evaluation_json_and_plots(tmp_path, preset):
 def test_rollout_on_the_heavy_6dof_frame():
     import torch
 
-    from policies import make_controller
-    from policies.configs import EnvConfig
-    from policies.evaluate import episode_metrics, run_episodes
+    from torchsub.policies import make_controller
+    from torchsub.policies.configs import EnvConfig
+    from torchsub.policies.evaluate import episode_metrics, run_episodes
 
     out = json.loads(run("rollout", "--model", "bluerov2_6dof", "--frame", "vectored_6dof", "--episodes", "20").stdout)
     assert out["frame"] == "vectored_6dof"

@@ -14,12 +14,12 @@ import pytest
 import torch
 from pymavlink import mavutil
 
-from deploy import DeployError
-from deploy.ardusub import decode_manual_control, encode_manual_control
-from deploy.export import ExportedPolicy, PolicyFileError, export_run, load_policy
-from deploy.flightlog import plot_flight_log, read_flight_log
-from deploy.loopback import LoopbackVehicle
-from deploy.runner import Runner, RunnerConfig, read_goals, safe_action
+from torchsub.deploy import DeployError
+from torchsub.deploy.ardusub import decode_manual_control, encode_manual_control
+from torchsub.deploy.export import ExportedPolicy, PolicyFileError, export_run, load_policy
+from torchsub.deploy.flightlog import plot_flight_log, read_flight_log
+from torchsub.deploy.loopback import LoopbackVehicle
+from torchsub.deploy.runner import Runner, RunnerConfig, read_goals, safe_action
 
 EXE = shutil.which("torchsub")
 GOAL = (0.6, 0.3, 0.2, 0.3)  # N, E, D (m), yaw (rad): inside the report_code goal ball
@@ -42,7 +42,7 @@ def test_export_matches_the_torchrl_actor_on_1000_observations(exported):
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from policies.train import load_run
+    from torchsub.policies.train import load_run
 
     run, out, manifest = exported
     assert manifest["check"]["samples"] == 1000 and manifest["check"]["max_abs_diff_vs_actor"] <= 1e-6
@@ -217,7 +217,7 @@ def test_manual_control_scaling_is_ardusubs():
 
 
 def test_rc_override_encoding_is_full_authority_on_ardusubs_channel_map():
-    from deploy.ardusub import RC_IGNORE, decode_rc_override, encode_rc_override
+    from torchsub.deploy.ardusub import RC_IGNORE, decode_rc_override, encode_rc_override
 
     ch = encode_rc_override({"forward": 1.0, "lateral": -0.5, "throttle": 0.25, "yaw": -1.0})
     # 1 pitch, 2 roll, 3 throttle, 4 yaw, 5 forward, 6 lateral; camera channels 7, 8 left alone
@@ -558,7 +558,7 @@ def test_fixed_legs_fly_each_goal_for_its_whole_time_without_judging_arrival(exp
 
 # ------------------------------------------------------------------ navigation filter on the vehicle (USBL over UDP)
 def test_usbl_sentences_round_trip_and_bad_ones_are_counted_not_raised():
-    from deploy.usbl import UsblReceiver, decode_fix, encode_fix
+    from torchsub.deploy.usbl import UsblReceiver, decode_fix, encode_fix
 
     line = encode_fix(12.5, [1.25, -3.5, 4.0], 0.62)
     assert line.startswith(b"$PTSUB,12.500,1.250,-3.500,4.000,0.620*") and line.endswith(b"\r\n")
@@ -586,13 +586,13 @@ def test_runner_flies_on_the_navigation_filter_and_holds_through_usbl_silence(ex
     gives the position; the vehicle flies to the goal on it. Acoustic silence: neutral after fix_timeout_s, ALT_HOLD after
     nav_hold_after_s more, the policy's mode again once fixes are fused, and its flight; nothing crashes. A policy
     flown in ALT_HOLD itself comes back from the hold too (measured on SITL: it stayed in the hold for good)."""
-    from deploy.usbl import UsblSimulator
+    from torchsub.deploy.usbl import UsblSimulator
 
     _, out, _ = exported
     with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}, start_position_ned=(0, 0, 3)) as vehicle:
         truth = lambda: (vehicle.now(), vehicle.navigation()["position_ned"])  # noqa: E731
         rx_port = _free_udp_port()
-        from perception.estimation import SensorSpec
+        from torchsub.perception.estimation import SensorSpec
 
         steady = SensorSpec(usbl_dropout=0.0, usbl_outlier=0.0)  # only the silence below interrupts the fixes
         with UsblSimulator(truth, ("127.0.0.1", rx_port), spec=steady, seed=1) as usbl:
@@ -647,7 +647,7 @@ def _free_udp_port() -> int:
 def test_onboard_navigation_starts_on_agreeing_fixes_and_goes_stale_without_imu_or_fixes():
     """A 20 m jump is never the filter's start; fixes on another clock are dropped; no IMU for 0.5 s, no fix for
     fix_timeout_s, or the clock going back (a reboot) each leave no usable estimate."""
-    from deploy.onboard_nav import OnboardNavigation
+    from torchsub.deploy.onboard_nav import OnboardNavigation
 
     nav = OnboardNavigation(fix_timeout_s=2.0)
     t = 0.0
@@ -679,8 +679,8 @@ def test_onboard_navigation_starts_on_agreeing_fixes_and_goes_stale_without_imu_
 
 
 def test_validation_goals_follow_the_usbl_preset_within_their_box():
-    from deploy.validate import validation_goals
-    from envs.tasks.waypoint import PRESETS
+    from torchsub.deploy.validate import validation_goals
+    from torchsub.envs.tasks.waypoint import PRESETS
 
     p = PRESETS["usbl"]
     goals = validation_goals(300, 0, goal_radius=p.goal_radius[1], min_distance=p.goal_radius[0], depth_change=p.goal_depth,
@@ -701,7 +701,7 @@ def test_validation_goals_follow_the_usbl_preset_within_their_box():
 
 
 def test_a_flown_leg_is_scored_on_the_truth_by_the_envs_episode_rules():
-    from deploy.validate import _true_episode
+    from torchsub.deploy.validate import _true_episode
 
     rules = {"max_steps": 10, "success_distance": 1.0, "success_heading": 0.2, "move_away_margin": 0.5,
              "max_tilt": math.radians(20)}
@@ -738,7 +738,7 @@ def test_a_flown_leg_is_scored_on_the_truth_by_the_envs_episode_rules():
 
 
 def test_repeated_tracking_flights_pool_their_cross_track_over_all_decisions():
-    from deploy.validate import _pool_tracking, sitl_track
+    from torchsub.deploy.validate import _pool_tracking, sitl_track
 
     def flight(rms, n, end="complete", completion=1.0):
         return {"tracking": {"shape": "line", "end": end, "success": end == "complete", "completion": completion,

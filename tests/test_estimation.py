@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from perception.estimation import CHI2_99, NavigationEKF, SensorSpec, lawnmower, run_estimator, simulate_sensors
+from torchsub.perception.estimation import CHI2_99, NavigationEKF, SensorSpec, lawnmower, run_estimator, simulate_sensors
 
 
 @pytest.fixture(scope="module")

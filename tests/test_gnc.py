@@ -2,7 +2,7 @@ import math
 
 import torch
 
-from envs.gnc import (
+from torchsub.envs.gnc import (
     cross, euler_to_quat, m2c, quat_kinematics, quat_multiply, quat_rotate, quat_rotate_inverse,
     quat_to_euler, quat_to_rotmat, skew, ssa,
 )

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import envs.gym as tsgym
+import torchsub.envs.gym as tsgym
 
 
 @pytest.mark.parametrize("env_id", sorted(tsgym.GYM_IDS))
@@ -57,7 +57,7 @@ def test_gym_make_needs_no_import_of_ours():
     import subprocess
     import sys
 
-    code = ("import gymnasium as gym; env = gym.make('envs:torchsub/Waypoint-BlueROV2-4DOF-v0'); "
+    code = ("import gymnasium as gym; env = gym.make('torchsub.envs:torchsub/Waypoint-BlueROV2-4DOF-v0'); "
             "obs, info = env.reset(seed=0); print(obs.shape)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == "(8,)", out.stderr
@@ -66,7 +66,7 @@ def test_gym_make_needs_no_import_of_ours():
 # ---------------------------------------------------------------- vector env
 from gymnasium.vector import AutoresetMode  # noqa: E402
 
-from envs.gym import TorchsubVectorEnv  # noqa: E402
+from torchsub.envs.gym import TorchsubVectorEnv  # noqa: E402
 
 WAYPOINT = "torchsub/Waypoint-BlueROV2-4DOF-v0"
 

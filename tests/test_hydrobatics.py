@@ -10,10 +10,10 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from envs.gnc import quat_conjugate, quat_from_axis_angle, quat_multiply, quat_to_rotvec
-from policies.baselines import make_baseline
-from policies.evaluate import hydrobatics_metrics
+from torchsub import envs
+from torchsub.envs.gnc import quat_conjugate, quat_from_axis_angle, quat_multiply, quat_to_rotvec
+from torchsub.policies.baselines import make_baseline
+from torchsub.envs.tasks.hydrobatics import hydrobatics_metrics
 
 HEAVY = dict(model="bluerov2_6dof", frame="vectored_6dof")
 
@@ -144,7 +144,7 @@ def test_hydrobatics_bad_input():
         env.step(env.reset().set("action", torch.zeros(2, 4)))
     td = env.step(env.reset().set("action", torch.full((2, 6), float("nan"))))  # NaN: neutral stick, finite state
     assert torch.isfinite(td["next", "state"]).all()
-    from policies.configs import EnvConfig
+    from torchsub.policies.configs import EnvConfig
 
     with pytest.raises(ValueError, match="Heavy frame"):
         EnvConfig(task="hydrobatics", model="bluerov2_6dof", frame="vectored").make(2, 0)
@@ -170,8 +170,8 @@ def test_hydrobatics_bad_input():
 def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
     """TorchRL PPO through the training loop, 1 M frames (about 30 s): rolls both ways, ends level, holds position.
     Then the CLI's eval (per-manoeuvre figures, the PD on the same episodes) and plot."""
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     run = tmp_path / "run"
     cfg = TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=64, seed=0,
@@ -188,9 +188,9 @@ def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
 
     assert Path(out["hydrobatics"]).stat().st_size > 50_000
     # exported and flown by the runner on the test vehicle (UDP, this project's physics): the roll, both ways
-    from deploy.export import export_run
-    from deploy.loopback import LoopbackVehicle
-    from deploy.runner import Runner, RunnerConfig
+    from torchsub.deploy.export import export_run
+    from torchsub.deploy.loopback import LoopbackVehicle
+    from torchsub.deploy.runner import Runner, RunnerConfig
 
     export_run(run, tmp_path / "hydro.pt", onnx=False)
     for direction in (1, -1):
@@ -209,7 +209,7 @@ def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
 
 # ------------------------------------------------------------------ the manoeuvre on the vehicle (deploy.manoeuvre)
 def _flight(manoeuvre="pitch", rate=3.0, **opts):
-    from deploy.manoeuvre import ManoeuvreFlight
+    from torchsub.deploy.manoeuvre import ManoeuvreFlight
 
     env = envs.make("hydrobatics", batch_size=[1], manoeuvres=manoeuvre, rate_range=(rate, rate), directions=(-1,),
                     seed=0, **HEAVY, **opts)
@@ -255,8 +255,8 @@ def test_manoeuvre_flight_measures_as_the_env_does_from_telemetry():
 
 
 def test_manoeuvre_flight_bad_input():
-    from deploy import DeployError
-    from deploy.manoeuvre import ManoeuvreFlight
+    from torchsub.deploy import DeployError
+    from torchsub.deploy.manoeuvre import ManoeuvreFlight
 
     env, manifest, flight = _flight("roll")
     with pytest.raises(DeployError, match="no 'hydrobatics' block"):

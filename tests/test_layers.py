@@ -1,8 +1,9 @@
-"""The import-layer contract: CLI (torchsub) -> deploy -> policies -> envs -> perception, never upwards.
+"""The import-layer contract: CLI (torchsub.cli) -> deploy -> policies -> envs -> perception, never upwards,
+and no import cycle between any two modules.
 
-Every ``import`` and ``from ... import`` in every module of the five packages
-is read with :mod:`ast` (imports inside functions included), so a lazy import
-that reaches up a layer fails here as surely as one at the top of a file.
+Every ``import`` and ``from ... import`` in every module of the five layers is read with :mod:`ast`
+(imports inside functions and relative imports included), so a lazy import that reaches up a layer, or
+closes a loop, fails here as surely as one at the top of a file.
 """
 
 from __future__ import annotations
@@ -13,51 +14,143 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-#: package -> rank; a module may import packages of its own rank or lower
-LAYERS = {"torchsub": 4, "deploy": 3, "policies": 2, "envs": 1, "perception": 0}
+#: layer -> (its folder in the checkout, its rank); a module may import layers of its own rank or lower
+LAYERS = {"torchsub.cli": ("src/torchsub", 4), "torchsub.deploy": ("deploy", 3), "torchsub.policies": ("policies", 2),
+          "torchsub.envs": ("envs", 1), "torchsub.perception": ("perception", 0)}
+
+
+def modules(root: Path = ROOT) -> dict[str, Path]:
+    """Every module of the five layers by its installed name (``torchsub.envs.tasks.base``) -> its file."""
+    out = {}
+    for package, (folder, _) in LAYERS.items():
+        base = package if package != "torchsub.cli" else "torchsub"
+        for path in sorted((root / folder).rglob("*.py")):
+            parts = path.relative_to(root / folder).with_suffix("").parts
+            name = ".".join((base, *parts))
+            out[name.removesuffix(".__init__")] = path
+    return out
+
+
+def imports(root: Path = ROOT) -> dict[str, list[tuple[int, str]]]:
+    """module -> ``[(line, imported module)]`` for its imports of other modules of ours, relative ones resolved."""
+    mods = modules(root)
+    graph = {}
+    for name, path in mods.items():
+        tree = ast.parse(path.read_text(), filename=str(path))
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        found = []
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                    base = ".".join(up + ([node.module] if node.module else []))
+                # `from pkg import module` imports the module; `from module import name`, the module
+                targets = [f"{base}.{alias.name}" if f"{base}.{alias.name}" in mods else base for alias in node.names]
+            else:
+                continue
+            for target in dict.fromkeys(targets):
+                while target and target not in mods:  # a name inside a module: the module
+                    target = target.rpartition(".")[0]
+                if target and target != name and target != "torchsub":
+                    found.append((node.lineno, target))
+        graph[name] = found
+    return graph
+
+
+def layer_of(module: str) -> str:
+    return next((p for p in LAYERS if module == p or module.startswith(p + ".")), "torchsub.cli")
 
 
 def upward_imports(root: Path = ROOT) -> list[str]:
-    """``"file:line: package imports higher-layer module"`` for every violation under ``root``."""
+    """``"file:line: layer imports higher-layer module"`` for every violation under ``root``."""
+    mods = modules(root)
     bad = []
-    for package, rank in LAYERS.items():
-        for path in sorted((root / package).rglob("*.py")):
-            tree = ast.parse(path.read_text(), filename=str(path))
-            for node in ast.walk(tree):
-                if isinstance(node, ast.Import):
-                    names = [alias.name for alias in node.names]
-                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                    names = [node.module]
-                else:
-                    continue  # relative imports stay inside their own package
-                for name in names:
-                    top = name.split(".")[0]
-                    if LAYERS.get(top, -1) > rank:
-                        bad.append(f"{path.relative_to(root)}:{node.lineno}: {package} imports {name}")
+    for name, found in imports(root).items():
+        rank = LAYERS[layer_of(name)][1]
+        for line, target in found:
+            if LAYERS[layer_of(target)][1] > rank:
+                bad.append(f"{mods[name].relative_to(root)}:{line}: {layer_of(name)} imports {target}")
     return bad
+
+
+def import_cycles(root: Path = ROOT) -> list[list[str]]:
+    """The strongly connected components of more than one module of the import graph (Tarjan), each sorted."""
+    graph = {m: sorted({t for _, t in found}) for m, found in imports(root).items()}
+    index, low, stack, on_stack, cycles = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return sorted(cycles)
 
 
 def test_no_upward_imports():
     assert upward_imports() == []
 
 
+def test_no_import_cycles():
+    assert import_cycles() == []
+
+
+def _plant(tmp_path, files: dict[str, str]) -> Path:
+    for folder, _ in LAYERS.values():
+        (tmp_path / folder).mkdir(parents=True)
+        (tmp_path / folder / "__init__.py").write_text("")
+    for rel, text in files.items():
+        (tmp_path / rel).write_text(text)
+    return tmp_path
+
+
 def test_the_check_catches_a_planted_upward_import(tmp_path):
-    for package in LAYERS:
-        (tmp_path / package).mkdir()
-        (tmp_path / package / "__init__.py").write_text("")
-    (tmp_path / "perception" / "planted.py").write_text("def f():\n    from envs.tasks import waypoint\n")
-    (tmp_path / "envs" / "ok.py").write_text("import perception.camera\nfrom . import ok\n")
-    assert upward_imports(tmp_path) == ["perception/planted.py:2: perception imports envs.tasks"]
+    root = _plant(tmp_path, {"perception/planted.py": "def f():\n    from torchsub.envs import ok\n",
+                             "envs/ok.py": "import torchsub.perception.planted\nfrom . import ok\n"})
+    assert upward_imports(root) == ["perception/planted.py:2: torchsub.perception imports torchsub.envs.ok"]
+
+
+def test_the_check_catches_a_planted_cycle_through_relative_and_lazy_imports(tmp_path):
+    root = _plant(tmp_path, {"policies/a.py": "from .b import x\n",
+                             "policies/b.py": "def x():\n    from . import c\n",
+                             "policies/c.py": "from torchsub.policies.a import x\n",
+                             "policies/d.py": "from .a import x\n"})  # d imports the loop; it is not in it
+    assert import_cycles(root) == [["torchsub.policies.a", "torchsub.policies.b", "torchsub.policies.c"]]
 
 
 @pytest.mark.parametrize("package", sorted(LAYERS))
 def test_every_layer_imports_alone(package):
-    # each package imports without having the layers above it imported first
+    # each layer imports without having the layers above it imported first, and nothing of ours
+    # lands at the top of sys.modules under a generic name (envs, policies, ... are PyPI projects)
     import importlib
     import subprocess
     import sys
 
-    code = f"import sys, {package}; bad = [m for m in sys.modules if m.split('.')[0] in {sorted(k for k, r in LAYERS.items() if r > LAYERS[package])!r}]; print(bad); sys.exit(bool(bad))"
+    above = sorted(p for p, (_, r) in LAYERS.items() if r > LAYERS[package][1])
+    generic = ["envs", "policies", "deploy", "perception"]
+    code = (f"import sys, {package}; bad = [m for m in sys.modules if any(m == p or m.startswith(p + '.') for p in {above!r})"
+            f" or m.split('.')[0] in {generic!r}]; print(bad); sys.exit(bool(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
     importlib.import_module(package)
@@ -66,8 +159,8 @@ def test_every_layer_imports_alone(package):
 def test_the_repository_stands_alone():
     # no doc or docstring points at files outside the checkout (the project's sources are restated in docs/)
     paths = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-    for package in (*LAYERS, "benchmarks", "tests"):
-        paths += sorted((ROOT / package).rglob("*.py"))
+    for folder in (*(f for f, _ in LAYERS.values()), "benchmarks", "tests"):
+        paths += sorted((ROOT / folder).rglob("*.py"))
     needles = ("../" + "shared", "shared/" + "seeds")  # spelled in parts so this file does not match itself
     hits = [f"{p.relative_to(ROOT)}:{i}" for p in paths for i, line in enumerate(p.read_text().splitlines(), 1)
             if any(n in line for n in needles)]

@@ -7,10 +7,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from policies.algorithms import NStep
-from policies.algorithms import make_algorithm
-from policies.configs import EnvConfig, SACConfig, TD3Config, TrainConfig
-from policies.train import load_run, train
+from torchsub.policies.algorithms import NStep
+from torchsub.policies.algorithms import make_algorithm
+from torchsub.policies.configs import EnvConfig, SACConfig, TD3Config, TrainConfig
+from torchsub.policies.train import load_run, train
 
 
 def _trajectory(T=8, terminal=3, truncation=6):

@@ -10,10 +10,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs.tasks.pipeline import TRACKS, VALIDATION_TRACKS, PipelineEnv
-from policies.paper import CACLA, SARSA, PaperConfig, Reading, parse_ablation, state_features
-from policies.paper_ablation import readings_from, table_markdown
-from policies.paper_experiment import CONVERGED_WINDOW, assess, make_learners, run_learners
+from torchsub.envs.tasks.pipeline import TRACKS, VALIDATION_TRACKS, PipelineEnv
+from torchsub.policies.paper import CACLA, SARSA, PaperConfig, Reading, parse_ablation, state_features
+from torchsub.policies.paper_ablation import readings_from, table_markdown
+from torchsub.policies.paper_experiment import CONVERGED_WINDOW, assess, make_learners, run_learners
 
 EXE = shutil.which("torchsub")
 
@@ -101,7 +101,7 @@ def test_last_seen_search_flies_back_to_the_remembered_pipe_point():
 
 
 def test_lost_masks_follow_the_reading():
-    from policies.paper_experiment import lost_masks
+    from torchsub.policies.paper_experiment import lost_masks
 
     # rows: a decision into a lost pipe, a search decision, an in-view decision; under terminal, bootstrap, ignore
     lost = torch.tensor([False, True, False])
@@ -232,7 +232,7 @@ def test_paper_ablate_command_writes_the_table(tmp_path):
 
 
 def test_validate_reports_the_first_lost_decision_and_the_first_20():
-    from policies.paper_experiment import validate
+    from torchsub.policies.paper_experiment import validate
 
     hard = validate(lambda td: torch.full((2,), math.pi / 2, dtype=torch.float64), "paper_validation", max_steps=30, batch=2)
     assert all(1 <= f <= 30 for f in hard["first_lost"]) and all(n >= 1 for n in hard["lost_steps"])

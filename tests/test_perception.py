@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from envs.tasks.pipeline import TRACKS
-from perception.camera import PinholeCamera
-from perception.pipeline import FrameError, detect
-from perception.render import WATER, render, visible_endpoints
+from torchsub.envs.tasks.pipeline import TRACKS
+from torchsub.perception.camera import PinholeCamera
+from torchsub.perception.pipeline import FrameError, detect
+from torchsub.perception.render import WATER, render, visible_endpoints
 
 CAM = PinholeCamera()
 STRAIGHT = np.array([(-5.0, 0.0), (20.0, 0.0)])
@@ -123,7 +123,7 @@ def test_pipeline_env_with_perception_in_the_loop():
     import torch
     from torchrl.envs.utils import check_env_specs
 
-    from envs.tasks.pipeline import PipelineEnv
+    from torchsub.envs.tasks.pipeline import PipelineEnv
 
     env = PipelineEnv([2], track="analysis", perception=True, start_noise=0.0, seed=0)
     check_env_specs(env)
@@ -148,7 +148,7 @@ def test_waypoint_env_observing_the_filtered_estimate():
     import torch
     from torchrl.envs.utils import check_env_specs
 
-    import envs
+    from torchsub import envs
 
     check_env_specs(envs.make("waypoint", batch_size=[4], estimate=True, seed=0, preset="report_code"))
     env = envs.make("waypoint", batch_size=[4], estimate=True, seed=0, preset="report_code")

@@ -8,13 +8,13 @@ import time
 import numpy as np
 import pytest
 
-from deploy import DeployError
-from deploy.camera import CameraReceiver, CameraSimulator, FrameError, decode_frame, encode_frame
-from deploy.export import export_run
-from deploy.loopback import LoopbackVehicle
-from deploy.runner import Runner, RunnerConfig
-from envs.tasks.pipeline import TRACKS
-from policies.baselines import PipelineSupervisorCore
+from torchsub.deploy import DeployError
+from torchsub.deploy.camera import CameraReceiver, CameraSimulator, FrameError, decode_frame, encode_frame
+from torchsub.deploy.export import export_run
+from torchsub.deploy.loopback import LoopbackVehicle
+from torchsub.deploy.runner import Runner, RunnerConfig
+from torchsub.envs.tasks.pipeline import TRACKS
+from torchsub.policies.baselines import PipelineSupervisorCore
 from test_deploy import _free_udp_port, _wait  # noqa: E402  (the deployment tests' helpers)
 
 HEAVY_ALT_HOLD = {"frame": "vectored_6dof", "mode": "alt_hold"}
@@ -23,8 +23,8 @@ HEAVY_ALT_HOLD = {"frame": "vectored_6dof", "mode": "alt_hold"}
 @pytest.fixture(scope="module")
 def pipe_policy(tmp_path_factory):
     """A small PPO pipeline_rov run (Heavy, ALT_HOLD), exported: the loop's behaviour, not its skill, is tested."""
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     run = tmp_path_factory.mktemp("pipe") / "run"
     cfg = TrainConfig(algo="ppo", frames=131_072, num_envs=256, eval_episodes=16, seed=0,
@@ -70,8 +70,8 @@ def test_camera_simulator_renders_the_truths_view():
             f = rx.poll()
             if f is not None:
                 frames.append(f)
-    from perception.camera import PinholeCamera
-    from perception.pipeline import detect
+    from torchsub.perception.camera import PinholeCamera
+    from torchsub.perception.pipeline import detect
 
     assert 4 <= cam.sent <= 7 and frames and len(cam.kept) >= 2
     f = frames[-1]
@@ -176,7 +176,7 @@ def test_runner_refuses_a_pipeline_policy_without_its_camera(pipe_policy):
 
 
 def test_pipeline_run_exports_its_camera_and_evaluates_on_other_tracks(pipe_policy):
-    from policies.evaluate import evaluate_run
+    from torchsub.policies.reports import evaluate_run
 
     out, manifest = pipe_policy
     spec = manifest["pipeline_rov"]
@@ -187,6 +187,6 @@ def test_pipeline_run_exports_its_camera_and_evaluates_on_other_tracks(pipe_poli
     assert {"seen_fraction", "cross_track_rms_m", "completion", "max_abs_pitch_deg"} <= set(result)
     assert result["baselines"]["supervisor"]["success_rate"] == 1.0
     with pytest.raises(ValueError, match="--perception applies to pipeline_rov"):
-        from policies.evaluate import eval_overrides
+        from torchsub.policies.evaluate import eval_overrides
 
         eval_overrides("tracking", perception=True)

@@ -9,11 +9,11 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from envs.tasks.pipeline import TRACKS, PipelineEnv, camera_view, pipeline_reward
-from envs.vehicles.auv_3dof import PaperAUV3DOF
-from policies.paper import CACLA, SARSA, PaperConfig, sigma_schedule, state_features
-from policies.paper_experiment import make_learners, run_learners
+from torchsub import envs
+from torchsub.envs.tasks.pipeline import TRACKS, PipelineEnv, camera_view, pipeline_reward
+from torchsub.envs.vehicles.auv_3dof import PaperAUV3DOF
+from torchsub.policies.paper import CACLA, SARSA, PaperConfig, sigma_schedule, state_features
+from torchsub.policies.paper_experiment import make_learners, run_learners
 
 EXE = shutil.which("torchsub")
 

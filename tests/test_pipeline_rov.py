@@ -7,13 +7,14 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from envs.gnc import euler_to_quat
-from envs.tasks.pipeline_rov import PipelineROVEnv, camera_footprint, search_action
-from perception.camera import PinholeCamera
-from perception.render import visible_endpoints
-from policies.baselines import PipelineSupervisor
-from policies.evaluate import episode_metrics, pipeline_rov_metrics, run_episodes
+from torchsub import envs
+from torchsub.envs.gnc import euler_to_quat
+from torchsub.envs.tasks.pipeline_rov import PipelineROVEnv, camera_footprint, search_action
+from torchsub.perception.camera import PinholeCamera
+from torchsub.perception.render import visible_endpoints
+from torchsub.policies.baselines import PipelineSupervisor
+from torchsub.envs.tasks.pipeline_rov import pipeline_rov_metrics
+from torchsub.policies.evaluate import episode_metrics, run_episodes
 
 HEAVY_ALT_HOLD = dict(model="bluerov2_6dof", frame="vectored_6dof", mode="alt_hold")
 
@@ -168,7 +169,7 @@ def test_wrong_action_shape_is_refused():
 
 
 def test_detection_to_observation():
-    from perception.pipeline import Detection
+    from torchsub.perception.pipeline import Detection
 
     assert PipelineROVEnv.observation_from_detection(Detection(False)) is None
     d = Detection(True, near_body=(0.1, -0.2), far_body=(2.5, 0.3))

@@ -9,14 +9,14 @@ import pytest
 import torch
 from scipy import stats
 
-from policies.rbf import (
+from torchsub.policies.rbf import (
     PAPER_ACTION_CENTRES_DEG,
     PAPER_STATE_CENTRES,
     NormalisedRBF,
     default_widths,
     paper_action_centres_rad,
 )
-from policies.skewnormal import SkewNormal
+from torchsub.policies.skewnormal import SkewNormal
 
 torch.set_num_threads(1)
 

@@ -10,7 +10,7 @@ import math
 import pytest
 import torch
 
-import envs
+from torchsub import envs
 
 
 def _waypoint_step(reward, goal, yaw=0.0, d0=None, d_min=None, time_penalty=0.0, preset="report_code"):

@@ -10,8 +10,8 @@ from stable_baselines3 import PPO, SAC, TD3  # noqa: E402
 from stable_baselines3.common.env_checker import check_env  # noqa: E402
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize  # noqa: E402
 
-import envs.gym as tsgym  # noqa: E402
-from envs.sb3 import TorchsubVecEnv, make_vec_env  # noqa: E402
+import torchsub.envs.gym as tsgym  # noqa: E402
+from torchsub.envs.sb3 import TorchsubVecEnv, make_vec_env  # noqa: E402
 
 WAYPOINT = "torchsub/Waypoint-BlueROV2-4DOF-v0"
 

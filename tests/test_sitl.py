@@ -8,7 +8,7 @@ ports listen on every interface). By hand::
     ARDUSUB_SITL=/path/to/ardusub netns-run pytest -m sitl   # or any isolated container
 
 Each test starts SITL and the bridge in a temp dir through
-:class:`deploy.sitl.ArduSubSitl`, which stops them by their own pid (SIGKILL
+:class:`torchsub.deploy.sitl.ArduSubSitl`, which stops them by their own pid (SIGKILL
 after 1 s).
 """
 
@@ -22,9 +22,9 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from deploy import DeployError
-from deploy.loopback import LoopbackVehicle
-from deploy.sitl import ArduSubSitl
+from torchsub.deploy import DeployError
+from torchsub.deploy.loopback import LoopbackVehicle
+from torchsub.deploy.sitl import ArduSubSitl
 
 pytestmark = pytest.mark.sitl
 SITL = os.environ.get("ARDUSUB_SITL")
@@ -249,7 +249,7 @@ def _pid_alive(pid: int) -> bool:
 def test_assisted_modes_layer_matches_ardusub_stabilize_and_alt_hold(tmp_path):
     """The same stick steps in STABILIZE and ALT_HOLD on SITL and through envs.vehicles.autopilot (Heavy frame):
     every response a step drives within 10 % RMS of its size on SITL (deploy.modes)."""
-    from deploy.modes import RESPONSES, plot_modes, sitl_modes
+    from torchsub.deploy.modes import RESPONSES, plot_modes, sitl_modes
 
     result = sitl_modes("vectored_6dof", rates=(40.0,), progress=False)
     for mode, res in result["modes"].items():
@@ -271,10 +271,10 @@ def test_fit_from_ardusub_own_dataflash_log(tmp_path):
     where both have them), and the fit from von Benzon's set finds the thrust and the translational drag."""
     from pathlib import Path
 
-    from deploy.ardulog import read_log
-    from deploy.diveplan import record_dive_sitl
-    from deploy.fit import fit_logs
-    from envs.vehicles.parameter_file import load_parameter_file
+    from torchsub.deploy.ardulog import read_log
+    from torchsub.deploy.diveplan import record_dive_sitl
+    from torchsub.deploy.fit import fit_logs
+    from torchsub.envs.vehicles.parameter_file import load_parameter_file
 
     truth = Path(__file__).parents[1] / "benchmarks" / "sysid" / "heavy_truth.json"
     dive = record_dive_sitl(tmp_path / "dive.bin", parameters=str(truth), random_s=10.0, progress=False)
@@ -304,9 +304,9 @@ def policies(tmp_path_factory):
     """6-DOF waypoint policies for both frames, trained once (1 M frames each, about 25 s) and exported."""
     if not SITL:
         pytest.skip("set ARDUSUB_SITL=/path/to/ardusub (ArduSub SITL build) to fly the real firmware")
-    from deploy.export import export_run
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.deploy.export import export_run
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     out = {}
     for frame in ("vectored", "vectored_6dof"):
@@ -322,7 +322,7 @@ def policies(tmp_path_factory):
 def test_sitl_validate_sim_and_firmware_agree_at_half_speed(policies, tmp_path):
     """A short sitl-validate on the vectored frame with SITL at half real time: same outcomes, paths within 5 cm,
     the control period on the autopilot's clock within 5 % of the policy's, full authority measured."""
-    from deploy.validate import plot_validation, sitl_validate
+    from torchsub.deploy.validate import plot_validation, sitl_validate
 
     result = sitl_validate(policies["vectored"], n_goals=4, seed=1, steps=False, sitl_options={"speedup": 0.5},
                            progress=False)
@@ -341,10 +341,10 @@ def test_sitl_validate_sim_and_firmware_agree_at_half_speed(policies, tmp_path):
 def test_a_tracking_policy_flies_its_path_on_the_firmware_as_in_the_sim(tmp_path):
     """A Heavy-frame line-tracking policy (1 M frames, about 30 s), exported and flown by the runner (`--track`)
     on SITL: it completes the line as the same flight in the sim does, cross-track RMS and time within 25 %."""
-    from deploy.export import export_run
-    from deploy.validate import plot_tracking_validation, sitl_track
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.deploy.export import export_run
+    from torchsub.deploy.validate import plot_tracking_validation, sitl_track
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     run = tmp_path / "run"
     train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=32, seed=0,
@@ -365,10 +365,10 @@ def test_a_hydrobatics_policy_barrel_rolls_on_the_firmware_as_in_the_sim(tmp_pat
     """A Heavy-frame barrel-roll policy (1 M frames, about 40 s), exported and flown by the runner (`--manoeuvre`)
     on SITL in MANUAL with roll on MANUAL_CONTROL's t extension: a full roll, ending level and in place, with twist
     and end attitude within 10° and drift within 10 cm of the same manoeuvre in the sim (issue 14's bounds)."""
-    from deploy.export import export_run
-    from deploy.validate import plot_hydro_validation, sitl_hydro
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.deploy.export import export_run
+    from torchsub.deploy.validate import plot_hydro_validation, sitl_hydro
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     run = tmp_path / "run"
     train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=512, eval_episodes=32, seed=0,
@@ -393,10 +393,10 @@ def test_the_navigation_filter_flies_on_the_firmware_within_its_usbl_error(tmp_p
     truth), each 2-5 m goal for its whole 15 s episode: the filter stays within its USBL's error (measured over
     5 min: 0.66 m RMS against the raw fixes' 0.82 m without their jumps), rejects the jumps, never
     re-initialises, and the goals are reached on the truth (measured: 19 of 19 in 5 min, README)."""
-    from deploy.export import export_run
-    from deploy.validate import plot_nav_validation, sitl_nav
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.deploy.export import export_run
+    from torchsub.deploy.validate import plot_nav_validation, sitl_nav
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     run = tmp_path / "run"
     train(TrainConfig(algo="ppo", frames=1_000_000, num_envs=1024, eval_episodes=32, seed=0,
@@ -426,10 +426,10 @@ def test_a_pipeline_policy_follows_the_pipe_on_the_firmware_on_its_camera(tmp_pa
     the same policy's in the sim (measured on the validation pipelines: +5 % and +6 %)."""
     import cv2
 
-    from deploy.export import export_run
-    from deploy.validate import plot_pipe_validation, sitl_pipe
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.deploy.export import export_run
+    from torchsub.deploy.validate import plot_pipe_validation, sitl_pipe
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     run = tmp_path / "run"
     # von Benzon's set: on ours (issue 35's default) no seed of 0-2 learned the task within 5 M frames (3 %, 0 %, 0 %)
@@ -572,7 +572,7 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
     import sys
     import threading
 
-    from deploy.runner import Runner, RunnerConfig
+    from torchsub.deploy.runner import Runner, RunnerConfig
 
     policy = policies["vectored_6dof"]
     with ArduSubSitl("vectored_6dof", start_position_ned=(0.0, 0.0, 3.0), bridge_options={"record_hz": 20}) as sitl:

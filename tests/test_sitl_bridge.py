@@ -9,11 +9,11 @@ import struct
 import pytest
 import torch
 
-import envs
-from deploy.sitl_bridge import (
+from torchsub import envs
+from torchsub.deploy.sitl_bridge import (
     MAGIC_16, MAGIC_32, SitlBridge, SitlPacketError, decode_servo_packet, encode_servo_packet, encode_state,
 )
-from envs.vehicles.thrusters import FRAMES
+from torchsub.envs.vehicles.thrusters import FRAMES
 
 
 def test_servo_packet_layout_is_sitls():
@@ -164,7 +164,7 @@ def test_navigation_round_trip(name):
 # ------------------------------------------------------------------ trajectories (goals for the runner)
 @pytest.mark.parametrize("shape, closed", [("lemniscate", True), ("square", True), ("helix", False), ("line", False)])
 def test_trajectory_shapes(shape, closed):
-    from envs.trajectories import path_length, trajectory
+    from torchsub.envs.trajectories import path_length, trajectory
 
     wp = trajectory(shape, spacing=0.25)
     assert wp.shape[-1] == 4 and torch.isfinite(wp).all()
@@ -178,7 +178,7 @@ def test_trajectory_shapes(shape, closed):
 
 
 def test_helix_pitch_and_radius_as_set():
-    from envs.trajectories import helix
+    from torchsub.envs.trajectories import helix
 
     wp = helix(radius=2.0, turns=3.0, pitch=0.8, spacing=0.1)
     assert float(wp[-1, 2]) == pytest.approx(3 * 0.8, abs=1e-6)  # linear descent, pitch per turn
@@ -194,7 +194,7 @@ def test_sitl_flights_wait_for_the_vehicle_to_level_between_them(monkeypatch):
     import threading
     import time
 
-    from deploy import validate
+    from torchsub.deploy import validate
 
     model = envs.make_model("bluerov2_6dof", frame="vectored")
     tilted = model.state_from_navigation(torch.zeros(1, 3), torch.zeros(1, 3), torch.tensor([[0.0, 0.5, 0.0]]),

@@ -11,13 +11,13 @@ from pathlib import Path
 import pytest
 import torch
 
-import envs
-from deploy import DeployError
-from deploy.ardulog import LogError, held_outputs, read_log, to_record, window_mean
-from deploy.diveplan import AMPLITUDES, dive_plan, plan_duration, plan_json, read_plan
-from envs import sysid
-from envs.gnc import quat_rotate_inverse
-from envs.vehicles.parameter_file import ParameterFileError, load_parameter_file, save_parameter_file
+from torchsub import envs
+from torchsub.deploy import DeployError
+from torchsub.deploy.ardulog import LogError, held_outputs, read_log, to_record, window_mean
+from torchsub.deploy.diveplan import AMPLITUDES, dive_plan, plan_duration, plan_json, read_plan
+from torchsub.envs import sysid
+from torchsub.envs.gnc import quat_rotate_inverse
+from torchsub.envs.vehicles.parameter_file import ParameterFileError, load_parameter_file, save_parameter_file
 
 DATA = Path(__file__).parent / "data"
 TRUTH = Path(__file__).parents[1] / "benchmarks" / "sysid" / "heavy_truth.json"
@@ -32,7 +32,7 @@ def test_parameter_file_reaches_the_env_and_the_bridge(tmp_path):
     env = envs.make("waypoint", model="bluerov2_6dof", frame="vectored_6dof", parameters=str(path), batch_size=[3])
     assert torch.allclose(env.params["quadratic_damping"][0], torch.tensor(vals["quadratic_damping"]))
     assert torch.allclose(env.params["thrust_scale"], torch.full((3,), 0.8))
-    from deploy.sitl_bridge import SitlBridge
+    from torchsub.deploy.sitl_bridge import SitlBridge
 
     bridge = SitlBridge(port=0, frame="vectored_6dof", parameters=str(path))
     try:
@@ -82,7 +82,7 @@ def test_parameter_file_bad_input(tmp_path, edit, match):
 
 
 def test_train_config_records_a_parameter_file_absolute(monkeypatch, tmp_path):
-    from policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.configs import EnvConfig, TrainConfig
 
     monkeypatch.chdir(TRUTH.parent)
     cfg = TrainConfig(env=EnvConfig(model="bluerov2_6dof", parameters=TRUTH.name)).validate()
@@ -164,7 +164,7 @@ def _tlog_of_rcou(path, bin_path, hz: float = 50.0, shift_s: float = 0.0, offset
     ``offset_s``), with its values taken ``shift_s`` later (``shift_s`` != 0: another flight's outputs)."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-    from deploy import ardulog
+    from torchsub.deploy import ardulog
 
     rows, _ = ardulog._read_messages(bin_path, "bin")
     t_rc, pwm = ardulog._table(rows["RCOU"], [f"C{i}" for i in range(1, 15)], bin_path, "RCOU")
@@ -282,7 +282,7 @@ def _write_tlog(path, t, states, axes, skip=(), boot_s: float = 5.0):
     LOCAL_POSITION_NED at 10 Hz from the vehicle (sysid 1), each after its 8-byte time stamp."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-    from envs.vehicles.thrusters import FRAMES, mix
+    from torchsub.envs.vehicles.thrusters import FRAMES, mix
 
     frame = FRAMES["vectored"]
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -443,7 +443,7 @@ def test_accelerometer_residuals_are_block_means_and_skip_what_is_not_measured()
 
 
 def test_accelerometer_windows_are_never_filled_across_a_gap():
-    from deploy.ardulog import DiveLog
+    from torchsub.deploy.ardulog import DiveLog
 
     t = 0.1 * torch.arange(30, dtype=torch.float64)
     ts = torch.cat((torch.arange(0.0, 0.97, 0.04, dtype=torch.float64),
@@ -460,7 +460,7 @@ def test_accelerometer_windows_are_never_filled_across_a_gap():
 def test_fit_reproduces_the_report_4dof_identification_from_a_tlog(tmp_path):
     """The report's 4-DOF model (with its disturbance) flown 120 s, logged as a .tlog, fitted from a prior at
     half the gains and twice the damping: gains and damping come back, and the disturbance's mean and spread."""
-    from deploy.fit import fit_logs
+    from torchsub.deploy.fit import fit_logs
 
     t, states, axes = _sim_4dof(120, seed=3)
     tl = tmp_path / "dive.tlog"
@@ -484,7 +484,7 @@ def test_fit_reproduces_the_report_4dof_identification_from_a_tlog(tmp_path):
 
 
 def test_fit_bad_input(tmp_path):
-    from deploy.fit import fit_logs
+    from torchsub.deploy.fit import fit_logs
 
     t, states, axes = _sim_4dof(40, idle=True)
     tl = tmp_path / "idle.tlog"
@@ -519,8 +519,8 @@ def test_fly_plan_records_a_tlog_over_udp_and_stops_on_a_lost_downlink(tmp_path)
     fit's streams at the asked 50 Hz and reads back; a downlink cut mid-plan stops it with neutral and a disarm."""
     import threading
 
-    from deploy.diveplan import fly_plan
-    from deploy.loopback import LoopbackVehicle
+    from torchsub.deploy.diveplan import fly_plan
+    from torchsub.deploy.loopback import LoopbackVehicle
 
     plan = [(round(0.1 * k, 3), {"forward": 0.3 if 10 <= k < 40 else 0.0, "lateral": 0.0, "throttle": 0.0,
                                  "yaw": 0.2 if k >= 40 else 0.0}) for k in range(70)]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from envs.vehicles.bluerov2_4dof import BlueROV2_4DOF
+from torchsub.envs.vehicles.bluerov2_4dof import BlueROV2_4DOF
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "waypoint_time_bound.py"
 _spec = importlib.util.spec_from_file_location("waypoint_time_bound", _PATH)

@@ -6,9 +6,9 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from policies.baselines import make_baseline
-from policies.evaluate import tracking_metrics
+from torchsub import envs
+from torchsub.policies.baselines import make_baseline
+from torchsub.envs.tasks.tracking import tracking_metrics
 
 
 def _episode_stats(env, policy):
@@ -65,8 +65,8 @@ def test_the_4dof_disturbance_runs_in_tracking():
 @pytest.mark.slow
 def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
     """TorchRL PPO through the training loop, 500 k frames (about 12 s): the 4-DOF vehicle completes the line."""
-    from policies.configs import EnvConfig, TrainConfig
-    from policies.train import train
+    from torchsub.policies.configs import EnvConfig, TrainConfig
+    from torchsub.policies.train import train
 
     cfg = TrainConfig(algo="ppo", frames=500_000, num_envs=512, eval_episodes=64, seed=0,
                       env=EnvConfig(task="tracking", shapes="line"))
@@ -87,9 +87,9 @@ def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
         assert {"completion", "cross_track_rms_m", "cross_track_max_m", "heading_rms_rad", "time_s"} <= set(d)
     assert ev["controllers"]["policy"]["completion"] >= 0.9
     # exported (export refused tracking runs before) and flown through the MAVLink runner on the test vehicle
-    from deploy.export import export_run
-    from deploy.loopback import LoopbackVehicle
-    from deploy.runner import Runner, RunnerConfig
+    from torchsub.deploy.export import export_run
+    from torchsub.deploy.loopback import LoopbackVehicle
+    from torchsub.deploy.runner import Runner, RunnerConfig
 
     man = export_run(tmp_path / "run", tmp_path / "track.pt", onnx=False)
     assert man["task"] == "tracking" and man["tracking"]["shapes"] == ["line"] and man["offset_frame"] == "heading"
@@ -109,8 +109,8 @@ def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
 def test_tracking_plot_draws_every_controller(tmp_path):
     import numpy as np
 
-    from envs.trajectories import trajectory
-    from policies.plots import plot_tracking
+    from torchsub.envs.trajectories import trajectory
+    from torchsub.policies.plots import plot_tracking
 
     ref = trajectory("square", spacing=0.1).numpy()[:, :3]
     shapes = {"square": {"reference": ref, "paths": {"policy": ref + 0.05, "los": ref - 0.05, "report_pid": ref * 1.02}},
@@ -120,7 +120,7 @@ def test_tracking_plot_draws_every_controller(tmp_path):
 
 
 def test_sensor_noise_reaches_the_observation_only():
-    from envs.tasks.tracking import SENSOR_SIGMA
+    from torchsub.envs.tasks.tracking import SENSOR_SIGMA
 
     clean = envs.make("tracking", model="bluerov2_6dof", batch_size=[4096], shapes="square", seed=5)
     noisy = envs.make("tracking", model="bluerov2_6dof", batch_size=[4096], shapes="square", seed=5, sensor_noise=2.0)
@@ -158,7 +158,7 @@ def test_noise_at_a_step_does_not_depend_on_other_elements_resetting():
 
 # ------------------------------------------------------------------ the reference on the vehicle (deploy.pathtrack)
 def _tracker(shape="lemniscate", model="bluerov2_6dof", **opts):
-    from deploy.pathtrack import PathTracker
+    from torchsub.deploy.pathtrack import PathTracker
 
     env = envs.make("tracking", model=model, batch_size=[1], shapes=shape, seed=0, **opts)
     manifest = {"tracking": env.spec(), "observation": {"size": env.observation_dim, "names": list(env.observation_names)}}
@@ -208,8 +208,8 @@ def test_the_manifest_spec_gives_the_training_step_limit_and_tilt_limit():
 
 
 def test_path_tracker_bad_input():
-    from deploy import DeployError
-    from deploy.pathtrack import PathTracker
+    from torchsub.deploy import DeployError
+    from torchsub.deploy.pathtrack import PathTracker
 
     env, manifest, tr = _tracker("line")
     with pytest.raises(DeployError, match="no 'tracking' block"):

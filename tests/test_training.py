@@ -7,8 +7,8 @@ import subprocess
 import pytest
 import torch
 
-from policies.configs import EnvConfig, PPOConfig, TrainConfig
-from policies.train import RunDirError, load_run, train
+from torchsub.policies.configs import EnvConfig, PPOConfig, TrainConfig
+from torchsub.policies.train import RunDirError, load_run, train
 
 EXE = shutil.which("torchsub")
 needs_cli = pytest.mark.skipif(EXE is None, reason="torchsub console script not installed (pip install .)")
@@ -58,7 +58,7 @@ def test_ppo_learns_the_report_code_task_on_a_small_budget(ppo_run):
 def test_resume_reproduces_the_uninterrupted_run(tmp_path, algo):
     common = dict(algo=algo, num_envs=32, eval_episodes=10, seed=3, checkpoint_every=1)
     if algo == "sac":
-        from policies.configs import SACConfig
+        from torchsub.policies.configs import SACConfig
 
         common["sac"] = SACConfig(init_random_frames=200, batch_size=64, updates_per_batch=2, steps_per_env=4)
         per_batch = 32 * 4

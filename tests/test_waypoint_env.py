@@ -6,8 +6,8 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from envs.tasks.waypoint import PRESETS, REWARDS
+from torchsub import envs
+from torchsub.envs.tasks.waypoint import PRESETS, REWARDS
 
 COMBOS = [
     ("bluerov2_4dof", {}),

@@ -1,1 +1,1 @@
-"""The task envs; each module registers its env with :func:`envs.registry.register_task`."""
+"""The task envs; each module registers its env with :func:`torchsub.envs.registry.register_task`."""

@@ -15,7 +15,7 @@ its observation, its reward and its termination, as pure tensor functions:
 * :meth:`TaskEnv._transition` ``(carry, action, draws, params, flags) -> dict``:
   one decision. ``carry`` holds the carried entries with ``step_count``
   already incremented, ``action`` is sanitised
-  (:func:`~envs.vehicles.base.sanitize_action`). It returns the next
+  (:func:`~torchsub.envs.vehicles.base.sanitize_action`). It returns the next
   carried entries, ``observation``, ``reward``, ``terminated``, ``success``,
   ``success_position`` (all ``[B, 1]`` where scalar per element) and may
   return ``truncated`` (default: ``step_count >= max_steps`` and not
@@ -44,7 +44,7 @@ redraw them in place at each element's reset.
 Memory layout: every per-element tensor the env makes (``state``, ``goal``,
 ``observation``, ``env.params``, ...) has the usual batch-first shape
 ``[B, k]`` but batch-innermost memory (strides ``(1, B)``, as
-:func:`~envs.vehicles.base.batch_inner` makes): one component of the whole
+:func:`~torchsub.envs.vehicles.base.batch_inner` makes): one component of the whole
 batch, ``x[:, i]``, is a contiguous row, so the elementwise physics
 vectorises (strided columns measured several times slower on CPU, eager and
 compiled). Shapes and values are unaffected; use ``.reshape``, not
@@ -72,7 +72,8 @@ from torchrl.envs import EnvBase
 from ..checks import check_range
 from ..vehicles.base import VehicleModel, batch_inner, sanitize_action
 
-__all__ = ["TaskEnv", "RANDOMISED", "done_spec", "masked_where", "DEFAULT_MAX_TILT", "resolve_max_tilt"]
+__all__ = ["TaskEnv", "RANDOMISED", "done_spec", "masked_where", "DEFAULT_MAX_TILT", "resolve_max_tilt", "last_steps",
+           "episode_outcomes", "config_names", "tilt_and_spread"]
 
 #: the attitude limit of the tasks in ArduSub's assisted modes (rad): |roll| and |pitch| above it end the episode
 #: as a failure. 20°: a pilot's working envelope (a BlueROV2 flown in STABILIZE or depth hold stays near level).
@@ -118,6 +119,29 @@ def masked_where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.
     return torch.where(mask.reshape(*mask.shape, *([1] * (b.dim() - mask.dim()))), a, b)
 
 
+def last_steps(rollout: TensorDictBase) -> torch.Tensor:
+    """Index ``[B]`` (int64) of each episode's last step in a ``[B, T]`` rollout: its first done, else T − 1."""
+    done = rollout["next", "done"].squeeze(-1)  # [B, T]
+    return torch.where(done.any(-1), done.float().argmax(-1), done.shape[1] - 1)
+
+
+def episode_outcomes(rollout: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(length [B] int64, success [B] bool)`` of each episode of a ``[B, T]`` rollout (success at its last step)."""
+    first = last_steps(rollout)
+    success = rollout["next", "success"].squeeze(-1).gather(-1, first.unsqueeze(-1)).squeeze(-1)
+    return first + 1, success
+
+
+def config_names(value: str | None, default: str) -> list[str]:
+    """A config's comma-separated names (``"helix,line"``) as a list; ``default`` when not given."""
+    return (value or default).split(",")
+
+
+def tilt_and_spread(cfg) -> dict:
+    """The 6-DOF tasks' shared options from a config: ``max_tilt`` where given, ``spread`` where on."""
+    return {**({} if cfg.max_tilt is None else {"max_tilt": cfg.max_tilt}), **({"spread": True} if cfg.spread else {})}
+
+
 def _fresh_seed() -> int:
     return int.from_bytes(os.urandom(8), "little") % (2**63)
 
@@ -143,7 +167,7 @@ class TaskEnv(EnvBase):
             (models with a ``current`` parameter; 0: the model's own).
         spread: draw each episode's vehicle from the published spread (6-DOF: the envelope of the
             published parameter sets plus the geometry's uncertainty,
-            :func:`envs.vehicles.bluerov2_6dof.published_spread` states the distribution), at every reset;
+            :func:`torchsub.envs.vehicles.bluerov2_6dof.published_spread` states the distribution), at every reset;
             ``randomise`` then scales that draw.
 
     TorchRL's ``compile=`` constructor keyword (True or a dict of

@@ -1,7 +1,7 @@
 """Hydrobatics (docs/spec.md §B's stated aim): a full 360° roll, pitch loop or yaw spin in place, batched TorchRL env.
 
 Description
-    The Heavy BlueROV2 (:class:`~envs.vehicles.bluerov2_6dof.BlueROV2_6DOF`,
+    The Heavy BlueROV2 (:class:`~torchsub.envs.vehicles.bluerov2_6dof.BlueROV2_6DOF`,
     ``frame="vectored_6dof"``, 8 thrusters: the only frame whose allocation
     reaches all six axes) starts near level at rest and must turn one full
     revolution about one body axis (``roll``: the barrel roll; ``pitch``: a
@@ -55,7 +55,7 @@ Randomisation (per element, at every reset, from the env's generator)
     start roll/pitch U(±``init_tilt``) rad (0.05), body velocities
     U(±``init_speed``) (0.05 m/s, rad/s), heading U(±π); currents and
     domain randomisation as the tracking task (``current_max``,
-    ``randomise``; :meth:`envs.tasks.base.TaskEnv._on_reset`).
+    ``randomise``; :meth:`torchsub.envs.tasks.base.TaskEnv._on_reset`).
 """
 
 from __future__ import annotations
@@ -64,10 +64,12 @@ import math
 from typing import Sequence
 
 import torch
+from tensordict import TensorDictBase
+
 from ..gnc import (euler_to_quat, quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate, quat_rotate_inverse, quat_to_rotvec, ssa)
 from ..checks import check_range
 from ..registry import register_task
-from .base import TaskEnv
+from .base import TaskEnv, last_steps, tilt_and_spread
 
 __all__ = ["HydrobaticsEnv", "MANOEUVRES"]
 
@@ -76,7 +78,80 @@ MANOEUVRES = {"roll": 0, "pitch": 1, "yaw": 2}
 _TOL = math.radians(10.0)
 
 
-@register_task("hydrobatics")
+
+def hydrobatics_metrics(rollout: TensorDictBase, env) -> dict:
+    """Per-manoeuvre figures of a ``[B, T]`` rollout of :class:`torchsub.envs.tasks.hydrobatics.HydrobaticsEnv`.
+
+    For each manoeuvre name of ``env`` (a dict of them): ``episodes``,
+    ``unfinished`` (episodes the rollout cut before their end: scored at
+    their last step, so roll the env's ``max_steps``), ``success_rate`` (the
+    env's test: a full revolution within 10°, level and on the start
+    heading within 10°, drift never above the limit), ``twist_end_deg``
+    (mean, min, max of the final rotation about the axis, signed in the
+    commanded direction),
+    ``tilt_end_deg`` and ``heading_end_deg`` (mean and max of the final
+    |value|), ``drift_max_m`` (mean and max over episodes of each episode's
+    largest drift), ``drift_end_m`` (mean), ``attitude_error_max_deg``
+    (mean of each episode's largest reference error), ``time_s`` (mean time
+    until the revolution is done: twist within 10° of ±360° and tilt within
+    10° of level, over the episodes that get there) and ``reference_s``
+    (mean duration of the commanded revolution, 2π/ω + ramp).
+    """
+    import math
+
+    done = rollout["next", "done"].squeeze(-1)
+    B, T = done.shape
+    first = last_steps(rollout)
+    at = first.unsqueeze(-1)
+    alive = torch.arange(T, device=done.device).expand(B, T) <= at
+
+    def series(key):
+        return rollout["next", key].squeeze(-1).detach().double()
+
+    def last(key):
+        return series(key).gather(1, at).squeeze(-1)
+
+    twist, tilt = series("twist"), series("tilt")
+    sign = torch.sign(rollout["rate"][:, 0, 0].double())
+    tol = math.radians(10.0)
+    complete = ((twist - sign.unsqueeze(-1) * 2 * math.pi).abs() <= tol) & (tilt <= tol) & alive
+    reached = complete.any(-1)
+    t_done = (complete.double().argmax(-1) + 1).double() * env.model.dt
+    rate = rollout["rate"][:, 0, 0].double().abs()
+    reference = 2 * math.pi / rate + env.ramp_s
+    drift_max = last("drift_max")
+    err_max = torch.where(alive, series("attitude_error"), torch.zeros_like(twist)).max(-1).values
+    success = rollout["next", "success"].squeeze(-1).gather(1, at).squeeze(-1)
+    deg = math.degrees
+    out = {}
+    for name in dict.fromkeys(env.manoeuvre_names):
+        sel = torch.tensor([n == name for n in env.manoeuvre_names], device=done.device)
+        tw = (sign * last("twist"))[sel]  # rotation in the commanded direction (a wrong-way turn is negative)
+        out[name] = {
+            "episodes": int(sel.sum()),
+            "unfinished": int((sel & ~done.any(-1)).sum()),
+            "success_rate": round(float(success[sel].double().mean()), 4),
+            "twist_end_deg": {"mean": round(deg(float(tw.mean())), 2), "min": round(deg(float(tw.min())), 2),
+                              "max": round(deg(float(tw.max())), 2)},
+            "tilt_end_deg": {"mean": round(deg(float(last("tilt")[sel].mean())), 2), "max": round(deg(float(last("tilt")[sel].max())), 2)},
+            "heading_end_deg": {"mean": round(deg(float(last("heading")[sel].abs().mean())), 2),
+                                "max": round(deg(float(last("heading")[sel].abs().max())), 2)},
+            "drift_max_m": {"mean": round(float(drift_max[sel].mean()), 4), "max": round(float(drift_max[sel].max()), 4)},
+            "drift_end_m": round(float(last("drift")[sel].mean()), 4),
+            "attitude_error_max_deg": round(deg(float(err_max[sel].mean())), 2),
+            "time_s": round(float(t_done[sel & reached].mean()), 2) if bool((sel & reached).any()) else None,
+            "reference_s": round(float(reference[sel].mean()), 2),
+        }
+    return out
+
+
+@register_task(
+    "hydrobatics", options=("manoeuvres", "rate_range", "current_max", "randomise", "spread"),
+    env_options=lambda cfg: {"current_max": cfg.current_max, "randomise": cfg.randomise, **tilt_and_spread(cfg),  # no max_tilt option
+                             **({"manoeuvres": cfg.manoeuvres.split(",")} if cfg.manoeuvres else {}),
+                             **({"rate_range": tuple(cfg.rate_range)} if cfg.rate_range is not None else {})},
+    baselines=("attitude_pd",), metrics=lambda rollout, env: {"manoeuvres": hydrobatics_metrics(rollout, env)},
+    eval_options=("manoeuvres", "rate_range", "current_max"))
 class HydrobaticsEnv(TaskEnv):
     """Batched 360° manoeuvres in place (module docstring).
 
@@ -89,10 +164,10 @@ class HydrobaticsEnv(TaskEnv):
         ramp_s, hold_s: reference ramp time and the level hold after it (s).
         fail_attitude, fail_drift: failure thresholds (rad, m).
         drift_limit: the largest drift a success may have (m).
-        current_max, randomise: as :class:`~envs.tasks.tracking.TrackingEnv`.
-        spread: each episode's vehicle drawn from the published spread (:class:`~envs.tasks.base.TaskEnv`).
+        current_max, randomise: as :class:`~torchsub.envs.tasks.tracking.TrackingEnv`.
+        spread: each episode's vehicle drawn from the published spread (:class:`~torchsub.envs.tasks.base.TaskEnv`).
         init_tilt, init_speed: start roll/pitch (rad) and body velocity (m/s, rad/s) ranges.
-        dtype, seed, compile: as :class:`~envs.tasks.waypoint.WaypointEnv`.
+        dtype, seed, compile: as :class:`~torchsub.envs.tasks.waypoint.WaypointEnv`.
     """
 
     def __init__(self, model, batch_size: Sequence[int] = (1,), device=None, *,

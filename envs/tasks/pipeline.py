@@ -1,7 +1,7 @@
 """The paper's pipeline-following task (docs/spec.md §A) as a batched, stateless TorchRL env.
 
 Description
-    A torpedo AUV (:class:`~envs.vehicles.auv_3dof.PaperAUV3DOF`) flies over a
+    A torpedo AUV (:class:`~torchsub.envs.vehicles.auv_3dof.PaperAUV3DOF`) flies over a
     pipeline lying on the seabed, seen by a downward camera. Each decision
     (1 Hz) picks a waypoint angle ``a``; the earth-frame PD controller flies
     towards the waypoint at ``a`` on a circle of radius R for 1 s (10 inner
@@ -69,10 +69,10 @@ endpoint furthest from the vehicle (docs/spec.md §A4), clipped to ±90°.
 
 Perception in the loop (``perception=True``): the observation, the lost
 flag, the side last seen and the supervisor's angle come from a rendered
-camera frame of each vehicle (:func:`perception.render.render`, water type
+camera frame of each vehicle (:func:`torchsub.perception.render.render`, water type
 ``water``, at ``altitude`` m, 640×480, the camera of
-:class:`perception.camera.PinholeCamera`) through the OpenCV detector
-(:func:`perception.pipeline.detect`) instead of the geometric rectangle; the
+:class:`torchsub.perception.camera.PinholeCamera`) through the OpenCV detector
+(:func:`torchsub.perception.pipeline.detect`) instead of the geometric rectangle; the
 reward (its ``e_dist``, ``e_angle`` and lost penalty) comes from the *true*
 visible centre-line of that same camera (a training signal, not a sensor). That camera sees 0.48 m behind to 2.71 m ahead and ±1.9 m wide
 at 2 m altitude, not exactly the rectangle above, so ``x1, y1, x2`` differ
@@ -93,7 +93,7 @@ import torch
 from ..checks import check_choice, check_range
 from ..vehicles.auv_3dof import PaperAUV3DOF
 from ..registry import register_task
-from .base import TaskEnv
+from .base import TaskEnv, config_names
 
 __all__ = ["PipelineEnv", "TRACKS", "VALIDATION_TRACKS", "SEARCHES", "camera_view", "clip_polyline", "heading_frame", "CAMERA",
            "pipeline_reward", "random_tracks", "redraw_random"]
@@ -249,7 +249,9 @@ def clip_polyline(fwd: torch.Tensor, lat: torch.Tensor, halfplanes, choose: str 
     return visible, torch.where(visible[:, None], far, zero), torch.where(visible[:, None], near, zero)
 
 
-@register_task("pipeline", own_model="auv_3dof")
+@register_task(
+    "pipeline", own_model="auv_3dof", options=("track",), env_options=lambda cfg: {"track": config_names(cfg.track, "analysis")},
+    export_refusal="pipeline policies fly the paper's AUV, not a BlueROV2 on ArduSub")
 class PipelineEnv(TaskEnv):
     """Batched pipeline following (full description in the module docstring).
 
@@ -259,7 +261,7 @@ class PipelineEnv(TaskEnv):
         track: a name in :data:`TRACKS` or a list of names (cycled over the batch).
         max_steps: decisions per episode (paper: 20).
         lost_penalty: ``h``, the reward per decision while the pipe is lost (paper: about −100).
-        rho: vehicle option (:class:`~envs.vehicles.auv_3dof.PaperAUV3DOF`).
+        rho: vehicle option (:class:`~torchsub.envs.vehicles.auv_3dof.PaperAUV3DOF`).
         radius: waypoint circle radius (m); a list gives one per vehicle (cycled over the batch).
         camera_lateral: half-width of the camera rectangle (m); a list gives one per vehicle.
         search: the safety behaviour while lost, ``rotate`` or ``last_seen`` (module docstring); a list gives one per vehicle.
@@ -267,7 +269,7 @@ class PipelineEnv(TaskEnv):
         search_rate: yaw rate of the circular search (rad/s).
         start_noise: scale of the random start (1: as stated; 0: exactly on the pipe at 0.3 m/s).
         perception, water, altitude: rendered camera and detector in the loop (module docstring).
-        dtype, seed: as :class:`~envs.tasks.waypoint.WaypointEnv`.
+        dtype, seed: as :class:`~torchsub.envs.tasks.waypoint.WaypointEnv`.
     """
 
     compilable = False  # the camera view loops over vehicles on the host
@@ -306,8 +308,8 @@ class PipelineEnv(TaskEnv):
             raise ValueError("camera_lateral sets the geometric camera rectangle; with perception=True the rendered camera's own "
                              "view is used (perception.camera.PinholeCamera), so leave camera_lateral at its default")
         if self.perception:
-            from perception.camera import PinholeCamera
-            from perception.render import WATER
+            from torchsub.perception.camera import PinholeCamera
+            from torchsub.perception.render import WATER
 
             if water not in WATER:
                 raise ValueError(f"unknown water type {water!r}; known: {sorted(WATER)}")
@@ -377,8 +379,8 @@ class PipelineEnv(TaskEnv):
 
     def _detected_endpoints(self, state: torch.Tensor):
         """From rendered frames through the detector (module docstring)."""
-        from perception.pipeline import detect
-        from perception.render import render
+        from torchsub.perception.pipeline import detect
+        from torchsub.perception.render import render
 
         def endpoints(pose, track):
             frame = render(pose, self.altitude, track, self.camera, self.water, marine_snow=20, rng=self._np_rng)
@@ -388,8 +390,8 @@ class PipelineEnv(TaskEnv):
         return self._per_vehicle_endpoints(state, endpoints)
 
     def _true_camera_endpoints(self, state: torch.Tensor):
-        """The true visible centre-line endpoints of the rendered camera (:func:`perception.render.visible_endpoints`)."""
-        from perception.render import visible_endpoints
+        """The true visible centre-line endpoints of the rendered camera (:func:`torchsub.perception.render.visible_endpoints`)."""
+        from torchsub.perception.render import visible_endpoints
 
         return self._per_vehicle_endpoints(
             state, lambda pose, track: visible_endpoints(pose, self.altitude, track, self.camera, step=0.02))

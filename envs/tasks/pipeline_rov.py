@@ -1,14 +1,14 @@
 """Pipeline following by a BlueROV2 (the paper's task, docs/spec.md §A, on the 6-DOF vehicle) as a batched TorchRL env.
 
 Description
-    A BlueROV2 (:class:`~envs.vehicles.bluerov2_6dof.BlueROV2_6DOF`, any frame
+    A BlueROV2 (:class:`~torchsub.envs.vehicles.bluerov2_6dof.BlueROV2_6DOF`, any frame
     and ArduSub mode; ALT_HOLD is the one meant for it) flies over a pipeline
     lying on a flat seabed at depth ``seabed_depth`` (m, NED z), seen by the
-    forward-down camera of :mod:`perception.camera` (a BlueROV2-like camera,
+    forward-down camera of :mod:`torchsub.perception.camera` (a BlueROV2-like camera,
     tilted 70° below the horizontal). Each decision (``model.dt``, 0.1 s) the
     policy moves the pilot's sticks; the vehicle must fly along the pipe to
-    its end. The pipelines are the paper task's (:data:`envs.tasks.pipeline.TRACKS`
-    and ``random``: :func:`~envs.tasks.pipeline.random_tracks`), the vehicle
+    its end. The pipelines are the paper task's (:data:`torchsub.envs.tasks.pipeline.TRACKS`
+    and ``random``: :func:`~torchsub.envs.tasks.pipeline.random_tracks`), the vehicle
     starting 1 m along the first segment at ``altitude`` m above the seabed.
 
 Camera (exact geometry, every element, every decision)
@@ -20,7 +20,7 @@ Camera (exact geometry, every element, every decision)
     tilted far up is cut by a chord, not by the range's circle; level at 2 m
     no corner reaches it, nose-up 20° the cut loses about a quarter of the
     visible seabed). The pipe is clipped to it
-    (:func:`~envs.tasks.pipeline.clip_polyline`); of its connected visible
+    (:func:`~torchsub.envs.tasks.pipeline.clip_polyline`); of its connected visible
     pieces the longest is used (the detector keeps the largest region; the
     paper's camera kept the one furthest along the pipeline), its two ends
     named as the detector names them: *near* the one nearer the vehicle. At 2 m altitude and
@@ -36,7 +36,7 @@ Observation ``[B, 9]`` (m, m/s, rad/s)
     vehicle); ``seen`` 1 while the pipe is in view, else 0 with the four
     coordinates 0; body surge, sway and yaw rate; ``dz`` the altitude above
     the seabed minus ``altitude`` (an echo sounder, + high). The endpoints
-    are what :func:`perception.pipeline.detect` returns from a frame
+    are what :func:`torchsub.perception.pipeline.detect` returns from a frame
     (:meth:`PipelineROVEnv.observation_from_detection` builds the same vector
     from a detection in the deployed loop).
 
@@ -71,7 +71,7 @@ the pipeline's length), ``seen`` (bool), ``e_dist``, ``e_angle``.
 
 Perception in the loop (``perception=True``, for evaluation): the observed
 endpoints come from a rendered frame of each vehicle
-(:func:`perception.render.render`, water ``water``, marine snow) through the
+(:func:`torchsub.perception.render.render`, water ``water``, marine snow) through the
 OpenCV detector, at the vehicle's altitude; the reward, progress and
 termination stay on the true geometry. The renderer draws a level camera
 (roll and pitch are not rendered; in ALT_HOLD they stay within a few degrees),
@@ -85,12 +85,13 @@ from typing import Sequence
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
 from ..checks import check_choice, check_range
 from ..gnc import quat_rotate
 from ..registry import register_task
 from ..vehicles.base import VehicleModel
-from .base import TaskEnv, resolve_max_tilt
+from .base import TaskEnv, config_names, last_steps, resolve_max_tilt, tilt_and_spread
 from .pipeline import TRACKS, _stack_tracks, clip_polyline, heading_frame, redraw_random
 
 __all__ = ["PipelineROVEnv", "search_action", "camera_footprint", "camera_from_spec", "OBSERVATION_NAMES"]
@@ -105,8 +106,8 @@ MIN_DEPRESSION = math.radians(3.0)
 
 
 def camera_from_spec(spec: dict):
-    """The :class:`perception.camera.PinholeCamera` of an env's :meth:`PipelineROVEnv.spec` (``spec["camera"]``)."""
-    from perception.camera import PinholeCamera
+    """The :class:`torchsub.perception.camera.PinholeCamera` of an env's :meth:`PipelineROVEnv.spec` (``spec["camera"]``)."""
+    from torchsub.perception.camera import PinholeCamera
 
     cam = spec["camera"]
     return PinholeCamera(int(cam["width"]), int(cam["height"]), float(cam["hfov_deg"]), float(cam["tilt_deg"]),
@@ -159,14 +160,40 @@ def _footprint_halfplanes(fwd: torch.Tensor, lat: torch.Tensor):
     return planes
 
 
-@register_task("pipeline_rov")
+
+def pipeline_rov_metrics(rollout: TensorDictBase, env) -> dict:
+    """Figures of a ``[B, T]`` rollout of :class:`torchsub.envs.tasks.pipeline_rov.PipelineROVEnv`, each episode up to its end.
+
+    ``seen_fraction`` (decisions with the pipe in view: detected, with ``perception=True``),
+    ``cross_track_rms_m`` (over every decision of every episode, true horizontal distance to the
+    pipeline), ``completion`` (mean progress at the end over the pipeline's length), ``time_s``.
+    """
+    done = rollout["next", "done"].squeeze(-1)
+    B, T = done.shape
+    first = last_steps(rollout)
+    alive = torch.arange(T, device=done.device).expand(B, T) <= first.unsqueeze(-1)
+    ct = rollout["next", "cross_track"].squeeze(-1).double()
+    seen = rollout["next", "seen"].squeeze(-1).double()
+    n = alive.sum().double()
+    completion = rollout["next", "completion"].squeeze(-1).gather(1, first.unsqueeze(-1)).squeeze(-1)  # its own track's
+    return {"seen_fraction": round(float((seen * alive).sum() / n), 4),
+            "cross_track_rms_m": round(float(((ct * ct * alive).sum() / n).sqrt()), 4),
+            "completion": round(float(completion.mean()), 4),
+            "time_s": round(float((first + 1).double().mean()) * env.model.dt, 2)}
+
+
+@register_task(
+    "pipeline_rov", options=("track", "current_max", "randomise", "max_tilt", "perception", "spread"),
+    env_options=lambda cfg: {"track": config_names(cfg.track, "random"), "current_max": cfg.current_max,
+                             "randomise": cfg.randomise, **({"perception": True} if cfg.perception else {}), **tilt_and_spread(cfg)},
+    baselines=("supervisor",), metrics=pipeline_rov_metrics, eval_options=("track", "current_max", "perception"))
 class PipelineROVEnv(TaskEnv):
     """Batched pipeline following by a BlueROV2 (module docstring).
 
     Args:
         model: ``bluerov2_6dof`` in pilot-axis mode (``mode="alt_hold"`` is the one meant for it).
         batch_size: ``[B]``.
-        track: a name in :data:`envs.tasks.pipeline.TRACKS`, ``"random"``, or a list of them (cycled over the batch).
+        track: a name in :data:`torchsub.envs.tasks.pipeline.TRACKS`, ``"random"``, or a list of them (cycled over the batch).
         altitude: start (and nominal) altitude above the seabed (m).
         seabed_depth: NED z of the seabed (m).
         max_range: the water's visibility: no part of the footprint beyond it horizontally (m).
@@ -176,7 +203,7 @@ class PipelineROVEnv(TaskEnv):
         complete_margin: progress short of the pipeline's end that completes it (m).
         start_noise: scale of the random start (lateral U(±0.3) m, heading U(±10°), surge U(0, 0.2) m/s).
         perception, water: rendered frames and the OpenCV detector in the loop (module docstring).
-        current_max, randomise, spread, max_tilt, dtype, seed: as :class:`~envs.tasks.tracking.TrackingEnv`.
+        current_max, randomise, spread, max_tilt, dtype, seed: as :class:`~torchsub.envs.tasks.tracking.TrackingEnv`.
     """
 
     def __init__(self, model: VehicleModel, batch_size: Sequence[int] = (1,), device=None, *,
@@ -213,7 +240,7 @@ class PipelineROVEnv(TaskEnv):
         self.max_tilt = resolve_max_tilt(model, max_tilt)
         super().__init__(model, batch_size, device, dtype=dtype, randomise=randomise, current_max=current_max,
                          spread=spread)
-        from perception.camera import PinholeCamera
+        from torchsub.perception.camera import PinholeCamera
 
         self.camera = PinholeCamera()
         W, H = self.camera.width, self.camera.height
@@ -233,7 +260,7 @@ class PipelineROVEnv(TaskEnv):
         self.complete_margin, self.start_noise = float(complete_margin), float(start_noise)
         self.perception = bool(perception)
         if self.perception:
-            from perception.render import WATER
+            from torchsub.perception.render import WATER
 
             check_choice("water", water, WATER)
             self.water = water
@@ -332,8 +359,8 @@ class PipelineROVEnv(TaskEnv):
 
     def _detected(self, state: torch.Tensor, dz: torch.Tensor):
         """Far/near ends and the seen flag from each vehicle's rendered frame through the detector (host loop)."""
-        from perception.pipeline import detect
-        from perception.render import render
+        from torchsub.perception.pipeline import detect
+        from torchsub.perception.render import render
 
         B = state.shape[0]
         far = torch.zeros(B, 2, dtype=state.dtype, device=state.device)
@@ -354,7 +381,7 @@ class PipelineROVEnv(TaskEnv):
     @staticmethod
     def observation_from_detection(detection) -> tuple[float, float, float, float] | None:
         """``(x1, y1, x2, y2)`` (far lateral, far forward, near lateral, near forward; m) of a
-        :class:`perception.pipeline.Detection`, or None when it found no pipe: the observation's first four
+        :class:`torchsub.perception.pipeline.Detection`, or None when it found no pipe: the observation's first four
         entries, as the deployed loop builds them."""
         if not detection.found:
             return None

@@ -1,10 +1,10 @@
 """Trajectory tracking (docs/spec.md §B's trajectories) as a batched, stateless TorchRL env.
 
 Description
-    The vehicle starts at the start of a reference path (:mod:`envs.trajectories`:
+    The vehicle starts at the start of a reference path (:mod:`torchsub.envs.trajectories`:
     ``helix``, ``lemniscate``, ``square``, ``line``; one shape per element,
     cycled from ``shapes``) and must fly along it to its end. Works with any
-    :class:`~envs.vehicles.base.VehicleModel` (pilot-axis actions).
+    :class:`~torchsub.envs.vehicles.base.VehicleModel` (pilot-axis actions).
 
 Observation ``[B, 3K + 1 + k]`` (SI units, radians)
     The report's "specific policy" idea, made general: ``K`` look-ahead
@@ -60,12 +60,14 @@ import math
 from typing import Sequence
 
 import torch
+from tensordict import TensorDictBase
+
 from ..checks import check_range
 from ..gnc import ssa
 from ..trajectories import SHAPES, trajectory
 from ..vehicles.base import VehicleModel
 from ..registry import register_task
-from .base import TaskEnv, resolve_max_tilt
+from .base import TaskEnv, config_names, last_steps, resolve_max_tilt, tilt_and_spread
 
 __all__ = ["TrackingEnv", "SENSOR_SIGMA"]
 
@@ -73,7 +75,50 @@ __all__ = ["TrackingEnv", "SENSOR_SIGMA"]
 SENSOR_SIGMA = {"position": 0.05, "heading": 0.02, "vx": 0.02, "vy": 0.02, "vz": 0.02, "omega": 0.01,
                 "u": 0.02, "v": 0.02, "w": 0.02, "p": 0.01, "q": 0.01, "r": 0.01, "gx": 0.01, "gy": 0.01, "gz": 0.01}
 
-@register_task("tracking")
+
+def tracking_metrics(rollout: TensorDictBase, ref_len: torch.Tensor, dt: float | None = None) -> dict:
+    """Per-episode tracking figures of a ``[B, T]`` rollout of :class:`torchsub.envs.tasks.tracking.TrackingEnv`.
+
+    ``success_rate`` (path completed), ``completion`` (fraction of the path's
+    points reached before the episode ended), ``cross_track_rms_m`` and
+    ``cross_track_max_m`` (means over episodes of each episode's RMS and
+    maximum), ``heading_rms_rad``, ``mean_length`` (decisions) and, given
+    the control period ``dt``, ``time_s``; the per-episode tensors under
+    ``"per_episode"``.
+    """
+    done = rollout["next", "done"].squeeze(-1)
+    B, T = done.shape
+    first = last_steps(rollout)
+    ct = rollout["next", "cross_track"].squeeze(-1).detach()
+    alive = torch.arange(T, device=done.device).expand(B, T) <= first.unsqueeze(-1)
+    rms = ((ct**2 * alive).sum(-1) / alive.sum(-1)).sqrt()
+    at = first.unsqueeze(-1)
+    success = rollout["next", "success"].squeeze(-1).gather(1, at).squeeze(-1)
+    completion = rollout["next", "progress"].squeeze(-1).gather(1, at).squeeze(-1).float() / (ref_len - 1).float()
+    ct_max = torch.where(alive, ct, torch.zeros_like(ct)).max(-1).values
+    out = {"success_rate": float(success.float().mean()), "completion": round(float(completion.mean()), 4),
+           "cross_track_rms_m": round(float(rms.mean()), 4), "cross_track_max_m": round(float(ct_max.mean()), 4),
+           "mean_length": float((first + 1).float().mean()),
+           "per_episode": {"success": success, "cross_track_rms_m": rms, "completion": completion}}
+    if ("next", "heading_error") in rollout.keys(include_nested=True):
+        he = rollout["next", "heading_error"].squeeze(-1).detach()
+        out["heading_rms_rad"] = round(float(((he**2 * alive).sum(-1) / alive.sum(-1)).sqrt().mean()), 4)
+    if dt is not None:
+        out["time_s"] = round(out["mean_length"] * dt, 2)
+    return out
+
+
+def _metrics(rollout: TensorDictBase, env) -> dict:
+    out = tracking_metrics(rollout, env.ref_len, env.model.dt)
+    out.pop("per_episode")
+    return out
+
+
+@register_task(
+    "tracking", options=("shapes", "sensor_noise", "current_max", "randomise", "max_tilt", "spread"),
+    env_options=lambda cfg: {"shapes": config_names(cfg.shapes, "line"), "current_max": cfg.current_max,
+                             "sensor_noise": cfg.sensor_noise, "randomise": cfg.randomise, **tilt_and_spread(cfg)},
+    baselines=("report_pid", "los"), metrics=_metrics, eval_options=("shapes", "current_max", "sensor_noise"))
 class TrackingEnv(TaskEnv):
     """Batched trajectory tracking (module docstring).
 
@@ -88,12 +133,12 @@ class TrackingEnv(TaskEnv):
         current_max: maximum horizontal current per axis (m/s, 6-DOF; the model's own ``current``
             option sets a fixed one instead).
         randomise: relative range of the domain randomisation (0: off).
-        spread: each episode's vehicle drawn from the published spread (:class:`~envs.tasks.base.TaskEnv`).
+        spread: each episode's vehicle drawn from the published spread (:class:`~torchsub.envs.tasks.base.TaskEnv`).
         init_speed: maximum initial body velocity per axis (m/s, rad/s).
         max_steps: truncation (decisions); default from the longest path.
         progress_weight, time_penalty: reward weights (module docstring).
         sensor_noise: multiple of :data:`SENSOR_SIGMA` seen by the observation (0: off).
-        max_tilt, dtype, seed, compile: as :class:`~envs.tasks.waypoint.WaypointEnv`.
+        max_tilt, dtype, seed, compile: as :class:`~torchsub.envs.tasks.waypoint.WaypointEnv`.
     """
 
     def __init__(self, model: VehicleModel, batch_size: Sequence[int] = (1,), device=None, *,

@@ -3,7 +3,7 @@
 Description
     Each episode a vehicle starts at the origin and must reach one goal pose
     (position and heading) within 50 decisions (report, §3: "generalisable
-    policy"; 150 with the ``usbl`` preset). Works with any :class:`~envs.vehicles.base.VehicleModel`.
+    policy"; 150 with the ``usbl`` preset). Works with any :class:`~torchsub.envs.vehicles.base.VehicleModel`.
 
 Observation ``[B, 4 + k]`` (SI units, radians)
     ``[off_x, off_y, off_z, off_θ, *motion]``: the goal offset ``goal − pos``
@@ -20,7 +20,7 @@ Action ``[B, action_dim]`` in [−1, 1]
     The model's axes (4-DOF: surge, sway, heave, yaw; 6-DOF: ArduSub pilot
     axes or raw thrusters). Non-finite entries are **neutralised**: NaN -> 0
     (centred stick), ±inf -> ±1, everything saturated to [−1, 1]
-    (:func:`~envs.vehicles.base.sanitize_action`). A wrong shape raises.
+    (:func:`~torchsub.envs.vehicles.base.sanitize_action`). A wrong shape raises.
 
 Start state and goals (``preset``)
     ``report``: start yaw ~ U(−2π, 2π); goal at distance R ~ U(0.5, 2) m in a
@@ -42,7 +42,7 @@ Termination / truncation (kept apart)
     ``terminated``: success; leaving the world (|x|, |y| > 15 m or
     |z| > 10 m); moving away (distance > d₀ + 0.5 m); |roll| or |pitch|
     above ``max_tilt`` (6-DOF: 20° by default in ArduSub's assisted modes,
-    off in MANUAL; :func:`~envs.tasks.base.resolve_max_tilt`).
+    off in MANUAL; :func:`~torchsub.envs.tasks.base.resolve_max_tilt`).
     ``truncated``: ``max_steps`` decisions (the preset's: 50, or 150 for ``usbl``).
     ``success`` is also reported on its own, with ``success_position``
     (position condition only, as the report's code tested). A non-finite
@@ -65,7 +65,7 @@ Reward (``reward=``, see :data:`REWARDS`), d the distance, e the wrapped heading
 
 Arguments
     See :class:`WaypointEnv`. Physical parameters are ``env.params`` (one set
-    per batch element, :mod:`envs.tasks.base`); pass ``params=`` to change
+    per batch element, :mod:`torchsub.envs.tasks.base`); pass ``params=`` to change
     them, or edit ``env.params`` in place.
 
 Observation latency (``max_obs_lag``, decisions; default 0: off)
@@ -80,8 +80,8 @@ Observation latency (``max_obs_lag``, decisions; default 0: off)
 Filtered navigation (``estimate=True``)
     The observation is built from a navigation filter's estimate instead of
     the true state: one filterpy EKF per element fed by simulated IMU, depth,
-    heading and USBL (:class:`perception.navigation.FilteredNavigation`, noise
-    figures in :mod:`perception.estimation`). Reward, success and
+    heading and USBL (:class:`torchsub.perception.navigation.FilteredNavigation`, noise
+    figures in :mod:`torchsub.perception.estimation`). Reward, success and
     termination stay on the true state. 1-D batches only; numpy on the CPU
     (for evaluation and small batches).
 
@@ -102,7 +102,7 @@ from ..checks import check_choice, check_range
 from ..gnc import norm, row_sum, ssa
 from ..vehicles.base import VehicleModel, stack_last
 from ..registry import register_task
-from .base import TaskEnv, resolve_max_tilt
+from .base import TaskEnv, resolve_max_tilt, tilt_and_spread
 
 __all__ = ["WaypointEnv", "WaypointPreset", "PRESETS", "REWARDS", "observe"]
 
@@ -187,9 +187,9 @@ def observe(model: VehicleModel, state: torch.Tensor, goal: torch.Tensor, offset
     ``state [..., state_dim]`` of ``model``, ``goal [..., 4]`` = ``[x, y, z, ψ]``
     in the model's frame (see the module docstring for the layout). The one
     definition of the observation: the env and the MAVLink runner
-    (:mod:`deploy.runner`) both call it, so a deployed policy sees exactly
+    (:mod:`torchsub.deploy.runner`) both call it, so a deployed policy sees exactly
     what it was trained on. Computed component by component and stacked
-    batch-innermost (:func:`~envs.vehicles.base.stack_last`).
+    batch-innermost (:func:`~torchsub.envs.vehicles.base.stack_last`).
     """
     pos = model.position(state)
     ox, oy, oz = (goal[..., i] - pos[..., i] for i in range(3))
@@ -204,7 +204,25 @@ def observe(model: VehicleModel, state: torch.Tensor, goal: torch.Tensor, offset
     return obs, heading_err
 
 
-@register_task("waypoint")
+def _env_options(cfg) -> dict:
+    return {"preset": cfg.preset, "reward": cfg.reward, **({"estimate": True} if cfg.estimate else {}),
+            **({"max_obs_lag": cfg.max_obs_lag} if cfg.max_obs_lag else {}),
+            **({"time_penalty": cfg.time_penalty} if cfg.time_penalty else {}), **tilt_and_spread(cfg)}
+
+
+@register_task(
+    "waypoint", options=("preset", "reward", "estimate", "max_obs_lag", "time_penalty", "max_tilt", "spread"),
+    env_options=_env_options, baselines=("report_pid",), eval_options=("preset", "estimate"),
+    # measured by benchmarks/ppo_sweep.py on the 4-DOF model: 98 % training success in 6-9 s (seeds 0-2)
+    # against 13 s for the fallbacks (32 steps, 4 epochs, γ 0.99, 1 M frames); A2C's γ 0.98 as PPO's.
+    # Not for the 6-DOF models: a standard-frame policy trained with them reached 100 % from rest but
+    # tumbled on chained goals (5 % on ArduSub SITL's 20-goal validation, against 100 % with the fallbacks)
+    # SAC's 640 k frames: 100 % from 384 k on (seed 0), README "Off-policy learning"
+    train_defaults={"bluerov2_4dof": {"frames": {"ppo": 655_360, "sac": 640_000},
+                                      "ppo": {"gamma": 0.98, "steps_per_env": 16, "epochs": 2},
+                                      "a2c": {"gamma": 0.98}},
+                    # the report preset's heading (0.1 rad) takes longer: README "Time-optimal waypoints"
+                    ("bluerov2_4dof", "report"): {"frames": {"ppo": 2_097_152}, "ppo": {"epochs": 4}}})
 class WaypointEnv(TaskEnv):
     """Batched waypoint task (full description in the module docstring).
 
@@ -228,9 +246,9 @@ class WaypointEnv(TaskEnv):
         max_tilt: attitude limit (rad): |roll| or |pitch| above it fails the episode; None: the mode's default
             (20° in STABILIZE/ALT_HOLD, off in MANUAL), ``math.inf``: off.
         max_obs_lag: observation latency randomisation, in decisions (module docstring; 0: off).
-        spread: each episode's vehicle drawn from the published spread (6-DOF; :class:`~envs.tasks.base.TaskEnv`).
+        spread: each episode's vehicle drawn from the published spread (6-DOF; :class:`~torchsub.envs.tasks.base.TaskEnv`).
         compile: (TorchRL's constructor keyword) the step's pure parts through ``torch.compile``
-            (:meth:`~envs.tasks.base.TaskEnv.compile`).
+            (:meth:`~torchsub.envs.tasks.base.TaskEnv.compile`).
     """
 
     multi_dim_batch = True
@@ -283,7 +301,7 @@ class WaypointEnv(TaskEnv):
         if estimate:
             if len(self.batch_size) != 1:
                 raise ValueError(f"estimate=True needs a 1-D batch, got {list(self.batch_size)}")
-            from perception.navigation import FilteredNavigation
+            from torchsub.perception.navigation import FilteredNavigation
 
             self.navigation_filter = FilteredNavigation(self.batch_size[0], model.dt, seed=0 if seed is None else int(seed))
             self.host_hooks = True

@@ -46,7 +46,7 @@ Depth (``AC_PosControl``, up axis, in the cm/s units of this firmware's ``PSC_*Z
     throttle) -> throttle ``0.5 + 0.001·(PID + FF)``, low-passed at 2 Hz
     (``POSCONTROL_THROTTLE_CUTOFF_FREQ``) before the mixer.
 
-Mixer: ArduSub's (``AP_Motors6DOF``), :func:`envs.vehicles.thrusters.mix`,
+Mixer: ArduSub's (``AP_Motors6DOF``), :func:`torchsub.envs.vehicles.thrusters.mix`,
 with all six axes (the standard frame's vertical thrusters take the roll
 output; no motor takes pitch there, so pitch is uncontrolled on it).
 
@@ -289,7 +289,7 @@ def tick(cfg: AutopilotConfig, k: dict, mem: torch.Tensor, sticks: torch.Tensor,
         z, vz: ``[B]`` depth (m, NED down) and its rate (m/s).
 
     Returns mixer inputs in the order forward, lateral, yaw, throttle, roll,
-    pitch (``[6, B]``, :data:`~envs.vehicles.thrusters.ROW_AXES`, ArduSub's normalised units, ±1 full). Roll, pitch and
+    pitch (``[6, B]``, :data:`~torchsub.envs.vehicles.thrusters.ROW_AXES`, ArduSub's normalised units, ±1 full). Roll, pitch and
     yaw run as rows of one ``[3, B]`` block (a third of the operations).
     """
     P, dt = cfg.params, 1.0 / cfg.rate_hz

@@ -80,7 +80,7 @@ class BlueROV2_4DOF(VehicleModel):
             coefficients were identified at this step, so change it only to
             study the integrator.
         parameters: ``"report"`` (the identified coefficients above) or the path of a parameter file
-            (:mod:`envs.vehicles.parameter_file`, keys ``lin quad cross gain dist_mean dist_cov``).
+            (:mod:`torchsub.envs.vehicles.parameter_file`, keys ``lin quad cross gain dist_mean dist_cov``).
     """
 
     disturbance: bool = True

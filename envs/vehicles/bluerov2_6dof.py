@@ -25,18 +25,18 @@ frame about the centre of gravity (CG)::
 * ``τ = thrust_scale · B_alloc F(out)``, plus ``(−dz·τ_y, dz·τ_x)`` in roll and pitch for thrusters all
   shifted ``dz = thruster_dz`` m down (``params``; the CG height's uncertainty), with motor outputs ``out`` from
   ArduSub's mixer (``action_mode="pilot"``) or given directly
-  (``action_mode="thrusters"``), see :mod:`envs.vehicles.thrusters`.
+  (``action_mode="thrusters"``), see :mod:`torchsub.envs.vehicles.thrusters`.
 
 Flight mode (``mode=``): ``"manual"`` (default) sends the pilot axes
 straight to the mixer, as ArduSub's MANUAL mode does. ``"stabilize"`` and
 ``"alt_hold"`` put ArduSub's attitude (and depth) controllers between the
-sticks and the mixer (:mod:`envs.vehicles.autopilot`): the action is then
+sticks and the mixer (:mod:`torchsub.envs.vehicles.autopilot`): the action is then
 the four sticks forward, lateral, throttle, yaw on both frames (roll and
 pitch held level), the controller ticks at ``autopilot_hz`` (default 40 Hz)
 inside each control period with one semi-implicit Euler step of the
 physics per tick (velocities, then the pose with the new velocities; the
 firmware's 400 Hz with RK4 matched SITL no better, README "Assisted
-modes"), and its memory (:data:`~envs.vehicles.autopilot.STATE_NAMES`) is
+modes"), and its memory (:data:`~torchsub.envs.vehicles.autopilot.STATE_NAMES`) is
 carried after the 13 physical states (``state_dim`` 13 + 27).
 
 Integration: classical RK4, ``substeps`` steps per control period ``dt``
@@ -223,7 +223,7 @@ class BlueROV2_6DOF(VehicleModel):
             thrusters; adds roll, pitch).
         parameters: a name in :data:`PARAMETER_SETS` (default ``"torchsub"``, ours; the published
             ``"von_benzon_2022"``, ``"wu_2018"``, ``"einarsson_lipenitis_2020"``), or the path of a parameter
-            file (:mod:`envs.vehicles.parameter_file`; ``torchsub fit`` writes them).
+            file (:mod:`torchsub.envs.vehicles.parameter_file`; ``torchsub fit`` writes them).
         action_mode: ``"pilot"`` (ArduSub pilot axes mixed as ArduSub does) or
             ``"thrusters"`` (one output in [-1, 1] per thruster).
         thrust_curve: ``"von_benzon_2022"`` or ``"ardusub_sitl"``.
@@ -233,7 +233,7 @@ class BlueROV2_6DOF(VehicleModel):
         mode: ``"manual"``, ``"stabilize"`` or ``"alt_hold"`` (module docstring).
         autopilot_hz: the assisted modes' controller rate (Hz; a whole number of ticks per ``dt``).
         thruster_positions: ``n`` (x, y, z) positions (m, body frame about the CG) replacing the frame's
-            sourced ones (:data:`~envs.vehicles.thrusters.FRAMES`); each finite and within 1 m.
+            sourced ones (:data:`~torchsub.envs.vehicles.thrusters.FRAMES`); each finite and within 1 m.
         allow_cob_below_cg: accept a centre of buoyancy below the CG (an unstable, self-capsizing vehicle);
             refused by default, as a sign error in a parameter file is the likelier cause.
     """

@@ -103,7 +103,7 @@ class Frame:
 #   (bluerov2_ignition: thrusters at z = 0, centre of mass 0.011 m above them), −0.043 m (CentraleNantes: its CG
 #   is computed from a box's volume, not measured). We take +0.011 m, the one source that gives the CG, the CoB
 #   and the thrusters of both frames together (docs/spec.md §D1 gives the spread; ``thruster_dz`` of
-#   :class:`~envs.vehicles.bluerov2_6dof.BlueROV2_6DOF` shifts it, and the published-spread randomisation draws it).
+#   :class:`~torchsub.envs.vehicles.bluerov2_6dof.BlueROV2_6DOF` shifts it, and the published-spread randomisation draws it).
 # * Standard frame's two vertical thrusters: at the centre, x = +0.0025 m, y = ±0.1105 m (CentraleNantesROV/bluerov2
 #   thrusters.xacro; bluerov2_ignition: (0, ±0.105) m). ArduSub's SUB_FRAME_VECTORED gives them no pitch factor
 #   (AP_Motors6DOF.cpp), as this geometry implies. Height −0.079 m (above the CG; bluerov2_ignition): a vertical

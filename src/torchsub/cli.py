@@ -26,10 +26,10 @@ from typing import Annotated, Literal, Optional  # noqa: E402
 
 import tyro  # noqa: E402
 
-from deploy import DeployError  # noqa: E402
-from deploy.runner import RunnerConfig  # noqa: E402
-from policies.configs import EnvConfig, TrainConfig  # noqa: E402
-from envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS  # noqa: E402
+from torchsub.deploy import DeployError  # noqa: E402
+from torchsub.deploy.runner import RunnerConfig  # noqa: E402
+from torchsub.policies.configs import EnvConfig, TaskName, TrainConfig  # noqa: E402
+from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS  # noqa: E402
 
 
 def _threads(n: int) -> None:
@@ -42,13 +42,13 @@ def _threads(n: int) -> None:
 
 def envs_cmd() -> None:
     """Print the registry (tasks, models, presets, rewards, Gymnasium ids) as JSON."""
-    import envs
-    import envs.gym
-    from envs.tasks.waypoint import PRESETS, REWARDS
+    from torchsub import envs
+    from torchsub.envs import gym as envs_gym
+    from torchsub.envs.tasks.waypoint import PRESETS, REWARDS
 
     print(json.dumps({
         "tasks": envs.list_tasks(), "models": envs.list_models(),
-        "presets": sorted(PRESETS), "rewards": sorted(REWARDS), "gymnasium_ids": sorted(envs.gym.GYM_IDS),
+        "presets": sorted(PRESETS), "rewards": sorted(REWARDS), "gymnasium_ids": sorted(envs_gym.GYM_IDS),
     }, indent=2))
 
 
@@ -72,8 +72,8 @@ def rollout_cmd(
     """
     import torch
 
-    from policies import make_controller
-    from policies.evaluate import episode_metrics, run_episodes
+    from torchsub.policies import make_controller
+    from torchsub.policies.evaluate import episode_metrics, run_episodes
 
     _threads(threads)
     if episodes < 1:
@@ -90,14 +90,14 @@ def rollout_cmd(
     else:
         metrics["disturbance"] = e.model.disturbance
     if plot is not None:
-        from policies.plots import plot_waypoint_trajectories
+        from torchsub.policies.plots import plot_waypoint_trajectories
 
         metrics["plot"] = str(plot_waypoint_trajectories(rollout, e.model, plot, title=f"{controller} on {env.model} ({env.preset})"))
     print(json.dumps(metrics, indent=2))
 
 
 def train_cmd(
-    task: tyro.conf.Positional[Literal["waypoint", "pipeline", "pipeline_rov", "tracking", "hydrobatics"]],
+    task: tyro.conf.Positional[TaskName],
     out: Path,
     cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig(),
     resume: bool = False,
@@ -114,7 +114,7 @@ def train_cmd(
     """
     import dataclasses
 
-    from policies.train import train
+    from torchsub.policies.train import train
 
     start = time.perf_counter()
     cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, task=task))
@@ -171,11 +171,11 @@ def eval_cmd(
                    estimate=estimate, shapes=shapes, manoeuvres=manoeuvres, rate=rate, current_max=current_max,
                    sensor_noise=sensor_noise, track=track, perception=perception, parameters=parameters)
     if run.is_file():  # an exported policy
-        from deploy.export import evaluate_exported
+        from torchsub.deploy.export import evaluate_exported
 
         result = evaluate_exported(run, **options)
     else:
-        from policies.evaluate import evaluate_run
+        from torchsub.policies.reports import evaluate_run
 
         result = evaluate_run(run, **options)
     json_output = json_output or trajectory is not None
@@ -201,11 +201,11 @@ def plot_cmd(run: tyro.conf.Positional[Path], episodes: int = 12, seed: int = 12
 
     torch.set_num_threads(1)
     if run.is_file():  # a flight log written by `torchsub deploy --log`
-        from deploy.flightlog import plot_flight_log
+        from torchsub.deploy.flightlog import plot_flight_log
 
         print(json.dumps({"flight": str(plot_flight_log(run))}, indent=2))
         return
-    from policies.reports import plot_run
+    from torchsub.policies.reports import plot_run
 
     print(json.dumps(plot_run(run, episodes=episodes, seed=seed), indent=2))
 
@@ -219,7 +219,7 @@ def export_cmd(run: tyro.conf.Positional[Path], out: Path, onnx: bool = True, th
         onnx: also write ONNX (needs the 'onnx' extra); --no-onnx skips it.
         threads: torch CPU threads.
     """
-    from deploy.export import export_run, load_policy, policy_latency
+    from torchsub.deploy.export import export_run, load_policy, policy_latency
 
     _threads(threads)
     manifest = export_run(run, out, onnx=onnx)
@@ -266,7 +266,7 @@ def deploy_cmd(
 
     import torch
 
-    from deploy.runner import Runner, read_goals
+    from torchsub.deploy.runner import Runner, read_goals
 
     torch.set_num_threads(1)
     if sum(x is not None for x in (goal, waypoints, trajectory)) > 1:
@@ -278,7 +278,7 @@ def deploy_cmd(
     elif waypoints is not None:
         goals = read_goals(waypoints)
     elif trajectory is not None:
-        from envs.trajectories import trajectory as make_trajectory
+        from torchsub.envs.trajectories import trajectory as make_trajectory
 
         key = {"helix": "radius", "line": "length"}.get(trajectory, "size")
         wp = make_trajectory(trajectory, spacing=spacing, **{key: size})
@@ -330,7 +330,7 @@ def sitl_bridge_cmd(
 
     import torch
 
-    from deploy.sitl_bridge import SitlBridge
+    from torchsub.deploy.sitl_bridge import SitlBridge
 
     torch.set_num_threads(1)
     bridge = SitlBridge(host, port, frame=frame, parameters=parameters, thrust_curve=thrust_curve, current=current,
@@ -339,8 +339,8 @@ def sitl_bridge_cmd(
     print(f"sitl-bridge: listening on udp {bridge.address[0]}:{bridge.address[1]} ({frame}); Ctrl-C to stop", file=sys.stderr)
     with contextlib.ExitStack() as stack:
         if camera:
-            from deploy.camera import CameraSimulator
-            from envs.tasks.pipeline import TRACKS
+            from torchsub.deploy.camera import CameraSimulator
+            from torchsub.envs.tasks.pipeline import TRACKS
 
             cam_host, _, cam_port = camera.rpartition(":")
             if not cam_host or not cam_port.isdigit():
@@ -405,7 +405,7 @@ def sitl_validate_cmd(
     """
     import torch
 
-    from deploy.validate import plot_validation, sitl_validate
+    from torchsub.deploy.validate import plot_validation, sitl_validate
 
     torch.set_num_threads(1)
     result = sitl_validate(policy, n_goals=goals, seed=seed, start_depth=start_depth, hold_s=hold,
@@ -458,7 +458,7 @@ def sitl_hydro_cmd(
     """
     import torch
 
-    from deploy.validate import plot_hydro_validation, sitl_hydro
+    from torchsub.deploy.validate import plot_hydro_validation, sitl_hydro
 
     torch.set_num_threads(1)
     result = sitl_hydro(policy, manoeuvres=manoeuvres.split(",") if manoeuvres else None, rate=rate,
@@ -517,7 +517,7 @@ def sitl_nav_cmd(
     """
     import torch
 
-    from deploy.validate import plot_nav_validation, sitl_nav
+    from torchsub.deploy.validate import plot_nav_validation, sitl_nav
 
     torch.set_num_threads(1)
     result = sitl_nav(policy, minutes=minutes, seed=seed, usbl_seed=usbl_seed, start_depth=start_depth,
@@ -562,7 +562,7 @@ def sitl_pipe_cmd(
     import cv2
     import torch
 
-    from deploy.validate import plot_pipe_validation, sitl_pipe
+    from torchsub.deploy.validate import plot_pipe_validation, sitl_pipe
 
     torch.set_num_threads(1)
     result = sitl_pipe(policy, track=track, camera_hz=camera_hz, water=water, perception_sim=not no_perception_sim,
@@ -611,7 +611,7 @@ def sitl_track_cmd(
     """
     import torch
 
-    from deploy.validate import plot_tracking_validation, sitl_track
+    from torchsub.deploy.validate import plot_tracking_validation, sitl_track
 
     torch.set_num_threads(1)
     result = sitl_track(policy, shapes=shapes.split(",") if shapes else None, start_depth=start_depth,
@@ -652,7 +652,7 @@ def sitl_modes_cmd(
     """
     import torch
 
-    from deploy.modes import plot_modes, sitl_modes
+    from torchsub.deploy.modes import plot_modes, sitl_modes
 
     torch.set_num_threads(1)
     result = sitl_modes(frame, rates=rates, start_depth=start_depth, settle_s=settle,
@@ -716,7 +716,7 @@ def fit_cmd(
         threads: torch CPU threads.
     """
     _threads(threads)
-    from deploy.fit import fit_logs, plan_json
+    from torchsub.deploy.fit import fit_logs, plan_json
 
     if plan:
         if logs:
@@ -749,7 +749,7 @@ def fly_plan_cmd(
         record: also record the telemetry as a .tlog here (the streams the fit needs are requested at 50 Hz; fit it
             as DIVE.bin+THIS.tlog with the vehicle's DataFlash log).
     """
-    from deploy.diveplan import fly_plan, read_plan
+    from torchsub.deploy.diveplan import fly_plan, read_plan
 
     print(json.dumps(fly_plan(connect, read_plan(plan), telemetry_timeout_s=telemetry_timeout, record=record)))
 
@@ -778,7 +778,7 @@ def sitl_dive_cmd(
     """
     import torch
 
-    from deploy.diveplan import record_dive_sitl
+    from torchsub.deploy.diveplan import record_dive_sitl
 
     torch.set_num_threads(1)
     print(json.dumps(record_dive_sitl(out, frame=frame, seed=seed, parameters=parameters, start_depth=start_depth,
@@ -809,7 +809,7 @@ def test_vehicle_cmd(
     """
     import torch
 
-    from deploy.loopback import LoopbackVehicle
+    from torchsub.deploy.loopback import LoopbackVehicle
 
     torch.set_num_threads(1)
     options = EnvConfig(model=model, frame=frame, disturbance=disturbance).model_options()
@@ -852,7 +852,7 @@ def paper_cmd(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, p
 
     import torch
 
-    from policies.paper import DEFAULT_READING, parse_ablation
+    from torchsub.policies.paper import DEFAULT_READING, parse_ablation
 
     torch.set_num_threads(1)
     if ppo_frames < 0:
@@ -867,7 +867,7 @@ def paper_cmd(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, p
         changes[name] = values[0]
     base = dataclasses.replace(DEFAULT_READING, **changes)
     if ablate:
-        from policies.paper_ablation import run_ablation
+        from torchsub.policies.paper_ablation import run_ablation
 
         result = run_ablation(out, ablate, base=base, grid=grid, repeats=repeats, episodes=episodes, seed=seed,
                               progress=not quiet)
@@ -876,7 +876,7 @@ def paper_cmd(out: Path, repeats: int = 5, episodes: int = 500, seed: int = 0, p
         return
     if grid:
         raise ValueError("--grid needs --ablate")
-    from policies.paper_experiment import run_paper
+    from torchsub.policies.paper_experiment import run_paper
 
     print(json.dumps(run_paper(out, repeats=repeats, episodes=episodes, seed=seed, ppo_frames=ppo_frames,
                                progress=not quiet, reading=base), indent=2))

@@ -9,7 +9,7 @@ detected endpoint and the true visible centre-line endpoint (near with
 near, far with far), over frames where both the detector and the truth see
 a pipe. Detection rate over frames with a pipe in view; false-positive rate
 over empty frames. fps: the detector alone on one thread at 640×480.
-Estimator: the 10-minute survey of :func:`perception.estimation.lawnmower`.
+Estimator: the 10-minute survey of :func:`torchsub.perception.estimation.lawnmower`.
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ import time
 import cv2
 import numpy as np
 
-from envs.tasks.pipeline import TRACKS
+from torchsub.envs.tasks.pipeline import TRACKS
 
-from perception.camera import PinholeCamera
-from perception.estimation import lawnmower, run_estimator, simulate_sensors
-from perception.pipeline import detect
-from perception.render import WATER, render, visible_endpoints
+from torchsub.perception.camera import PinholeCamera
+from torchsub.perception.estimation import lawnmower, run_estimator, simulate_sensors
+from torchsub.perception.pipeline import detect
+from torchsub.perception.render import WATER, render, visible_endpoints
 
 __all__ = ["detector_bench", "estimator_bench", "random_view"]
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.camera import PinholeCamera
-from perception.pipeline import detect, draw_detection
-from perception.render import render, visible_endpoints
+from torchsub.perception.camera import PinholeCamera
+from torchsub.perception.pipeline import detect, draw_detection
+from torchsub.perception.render import render, visible_endpoints
 
 __all__ = ["flight_strip", "estimate_plot"]
 
@@ -29,7 +29,7 @@ def flight_strip(out_dir: Path, water: str = "clear", altitude: float = 2.0, dec
     """Fly the heuristic along the analysis track, render and detect every decision; write strip.png and flight.avi."""
     import torch
 
-    from envs.tasks.pipeline import TRACKS, PipelineEnv
+    from torchsub.envs.tasks.pipeline import TRACKS, PipelineEnv
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -66,13 +66,13 @@ def flight_strip(out_dir: Path, water: str = "clear", altitude: float = 2.0, dec
 
 
 def estimate_plot(out_dir: Path, seconds: float = 600.0, seed: int = 0) -> dict:
-    """The survey of :func:`perception.estimation.lawnmower`: truth, raw USBL, estimate -> estimate.png."""
+    """The survey of :func:`torchsub.perception.estimation.lawnmower`: truth, raw USBL, estimate -> estimate.png."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from perception.estimation import lawnmower, run_estimator, simulate_sensors
+    from torchsub.perception.estimation import lawnmower, run_estimator, simulate_sensors
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
