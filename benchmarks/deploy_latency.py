@@ -6,7 +6,7 @@
    single-observation calls on one CPU thread (median, p99, µs), for the
    TorchScript module and, if installed, onnxruntime.
 2. Flies the policy with the MAVLink runner over UDP loopback against the
-   test vehicle (``torchsub test-vehicle``, its own process; no disturbance) at
+   test vehicle (``torchsub serve test-vehicle``, its own process; no disturbance) at
    ``--rate`` Hz through a square of waypoints 0.8 m apart for ``--seconds``,
    and reports the control period (median) and its jitter ``|period − 1/rate|``
    (median, p99, ms), the per-cycle compute time and the waypoints reached.
@@ -98,11 +98,11 @@ def main() -> None:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
             probe.bind(("127.0.0.1", 0))
             port = probe.getsockname()[1]
-        vehicle = subprocess.Popen([sys.executable, "-m", "torchsub.cli", "test-vehicle", "--port", str(port), "--model", man["model"],
+        vehicle = subprocess.Popen([sys.executable, "-m", "torchsub.cli", "serve", "test-vehicle", "--port", str(port), "--model", man["model"],
                                     *(["--disturbance", "False"] if man["model"] == "bluerov2_4dof" else []),
                                     "--duration", str(args.seconds + 60)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            cfg = RunnerConfig(connect=f"udpout:127.0.0.1:{port}", rate_hz=args.rate, arm=True,
+            cfg = RunnerConfig(target=f"udpout:127.0.0.1:{port}", rate_hz=args.rate, arm=True,
                                duration_s=args.seconds, exit_on_arrival=False, connect_timeout_s=60)
             summary = Runner(out, square * 10, cfg).run()
         finally:

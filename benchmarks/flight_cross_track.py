@@ -1,6 +1,6 @@
 """Cross-track error of a runner flight log against the dense reference path (prints JSON).
 
-    torchsub deploy policy.pt ... --trajectory lemniscate --size 3 --spacing 0.5 --log lem.csv > lem.json
+    torchsub fly policy.pt ... --trajectory lemniscate --size 3 --spacing 0.5 --log lem.csv > lem.json
     python benchmarks/flight_cross_track.py lem.csv lem.json --shape lemniscate --size 3
 
 The goals are offsets from where the vehicle started flying, so the path is

@@ -8,7 +8,7 @@ The policy's own model (its manifest: model, frame, flight mode) flies
 ±1.5 rad, from rest at the origin) for ``--seconds``, with the observation
 delayed by each of ``--lags`` decisions (the first one repeated until there
 are enough). A goal counts as held when the vehicle stays within the
-policy's success thresholds for ``--hold-s`` (``torchsub sitl-validate``'s
+policy's success thresholds for ``--hold-s`` (``torchsub fly --target sitl``'s
 test). Also the late depth error's spread (std over the last half, mean
 over goals): a limit cycle shows there first. Why: ArduSub SITL's EKF depth
 lags the truth by ~0.2 s (README, "Assisted modes"). ``--parameters``: fly

@@ -2,9 +2,9 @@
 
     python benchmarks/square_flights.py runs/main.pt --flights 20 --out runs/square    # about 35 s a flight
 
-Each flight starts ``torchsub test-vehicle`` (its own port and disturbance seed), waits 2-6 s (the vehicle drifts
+Each flight starts ``torchsub serve test-vehicle`` (its own port and disturbance seed), waits 2-6 s (the vehicle drifts
 in its identified disturbance meanwhile, so every flight starts elsewhere, and the runner arms it at a different
-time after its boot: the pilot-input failsafe's window, README "Deployment"), then flies ``torchsub deploy POLICY
+time after its boot: the pilot-input failsafe's window, README "Deployment"), then flies ``torchsub fly POLICY
 --arm --trajectory square --size 2 --spacing 0.5``. Prints one JSON line per flight and a summary: goals reached,
 wall time, start offset, how the flight ended.
 """
@@ -21,11 +21,11 @@ from pathlib import Path
 
 
 def fly(policy: Path, seed: int, port: int, wait_s: float, out: Path) -> dict:
-    vehicle = subprocess.Popen(["torchsub", "test-vehicle", "--port", str(port), "--seed", str(seed), "--duration", "200"],
+    vehicle = subprocess.Popen(["torchsub", "serve", "test-vehicle", "--port", str(port), "--seed", str(seed), "--duration", "200"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(wait_s)
-        cmd = ["torchsub", "deploy", str(policy), "--connect", f"udpout:127.0.0.1:{port}", "--arm", "--trajectory",
+        cmd = ["torchsub", "fly", str(policy), "--target", f"udpout:127.0.0.1:{port}", "--arm", "--trajectory",
                "square", "--size", "2", "--spacing", "0.5", "--log", str(out / f"square_{seed}.csv")]
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=150)
     finally:

@@ -5,7 +5,7 @@
 
 Each policy flies, in the sim, :func:`obs_lag_hold.hold_test`'s seeded goals (from rest, ±0.6 m, ±1.5 rad) on each
 vehicle below, and a goal counts as held when the vehicle stays 1 s within the policy's success thresholds
-(``torchsub sitl-validate``'s test; no observation lag). The vehicles: the policy's own model, the fit validation's
+(``torchsub fly --target sitl``'s test; no observation lag). The vehicles: the policy's own model, the fit validation's
 true vehicle (``--truth``), and von Benzon et al. 2022's Heavy (the default) with every added mass, every damping
 coefficient (linear and quadratic) and the thrust scaled at the corners of the ±30 % box the fit's validation
 draws its truth from (issue: "von Benzon with ±30 % on damping, added mass and thrust"), plus three beyond it:

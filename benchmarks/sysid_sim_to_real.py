@@ -8,7 +8,7 @@ subprocesses so the figures are theirs:
 * ``torchsub eval R --parameters TRUTH --json``: 1000 episodes in the sim on the true vehicle (success and mean
   length in decisions of 0.1 s);
 * with ``--sitl`` (inside ``netns-run``, ``ARDUSUB_SITL`` set): ``torchsub export R --out R.pt`` and
-  ``torchsub sitl-validate R.pt --bridge-parameters TRUTH --no-steps --instance I``: 20 chained goals on ArduSub
+  ``torchsub fly R.pt --target sitl --bridge-parameters TRUTH --no-steps --instance I``: 20 chained goals on ArduSub
   SITL whose bridge runs the true vehicle (success, mean time to goal, path RMS against the policy's own sim).
 
 Then per vehicle the mean and spread over the seeds. Usage:
@@ -72,8 +72,8 @@ def main() -> None:
                 js = args.out / f"{name}-s{seed}.sitl.json"
                 if trained or not js.is_file():  # a flight of this very policy, already flown, is read (a resumed run)
                     run([exe, "export", str(rd), "--out", str(pt), "--no-onnx"])
-                    run([exe, "sitl-validate", str(pt), "--bridge-parameters", str(args.truth), "--no-steps",
-                         "--instance", str(args.instance), "--json-out", str(js)])
+                    run([exe, "fly", str(pt), "--target", "sitl", "--bridge-parameters", str(args.truth), "--no-steps",
+                         "--instance", str(args.instance), "--out", str(js)])
                 o = json.loads(js.read_text())["overall"]
                 row.update(sitl_success=o["sitl_success_rate"], sitl_mean_time_s=o["sitl_mean_time_s"],
                            own_sim_mean_time_s=o["sim_mean_time_s"], path_rms_m_mean=o.get("path_rms_m_mean"))

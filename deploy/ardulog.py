@@ -17,8 +17,8 @@ Two kinds of log, chosen by the file's suffix:
 
 * **Both**, ``DIVE.bin+DIVE.tlog`` (one argument): the states from the
   DataFlash log, the motor outputs from the ``.tlog``'s ``SERVO_OUTPUT_RAW``
-  of the same flight, whose stream can run at 50 Hz (``torchsub fly-plan
-  --record``, ``torchsub sitl-dive``) where the DataFlash log has ``RCOU``
+  of the same flight, whose stream can run at 50 Hz (``torchsub fly
+  --record``, ``torchsub fly excitation --target sitl``) where the DataFlash log has ``RCOU``
   only at ~10 Hz (ArduSub's ``Sub::ten_hz_logging_loop``). Both carry the
   autopilot's boot clock (``TimeUS``; ``time_usec``, uint32 µs, unwrapped at
   2³² µs and placed in its period by the link's ``time_boot_ms``), so
@@ -341,7 +341,7 @@ def _merge_outputs(t_rc, pwm_rc, bin_path: Path, tlog: Path) -> tuple[torch.Tens
     rows, counts = _read_messages(tlog, "tlog")
     if len(rows["SERVO_OUTPUT_RAW"]) < 2:
         raise LogError(f"{tlog}: no SERVO_OUTPUT_RAW (motor outputs) to merge with {bin_path}; record telemetry with "
-                       f"that stream on (SET_MESSAGE_INTERVAL, `torchsub fly-plan --record`)")
+                       f"that stream on (SET_MESSAGE_INTERVAL, `torchsub fly --record`)")
     t_s, pwm_s = _servo_table(rows, tlog)
     inside = (t_rc >= t_s[0]) & (t_rc <= t_s[-1])
     if int(inside.sum()) < 10:

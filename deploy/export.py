@@ -47,7 +47,7 @@ from torch import nn
 
 from .ardusub import PILOT_AXIS
 
-__all__ = ["ExportedPolicy", "PolicyFileError", "export_run", "load_policy", "MANIFEST_FORMAT", "UNITS", "policy_latency"]
+__all__ = ["export_summary", "ExportedPolicy", "PolicyFileError", "export_run", "load_policy", "MANIFEST_FORMAT", "UNITS", "policy_latency"]
 
 MANIFEST_FORMAT = "torchsub.policy"
 MANIFEST_VERSION = 1
@@ -140,6 +140,20 @@ def _quiet_jit():
         warnings.filterwarnings("ignore", message=r".*torch\.jit.*deprecated.*")
         warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit.*")
         yield
+
+
+def export_summary(out: Path, manifest: dict) -> dict:
+    """What ``torchsub export`` prints: the files written, the policy's interface, its check and its CPU latency."""
+    out = Path(out)
+    module, _ = load_policy(out)
+    return {
+        "files": {k: str(out.with_name(v["path"])) for k, v in manifest["files"].items()},
+        "manifest": str(out.with_suffix(".json")), "model": manifest["model"], "task": manifest["task"],
+        "observation": manifest["observation"]["names"], "action": manifest["action"]["axes"],
+        "control_rate_hz": manifest["control_rate_hz"], "check": manifest["check"],
+        "onnx_max_abs_diff": manifest["files"].get("onnx", {}).get("max_abs_diff_vs_torchscript"),
+        "latency_cpu_1_thread": policy_latency(module, manifest["observation"]["size"]),
+    }
 
 
 def export_run(run_dir: Path, out: Path, onnx: bool = True, check_samples: int = 1000, seed: int = 0) -> dict:

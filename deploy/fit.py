@@ -4,13 +4,15 @@ The pieces: :mod:`torchsub.deploy.ardulog` reads the logs onto one clock,
 :mod:`torchsub.envs.sysid` fits the batched model to them (method, loss, priors and
 bounds in its docstring), :mod:`torchsub.envs.vehicles.parameter_file` writes the
 result where ``envs.make(..., parameters=PATH)``, ``torchsub train
---parameters`` and ``torchsub sitl-bridge --parameters`` read it.
+--parameters`` and ``torchsub serve sitl-bridge --parameters`` read it.
 """
 
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, Optional
 
 import torch
 
@@ -19,7 +21,7 @@ from torchsub.envs.sysid import ITERS
 from . import DeployError
 from .diveplan import plan_json
 
-__all__ = ["fit_logs", "plan_json", "plot_predictions"]
+__all__ = ["FitOptions", "fit_logs", "plan_json", "plot_predictions"]
 
 
 def _model(model: str, frame: str, prior: str | None, dt: float):
@@ -83,6 +85,45 @@ def _scan(loss, xs, refine_rounds: int, report) -> tuple[float, dict]:
     return min(losses, key=losses.get), losses
 
 
+@dataclass(frozen=True)
+class FitOptions:
+    """The options of a fit (``torchsub fit``'s flags); :func:`fit_logs` takes them as keywords."""
+
+    model: Literal["bluerov2_6dof", "bluerov2_4dof"] = "bluerov2_6dof"
+    """the model to fit: bluerov2_6dof (from motor outputs) or bluerov2_4dof (the report's model, from pilot
+    axes)."""
+    frame: Literal["vectored", "vectored_6dof"] = "vectored_6dof"
+    """6-DOF thruster frame of the vehicle that flew the logs (and of --plan)."""
+    prior: Optional[str] = None
+    """start and prior values: a parameter set or file (default the model's own)."""
+    out: Path = Path("fitted.json")
+    """the parameter file to write (envs.make(..., parameters=PATH), torchsub train/sitl-bridge --parameters)."""
+    validate: tuple[Path, ...] = ()
+    """held-out logs: open-loop prediction errors of the fitted and of the prior model on them."""
+    horizon: Optional[int] = None
+    """steps per segment (default 20 = 2 s for the 6-DOF model, 1 for the 4-DOF model)."""
+    stride: Optional[int] = None
+    """steps between segment starts (default 3; 1 for the 4-DOF model)."""
+    iters: int = 400
+    """L-BFGS iterations of the fit (envs.sysid.ITERS; the lead scans' short fits run 50)."""
+    blocks: int = 5
+    """jackknife blocks for the uncertainty (0: Hessian only)."""
+    dt: float = 0.1
+    """the log's resampling step and the model's control period (s)."""
+    predict_s: float = 5.0
+    """the --validate prediction horizon (s)."""
+    plot: Optional[Path] = None
+    """also plot the held-out predictions against the log here (PNG; needs --validate)."""
+    inputs: Literal["mean", "sample"] = "mean"
+    """each model step's input: the logged outputs' mean over the step, or their sample at its start."""
+    leads: Optional[tuple[float, ...]] = None
+    """input leads to scan (s; the logged outputs moved this much earlier, negative later; default
+    deploy.fit.LEADS); the fit uses the one with the least loss."""
+    accel: bool = True
+    """also fit the accelerometer's acceleration where every log has one (6-DOF; --no-accel: the states alone)."""
+
+
+
 def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", prior: str | None = None,
              out: Path | None = Path("fitted.json"), validate=(), horizon: int | None = None, stride: int | None = None,
              iters: int = ITERS, blocks: int = 5, dt: float = 0.1, predict_s: float = 5.0, plot: Path | None = None,
@@ -101,6 +142,7 @@ def fit_logs(logs, model: str = "bluerov2_6dof", frame: str = "vectored_6dof", p
     input-timing uncertainty (:func:`torchsub.envs.sysid.fit`; 0: none). ``accel``: fit the accelerometer too, where every log
     has one (:mod:`torchsub.envs.sysid`), at the lead chosen the same way from ``accel_leads`` (with the input lead fixed).
     """
+    leads = LEADS if leads is None else leads  # None: the default scan (torchsub fit without --leads)
     from torchsub.envs import sysid
     from torchsub.envs.vehicles.parameter_file import save_parameter_file
 

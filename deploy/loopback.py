@@ -69,7 +69,7 @@ from .ardusub import (
     decode_manual_control, decode_rc_override, joystick_gain,
 )
 
-__all__ = ["LoopbackVehicle", "PARAMS", "DEFAULT_RATES_HZ"]
+__all__ = ["serve_test_vehicle", "LoopbackVehicle", "PARAMS", "DEFAULT_RATES_HZ"]
 
 M = mavlink2
 #: ArduSub default stream rates (Hz) of the messages this vehicle sends
@@ -528,3 +528,24 @@ class LoopbackVehicle(BackgroundServer):
             return self._mav.servo_output_raw_encode(int(now * 1e6) & 0xFFFFFFFF, 0, *pwm[:8])
         # SYS_STATUS: a healthy 16 V battery (mV), no sensors flagged
         return self._mav.sys_status_encode(0, 0, 0, 0, 16000, -1, -1, 0, 0, 0, 0, 0, 0)
+
+
+def serve_test_vehicle(host: str = "127.0.0.1", port: int = 14550, *, model: str = "bluerov2_4dof",
+                       model_options: dict | None = None, seed: int = 0, start_depth: float = 0.0,
+                       duration: float | None = None, announce=lambda line: None) -> dict:
+    """``torchsub serve test-vehicle``: serve a :class:`LoopbackVehicle` until ``duration`` s (or Ctrl-C); what it saw."""
+    import time
+
+    vehicle = LoopbackVehicle(host, port, model=model, model_options=model_options or {}, seed=seed,
+                              start_position_ned=(0.0, 0.0, start_depth)).start()
+    announce(f"test-vehicle: {model} on udp {vehicle.address[0]}:{vehicle.address[1]}; Ctrl-C to stop")
+    try:
+        end = None if duration is None else time.monotonic() + duration
+        while end is None or time.monotonic() < end:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        vehicle.stop()
+    return {"events": [vars(e) for e in vehicle.events], "rejected": vehicle.rejected,
+            "bad_packets": vehicle.bad_packets, "position_ned": vehicle.navigation()["position_ned"]}

@@ -1,4 +1,4 @@
-"""ArduSub's assisted modes, firmware against our batched layer (``torchsub sitl-modes``).
+"""ArduSub's assisted modes, firmware against our batched layer (``torchsub fly steps --target sitl``).
 
 For one frame, in one SITL session (:class:`torchsub.deploy.sitl.ArduSubSitl`, our
 bridge as its physics, true state recorded at 100 Hz of SITL time):

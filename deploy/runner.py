@@ -1,4 +1,4 @@
-"""Fly an exported policy on ArduSub over MAVLink (``torchsub deploy``).
+"""Fly an exported policy on ArduSub over MAVLink (``torchsub fly``).
 
 The runner is a MAVLink GCS (system id 255, component 191 = onboard
 computer; ArduSub ignores pilot input from any other system id):
@@ -77,7 +77,7 @@ from .ardusub import (
 from .export import PolicyFileError, load_policy
 from .flightlog import FlightLog
 
-__all__ = ["Runner", "RunnerConfig", "DeployError", "safe_action", "read_goals"]
+__all__ = ["Runner", "RunnerConfig", "LinkOptions", "NavOptions", "CameraOptions", "DeployError", "safe_action", "read_goals"]
 
 
 def _period_stats(periods: list[float], nominal: float, scale: float = 1.0) -> dict | None:
@@ -97,11 +97,11 @@ def _period_stats(periods: list[float], nominal: float, scale: float = 1.0) -> d
 
 
 @dataclass
-class RunnerConfig:
-    """Options of :class:`Runner` (the CLI's ``torchsub deploy`` flags)."""
+class LinkOptions:
+    """The MAVLink link to the vehicle: connection, pacing, arming and the failsafes (every flight)."""
 
-    connect: str = "udpout:127.0.0.1:14550"
-    """pymavlink connection URL"""
+    target: str = "udpout:127.0.0.1:14550"
+    """the vehicle: a pymavlink connection URL (udpout:HOST:PORT, tcp:HOST:PORT, udpin:0.0.0.0:PORT, a serial device)"""
     rate_hz: float | None = None
     """control rate; default the policy's (its training control period)"""
     mode: str | None = None
@@ -127,27 +127,14 @@ class RunnerConfig:
     """wait this long for the vehicle heartbeat, acks and the first telemetry"""
     duration_s: float | None = None
     """stop after this long (default: until the last goal is reached, or Ctrl-C)"""
-    exit_on_arrival: bool = True
-    """stop when the last goal is reached"""
-    hold_s: float = 0.0
-    """stay at each goal this long (s, on the loop's clock) before advancing"""
-    goal_timeout_s: float | None = None
-    """give up a goal not reached after this long (s, on the loop's clock) and go on to the next; default never"""
-    fixed_legs: bool = False
-    """fly each goal for exactly ``goal_timeout_s``, then the next, never judging arrival on the position source:
-    the sim's episode, for a validator that scores the legs on the truth (``torchsub sitl-nav``)"""
     log: Path | None = None
     """CSV flight log (every cycle); default none"""
-    track: str | None = None
-    """tracking policies: the reference shape to fly from the start pose (default: the first it trained on;
-    deploy.pathtrack)"""
-    manoeuvre: str | None = None
-    """hydrobatics policies: roll (barrel roll), pitch (loop) or yaw (spin), from the start pose (default: the first
-    it trained on; deploy.manoeuvre)"""
-    manoeuvre_rate: float | None = None
-    """hydrobatics policies: the manoeuvre's peak rate (rad/s; default: the middle of its trained range)"""
-    manoeuvre_direction: int = 1
-    """hydrobatics policies: +1 or -1, the revolution's sign about the body axis"""
+
+
+@dataclass
+class NavOptions:
+    """The position source, and this package's navigation filter when it is the source (waypoint flights)."""
+
     navigation: str = "autopilot"
     """position source: autopilot (its LOCAL_POSITION_NED: an EKF with a position source) or filter (this package's
     navigation filter on the autopilot's IMU, depth and attitude plus USBL fixes over UDP; deploy.onboard_nav)"""
@@ -171,12 +158,44 @@ class RunnerConfig:
     nav_hold_after_s: float = 2.0
     """navigation filter: still without a fix this long after going neutral -> ALT_HOLD (the autopilot holds depth
     and heading) until fixes are fused again, then back to the policy's mode"""
+
+
+@dataclass
+class CameraOptions:
+    """The camera's frames and the lost-pipe stages (pipeline flights)."""
+
     camera: str = "0.0.0.0:27100"
     """pipeline policies: host:port the camera's frames arrive on (deploy.camera's datagrams)"""
     frame_timeout_s: float = 1.0
     """pipeline policies: no camera frame newer than this (vehicle s) -> the lost-pipe stages (deploy.pipefollow)"""
     neutral_s: float = 2.0
     """pipeline policies: after the search, sticks centred this long (s) before ALT_HOLD holds the vehicle"""
+
+
+@dataclass
+class RunnerConfig(CameraOptions, NavOptions, LinkOptions):
+    """Options of :class:`Runner`: the link, navigation and camera groups (shared by every ``torchsub fly``), and
+    the flight's own: its goals' behaviour and the reference a tracking or hydrobatics policy flies."""
+
+    exit_on_arrival: bool = True
+    """stop when the last goal is reached"""
+    hold_s: float = 0.0
+    """stay at each goal this long (s, on the loop's clock) before advancing"""
+    goal_timeout_s: float | None = None
+    """give up a goal not reached after this long (s, on the loop's clock) and go on to the next; default never"""
+    fixed_legs: bool = False
+    """fly each goal for exactly ``goal_timeout_s``, then the next, never judging arrival on the position source:
+    the sim's episode, for a validator that scores the legs on the truth (``torchsub fly --target sitl --navigation filter``)"""
+    track: str | None = None
+    """tracking policies: the reference shape to fly from the start pose (default: the first it trained on;
+    deploy.pathtrack)"""
+    manoeuvre: str | None = None
+    """hydrobatics policies: roll (barrel roll), pitch (loop) or yaw (spin), from the start pose (default: the first
+    it trained on; deploy.manoeuvre)"""
+    manoeuvre_rate: float | None = None
+    """hydrobatics policies: the manoeuvre's peak rate (rad/s; default: the middle of its trained range)"""
+    manoeuvre_direction: int = 1
+    """hydrobatics policies: +1 or -1, the revolution's sign about the body axis"""
 
     def validate(self) -> "RunnerConfig":
         for name, lo, hi in (("telemetry_hz", 0.2, 400.0), ("telemetry_timeout_s", 0.01, 60.0),
@@ -197,7 +216,7 @@ class RunnerConfig:
             raise DeployError("fixed_legs flies each goal for goal_timeout_s: give goal_timeout_s")
         if self.fixed_legs and (self.track is not None or self.manoeuvre is not None or self.hold_s):
             raise DeployError("fixed_legs applies to waypoint goals without hold_s (each goal is flown for "
-                              "goal_timeout_s), not to --track or --manoeuvre")
+                              "goal_timeout_s), not to --shapes or --manoeuvres")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise DeployError(f"duration_s must be positive, got {self.duration_s!r}")
         if self.telemetry_timeout_s < 2.0 / self.telemetry_hz:
@@ -297,10 +316,10 @@ class Runner:
             raise DeployError(f"policy was trained for task {self.task!r}; the runner flies 'waypoint', 'tracking', "
                               f"'hydrobatics' and 'pipeline_rov' policies")
         if self.cfg.track is not None and self.task != "tracking":
-            raise DeployError(f"--track flies a tracking policy's reference path; this is a {self.task!r} policy "
+            raise DeployError(f"--shapes flies a tracking policy's reference path; this is a {self.task!r} policy "
                               f"(give it goals, or --trajectory to chain a path's points as goals)")
         if (self.cfg.manoeuvre is not None or self.cfg.manoeuvre_rate is not None) and self.task != "hydrobatics":
-            raise DeployError(f"--manoeuvre and --manoeuvre-rate fly a hydrobatics policy; this is a {self.task!r} policy")
+            raise DeployError(f"--manoeuvres and --rate fly a hydrobatics policy; this is a {self.task!r} policy")
         if man.get("action_mode", "pilot") != "pilot":
             raise DeployError("policy commands raw thrusters (action_mode 'thrusters'); MANUAL_CONTROL carries pilot "
                               "axes only: fly it through the SITL bridge's servo path instead")
@@ -333,7 +352,7 @@ class Runner:
             from .pathtrack import PathTracker
 
             if goals:
-                raise DeployError("a tracking policy follows its reference path (--track SHAPE), not goals")
+                raise DeployError("a tracking policy follows its reference path (--shapes SHAPE), not goals")
             self.episode = PathTracker(self.model, man, self.cfg.track)
         elif self.task == "hydrobatics":
             from .manoeuvre import ManoeuvreFlight
@@ -344,7 +363,7 @@ class Runner:
                                   "--navigation autopilot)")
 
             if goals:
-                raise DeployError("a hydrobatics policy flies a manoeuvre where it starts (--manoeuvre NAME), not goals")
+                raise DeployError("a hydrobatics policy flies a manoeuvre where it starts (--manoeuvres NAME), not goals")
             self.episode = ManoeuvreFlight(self.model, man, self.cfg.manoeuvre, self.cfg.manoeuvre_rate,
                                            self.cfg.manoeuvre_direction)
         elif self.task == "pipeline_rov":
@@ -395,10 +414,10 @@ class Runner:
         from pymavlink import mavutil
 
         try:
-            self.mav = mavutil.mavlink_connection(self.cfg.connect, source_system=GCS_SYSID, source_component=RUNNER_COMPID,
+            self.mav = mavutil.mavlink_connection(self.cfg.target, source_system=GCS_SYSID, source_component=RUNNER_COMPID,
                                                   dialect="ardupilotmega", autoreconnect=True)
         except Exception as exc:  # pymavlink raises many kinds for a bad URL or device
-            raise DeployError(f"cannot open MAVLink connection {self.cfg.connect!r}: {exc}") from None
+            raise DeployError(f"cannot open MAVLink connection {self.cfg.target!r}: {exc}") from None
         self.mav.robust_parsing = True
         if hasattr(self.mav, "mav"):
             self.mav.mav.robust_parsing = True
@@ -607,7 +626,7 @@ class Runner:
             self._wait("a vehicle heartbeat", lambda: self.target is not None)
         except DeployError:
             if self.non_sub:
-                raise DeployError(f"no ArduSub heartbeat (type 12, autopilot 3) at {self.cfg.connect}; heard only "
+                raise DeployError(f"no ArduSub heartbeat (type 12, autopilot 3) at {self.cfg.target}; heard only "
                                   f"{', '.join(sorted(self.non_sub))}: not a submarine") from None
             raise
         # on the vehicle clock a cycle starts at an ATTITUDE report: ask for a whole multiple of the control rate
@@ -712,7 +731,7 @@ class Runner:
         self._armed_by_us = False
         self._neutral_until_flying, self._last_neutral_sent = False, -math.inf
         self._last_hb_sent = -math.inf
-        summary: dict = {"connect": self.cfg.connect, "policy_model": self.model.name, "rate_hz": self.rate_hz,
+        summary: dict = {"target": self.cfg.target, "policy_model": self.model.name, "rate_hz": self.rate_hz,
                          "pilot_input": self.cfg.pilot_input, "clock": self.cfg.clock}
         self._commanded = False
         self.telemetry_timeout_s = self.cfg.telemetry_timeout_s

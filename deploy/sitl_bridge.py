@@ -1,4 +1,4 @@
-"""ArduPilot SITL's JSON physics backend, served by our 6-DOF BlueROV2 (``torchsub sitl-bridge``).
+"""ArduPilot SITL's JSON physics backend, served by our 6-DOF BlueROV2 (``torchsub serve sitl-bridge``).
 
 A real ArduSub SITL started as ``ardusub --model JSON`` (or ``sim_vehicle.py
 -v ArduSub -f JSON``) sends its servo outputs over UDP to port 9002 (+10 per
@@ -48,6 +48,8 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
 
 import torch
 
@@ -56,7 +58,7 @@ from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS, GRAVITY  # 
 
 from ._service import BackgroundServer
 
-__all__ = ["ServoPacket", "SitlPacketError", "decode_servo_packet", "encode_servo_packet", "encode_state", "SitlBridge",
+__all__ = ["BridgeOptions", "serve_bridge", "ServoPacket", "SitlPacketError", "decode_servo_packet", "encode_servo_packet", "encode_state", "SitlBridge",
            "MAGIC_16", "MAGIC_32"]
 
 MAGIC_16, MAGIC_32 = 18458, 29569
@@ -124,7 +126,7 @@ class SitlBridge(BackgroundServer):
         record_hz: if > 0, keep the true state at about this rate of SITL time in :attr:`truth`
             (rows ``(t_s, north, east, down, roll, pitch, yaw, vn, ve, vd, p, q, r)``: s, m, rad, m/s NED,
             rad/s body; ``t_s`` is SITL's own clock, as its ``time_boot_ms``), for
-            comparing a flight with the batched sim (``torchsub sitl-validate``).
+            comparing a flight with the batched sim (``torchsub fly --target sitl``).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 9002, *, frame: str = "vectored",
@@ -260,3 +262,79 @@ class SitlBridge(BackgroundServer):
         self.serve()
 
 
+@dataclass(frozen=True)
+class BridgeOptions:
+    """The bridge served by ``torchsub serve sitl-bridge`` (:func:`serve_bridge` takes them as keywords)."""
+
+    host: str = "127.0.0.1"
+    """address to listen on (loopback by default)."""
+    port: int = 9002
+    """UDP port (SITL sends to 9002, +10 per instance)."""
+    frame: Literal["vectored", "vectored_6dof"] = "vectored"
+    """ArduSub frame: 'vectored' (FRAME_CONFIG 1, 6 motors) or 'vectored_6dof' (Heavy, 8)."""
+    parameters: str = DEFAULT_PARAMETERS
+    """6-DOF parameter set (torchsub, von_benzon_2022, wu_2018, einarsson_lipenitis_2020) or a parameter file
+    (`torchsub fit` writes them)."""
+    thrust_curve: Literal["von_benzon_2022", "ardusub_sitl"] = "von_benzon_2022"
+    """T200 curve of the thrusters."""
+    current: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """ocean current, NED (m/s)."""
+    start_depth: float = 0.0
+    """start (and reset) depth (m, down +)."""
+    hold_start: bool = True
+    """hold the vehicle at its start pose until the first thrust (it would float up during SITL's boot)."""
+    duration: Optional[float] = None
+    """stop after this many seconds (default: until Ctrl-C)."""
+    camera: Optional[str] = None
+    """also render the vehicle's camera from the bridge's true pose and send the frames to this HOST:PORT
+    (deploy.camera's datagrams; `torchsub fly PIPELINE.pt --camera` receives them)."""
+    camera_track: Literal["analysis", "mirror", "paper_validation", "validation"] = "paper_validation"
+    """the pipeline the camera sees (envs.tasks.pipeline.TRACKS, NED from the bridge's origin)."""
+    camera_hz: float = 10.0
+    """frames per second of SITL's clock."""
+    seabed_depth: float = 3.0
+    """the flat seabed's depth (m) under the pipeline."""
+
+
+
+def serve_bridge(host: str = "127.0.0.1", port: int = 9002, *, frame: str = "vectored", parameters: str = DEFAULT_PARAMETERS,
+                 thrust_curve: str = "von_benzon_2022", current=(0.0, 0.0, 0.0), start_depth: float = 0.0,
+                 hold_start: bool = True, duration: float | None = None, camera: str | None = None,
+                 camera_track: str = "paper_validation", camera_hz: float = 10.0, seabed_depth: float = 3.0,
+                 announce=lambda line: None) -> dict:
+    """Serve SITL's JSON physics protocol until ``duration`` (or Ctrl-C); with ``camera`` (HOST:PORT) also render the
+    vehicle's camera from the bridge's true pose and send its frames there (:mod:`torchsub.deploy.camera`). Returns
+    the bridge's counters; ``announce`` gets one line per thing started."""
+    import contextlib
+
+    from . import DeployError
+
+    bridge = SitlBridge(host, port, frame=frame, parameters=parameters, thrust_curve=thrust_curve, current=current,
+                        start_position_ned=(0.0, 0.0, start_depth), hold_start=hold_start,
+                        record_hz=50.0 if camera else 0.0)
+    announce(f"sitl-bridge: listening on udp {bridge.address[0]}:{bridge.address[1]} ({frame}); Ctrl-C to stop")
+    with contextlib.ExitStack() as stack:
+        if camera:
+            from torchsub.envs.tasks.pipeline import TRACKS
+
+            from .camera import CameraSimulator
+
+            cam_host, _, cam_port = camera.rpartition(":")
+            if not cam_host or not cam_port.isdigit():
+                raise DeployError(f"--camera must be HOST:PORT, got {camera!r}")
+
+            def truth():
+                rows = bridge.truth
+                if len(rows) > 1000:
+                    del rows[:-100]  # the camera needs the newest row only: bounded memory on a long session
+                return (rows[-1][0], list(rows[-1][1:4]), list(rows[-1][4:7])) if rows else None
+
+            stack.enter_context(CameraSimulator(truth, (cam_host, int(cam_port)), TRACKS[camera_track], seabed_depth,
+                                                rate_hz=camera_hz))
+            announce(f"sitl-bridge: camera frames of {camera_track} to udp {camera} at {camera_hz:g} Hz")
+        try:
+            return bridge.serve(duration)
+        except KeyboardInterrupt:
+            return dict(bridge.stats)
+        finally:
+            bridge.sock.close()

@@ -1,4 +1,4 @@
-"""Sim versus real firmware: fly one exported policy in the batched sim and on ArduSub SITL (``torchsub sitl-validate``).
+"""Sim versus real firmware: fly one exported policy in the batched sim and on ArduSub SITL (``torchsub fly --target sitl``).
 
 What it does, for a 6-DOF waypoint policy (its manifest names the frame):
 
@@ -295,7 +295,7 @@ def sitl_validate(policy: Path, n_goals: int = 20, seed: int = 0, start_depth: f
     vehicle = bridge_parameters or man.get("model_options", {}).get("parameters", DEFAULT_PARAMETERS)
     with ArduSubSitl(frame, start_position_ned=(0.0, 0.0, start_depth),
                      bridge_options={"record_hz": 50, "parameters": vehicle}, **(sitl_options or {})) as sitl:
-        cfg.connect = sitl.url
+        cfg.target = sitl.url
         runner = Runner(policy, goals, cfg)
         if progress:
             print(f"sitl-validate: {frame}, {n_goals} goals; waiting for the EKF (about 45 s) ...", file=sys.stderr, flush=True)
@@ -490,7 +490,7 @@ def _sitl_episodes(policy, pol, man, model, flights, start_depth: float, sitl_op
                      bridge_options={"record_hz": 50, "parameters": vehicle}, **sitl_options) as sitl:
         for k, (label, overrides, _) in enumerate(flights):
             cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, "exit_on_arrival": True,
-                                  **(runner_options or {}), "connect": sitl.url, **overrides})
+                                  **(runner_options or {}), "target": sitl.url, **overrides})
             if k > 0:
                 _wait_level(sitl.bridge, label, progress, command)
             if progress:
@@ -543,7 +543,7 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
                repeats: int = 1) -> dict:
     """Fly a 6-DOF tracking policy along each of ``shapes`` on ArduSub SITL, and the same flight in the sim.
 
-    One :class:`torchsub.deploy.runner.Runner` flight per shape (``--track``: the path laid from where the vehicle is,
+    One :class:`torchsub.deploy.runner.Runner` flight per shape (``--shapes``: the path laid from where the vehicle is,
     :mod:`torchsub.deploy.pathtrack`), flown on the autopilot's ``LOCAL_POSITION_NED`` in the policy's flight mode, each
     ending as an episode ends (completion, off track, tilt, step limit); the sim flies the same anchored path
     (:func:`_sitl_episodes`). Per shape: both sides' tracking figures (completion, cross-track RMS and max,
@@ -631,7 +631,7 @@ def sitl_hydro(policy: Path, manoeuvres=None, rate: float | None = None, directi
                bridge_parameters: str | None = None) -> dict:
     """Fly a Heavy-frame hydrobatics policy's manoeuvres on ArduSub SITL (MANUAL), and the same in the sim.
 
-    One :class:`torchsub.deploy.runner.Runner` flight per manoeuvre (``--manoeuvre``, :mod:`torchsub.deploy.manoeuvre`: started
+    One :class:`torchsub.deploy.runner.Runner` flight per manoeuvre (``--manoeuvres``, :mod:`torchsub.deploy.manoeuvre`: started
     level where the vehicle is, the roll and pitch axes sent as RC channels 1-2, or ``MANUAL_CONTROL``'s s/t
     extensions), at peak ``rate`` (rad/s; default the middle of the trained range) in ``direction``, ending as
     the episode ends; the sim flies the same manoeuvre (:func:`_sitl_episodes`). Per manoeuvre: both sides'
@@ -848,7 +848,7 @@ def sitl_nav(policy: Path, minutes: float = 5.0, n_goals: int = 200, seed: int =
             print("sitl-nav: waiting for ArduSub's EKF to converge (about 45 s) ...", file=sys.stderr, flush=True)
         _wait_for_ekf(sitl)
         with UsblSimulator(truth, ("127.0.0.1", port), seed=usbl_seed) as usbl:
-            cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, **(runner_options or {}), "connect": sitl.url,
+            cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, **(runner_options or {}), "target": sitl.url,
                                   "navigation": "filter", "usbl": f"127.0.0.1:{port}", "depth_message": "SCALED_PRESSURE",
                                   "start_depth_m": start_depth, "goal_timeout_s": goal_timeout_s, "hold_s": hold_s,
                                   "fixed_legs": fixed_legs,
@@ -1090,7 +1090,7 @@ def sitl_pipe(policy: Path, track: str = "paper_validation", sitl_options: dict 
         keep = max(1, int(round(strip_every_s * camera_hz)))
         with CameraSimulator(truth, ("127.0.0.1", port), track_ned, float(spec["seabed_depth"]), water=water,
                              rate_hz=camera_hz, keep_every=keep, seed=0) as camera:
-            cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, **(runner_options or {}), "connect": sitl.url,
+            cfg = RunnerConfig(**{"arm": True, "connect_timeout_s": 120.0, **(runner_options or {}), "target": sitl.url,
                                   "camera": f"127.0.0.1:{port}", "clock": "vehicle",
                                   "duration_s": 3.0 * limit * float(man["dt_s"]) + 120.0})  # a wall cap
             if progress:

@@ -16,4 +16,12 @@ before one of these imports.
 from . import gym as _gym  # noqa: F401  (registers the Gymnasium ids)
 from .registry import MODELS, TASKS, list_models, list_tasks, make, make_model
 
-__all__ = ["make", "make_model", "MODELS", "TASKS", "list_models", "list_tasks"]
+__all__ = ["make", "make_model", "MODELS", "TASKS", "list_models", "list_tasks", "describe"]
+
+
+def describe() -> dict:
+    """The registry as data: tasks, models, the waypoint task's presets and rewards, the Gymnasium ids (``torchsub envs``)."""
+    from .tasks.waypoint import PRESETS, REWARDS
+
+    return {"tasks": list_tasks(), "models": list_models(), "presets": sorted(PRESETS), "rewards": sorted(REWARDS),
+            "gymnasium_ids": sorted(_gym.GYM_IDS)}

@@ -8,7 +8,7 @@
   delayed-fix handling and reset; sensor simulators with stated noise figures.
 * :mod:`torchsub.perception.navigation`: the filter run per vehicle inside a batched env.
 
-The figures of ``torchsub perception-bench`` and the ``perception-demo``
+The figures of ``torchsub perception bench`` and the ``perception-demo``
 flight sit in the application layer (:mod:`torchsub.perception_bench`,
 :mod:`torchsub.perception_demo`): they fly the pipeline task's tracks, and
 perception, the lowest layer, imports nothing above it.

@@ -23,7 +23,7 @@ Steps (``detect``), for a BGR ``uint8 [H, W, 3]`` frame:
    the camera. Returned as ``(forward, starboard)`` m and, for the pipeline
    task, as its ``(x, y)`` = (lateral, forward) convention.
 
-Where it fails (measured by ``torchsub perception-bench``): turbid water at
+Where it fails (measured by ``torchsub perception bench``): turbid water at
 altitude (the pipe's colour is gone into the veiling light), a corner's two
 legs are one straight ``fitLine`` (the endpoints are still right), pipes
 parallel to and touching an image edge (one long border run), and anything

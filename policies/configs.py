@@ -141,7 +141,9 @@ class EnvConfig:
             if getattr(self, name) != defaults[name] and name not in entry.options:
                 tasks = [t for t, e in SPECS.items() if name in e.options]
                 names = tasks[0] if len(tasks) == 1 else ", ".join(tasks[:-1]) + " and " + tasks[-1]
-                raise ValueError(f"--{name.replace('_', '-')} applies to the {names} task{'s' * (len(tasks) > 1)} only")
+                own = ", ".join(f"--{o.replace('_', '-')}" for o in entry.options) or "none"
+                raise ValueError(f"--{name.replace('_', '-')} applies to the {names} task{'s' * (len(tasks) > 1)} only; "
+                                 f"the {self.task} task's own options: {own}")
         for name in ("track", "shapes", "manoeuvres"):
             value = getattr(self, name)
             if value is not None and not all(part.strip() for part in value.split(",")):

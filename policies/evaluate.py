@@ -9,14 +9,56 @@ condition), return and episode length (mean and standard deviation).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
 
 import torch
 from tensordict import TensorDictBase
 
 from torchsub.envs.tasks.base import episode_outcomes, last_steps
 
-__all__ = ["run_episodes", "episode_metrics", "evaluate",
+__all__ = ["EvalOptions", "summary_lines", "run_episodes", "episode_metrics", "evaluate", "rollout_controller",
            "evaluate_policy", "eval_overrides", "eval_setup"]
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """What an evaluation runs (``torchsub eval``'s flags): :func:`torchsub.policies.reports.evaluate_run` and :func:`torchsub.deploy.export.evaluate_exported` take them as keywords."""
+
+    episodes: int = 1000
+    """number of evaluation episodes."""
+    seed: int = 12345
+    """env seed: the same seed gives the same goals (and disturbances) to every controller."""
+    baselines: tuple[Literal["report_pid", "los", "attitude_pd", "supervisor"], ...] = ()
+    """classic controllers to evaluate on the same episodes ('los' on the tracking task only, 'attitude_pd' on
+    the hydrobatics task only)."""
+    preset: Optional[Literal["report", "report_code", "usbl"]] = None
+    """evaluate on another goal preset than the run was trained on."""
+    estimate: bool = False
+    """observe a navigation filter's estimate (simulated IMU, depth, USBL) instead of the true state."""
+    shapes: Optional[str] = None
+    """tracking runs: evaluate on these trajectory shapes (comma-separated) instead of the trained ones."""
+    trajectory: Optional[Literal["helix", "lemniscate", "square", "line"]] = None
+    """tracking runs: one shape; prints {"trajectory", "controllers": {policy, los, report_pid}} with
+    completion, cross-track RMS and max, heading RMS and time for each, on the same episodes."""
+    manoeuvres: Optional[str] = None
+    """hydrobatics runs: evaluate these manoeuvres (comma-separated from roll, pitch, yaw)."""
+    rate: Optional[float] = None
+    """hydrobatics runs: fix the reference's peak rate (rad/s) instead of the trained range."""
+    current_max: Optional[float] = None
+    """tracking and hydrobatics runs: evaluate in currents up to this (m/s) instead of the trained ones."""
+    sensor_noise: Optional[float] = None
+    """tracking runs: observation noise, a multiple of the nominal sensor model, instead of the trained one."""
+    track: Optional[str] = None
+    """pipeline_rov runs: evaluate on these pipelines (comma-separated names, or random) instead of the trained
+    ones."""
+    perception: bool = False
+    """pipeline_rov runs: the OpenCV detector on rendered frames in the loop (slow: ~35 ms per vehicle and
+    decision)."""
+    parameters: Optional[str] = None
+    """evaluate on another vehicle: a parameter set or a parameter file (`torchsub fit` writes them)."""
+
 
 
 @torch.no_grad()
@@ -103,7 +145,9 @@ def eval_overrides(task: str, **values) -> dict:
         if name not in entry.eval_options and name != "parameters":
             flag = "--rate" if name == "rate_range" else f"--{name.replace('_', '-')}"
             users = [t for t, e in SPECS.items() if name in e.eval_options]
-            raise ValueError(f"{flag} applies to {' and '.join(users)} runs, not {task!r} runs")
+            own = ", ".join("--rate" if o == "rate_range" else f"--{o.replace('_', '-')}" for o in entry.eval_options)
+            raise ValueError(f"{flag} applies to {' and '.join(users)} runs, not {task!r} runs; a {task} run's evaluation "
+                             f"takes --parameters{', ' + own if own else ''}")
     if "parameters" in out:  # one vehicle: a run trained on the published spread is evaluated on that vehicle alone
         out["spread"] = False
     return out
@@ -172,3 +216,38 @@ def eval_setup(env_cfg, *, episodes: int, baselines=(), trajectory: str | None =
         overrides["shapes"] = trajectory
         baselines = tuple(dict.fromkeys((*baselines, "los", "report_pid")))
     return dataclasses.replace(env_cfg, **eval_overrides(env_cfg.task, **overrides)), baselines
+
+
+def rollout_controller(env_cfg, controller: str, *, episodes: int, seed: int, plot=None) -> dict:
+    """``torchsub rollout``: a classic controller (or ``random`` / ``zero`` actions) on one episode per batch element
+    of ``env_cfg``'s env (an :class:`~torchsub.policies.configs.EnvConfig`); its metrics, and with ``plot`` a PNG of
+    the first episodes' trajectories."""
+    from .baselines import make_controller
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    start = time.perf_counter()
+    e = env_cfg.make(episodes, seed)
+    torch.manual_seed(seed)
+    rollout = run_episodes(e, make_controller(controller, e))
+    metrics = episode_metrics(rollout)
+    metrics.update(controller=controller, task=env_cfg.task, model=env_cfg.model, preset=env_cfg.preset,
+                   reward=e.reward_name, seed=seed, wall_time_s=round(time.perf_counter() - start, 3))
+    if env_cfg.model == "bluerov2_6dof":
+        metrics["frame"] = e.model.frame
+    else:
+        metrics["disturbance"] = e.model.disturbance
+    if plot is not None:
+        from .plots import plot_waypoint_trajectories
+
+        metrics["plot"] = str(plot_waypoint_trajectories(rollout, e.model, plot,
+                                                         title=f"{controller} on {env_cfg.model} ({env_cfg.preset})"))
+    return metrics
+
+
+def summary_lines(result: dict) -> list[str]:
+    """One line per controller of an evaluation's result (``torchsub eval`` without ``--json``)."""
+    rows = [("policy", result)] + list(result.get("baselines", {}).items())
+    return [f"{name:>10}: success {m['success_rate']:.1%} (position only {m['success_rate_position_only']:.1%}), "
+            f"return {m['mean_return']:.1f} ± {m['std_return']:.1f}, length {m['mean_length']:.2f} ± {m['std_length']:.2f}"
+            f" over {m['episodes']} episodes" for name, m in rows]

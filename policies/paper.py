@@ -42,6 +42,7 @@ the paper's semi-gradient rules on linear nets, not losses to differentiate).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -54,7 +55,7 @@ from torchsub.envs.tasks.pipeline import SEARCHES
 from .rbf import PAPER_STATE_CENTRES, NormalisedRBF, default_widths, paper_action_centres_rad
 from .skewnormal import SkewNormal
 
-__all__ = ["PaperConfig", "Reading", "READING_CHOICES", "parse_ablation", "CACLA", "SARSA", "sigma_schedule", "state_features",
+__all__ = ["PaperConfig", "Reading", "READING_CHOICES", "parse_ablation", "reading_from", "CACLA", "SARSA", "sigma_schedule", "state_features",
            "HALF_PI", "WIDTHS", "DEFAULT_READING", "deviations"]
 
 HALF_PI = math.pi / 2
@@ -205,6 +206,19 @@ def parse_ablation(spec: str, flag: str = "--ablate") -> tuple[str, list]:
             raise ValueError(f"{flag} {name}: cannot read {text!r}") from None
         out.append(check(v))
     return name, out
+
+
+def reading_from(specs) -> "Reading":
+    """The default reading with ``torchsub paper --reading NAME=value`` changes laid over it (one value per name)."""
+    changes = {}
+    for spec in specs:
+        name, values = parse_ablation(spec, "--reading")
+        if name in changes:
+            raise ValueError(f"--reading names {name!r} twice")
+        if len(values) != 1:
+            raise ValueError(f"--reading takes one value per name (NAME=value), got {spec!r}; use --ablate to vary it")
+        changes[name] = values[0]
+    return dataclasses.replace(DEFAULT_READING, **changes)
 
 
 def sigma_schedule(episode: int, episodes: int, cfg: PaperConfig) -> float:

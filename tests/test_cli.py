@@ -25,6 +25,28 @@ def test_envs_lists_the_registry():
     assert set(out["presets"]) == {"report", "report_code", "usbl"}
 
 
+def test_the_command_line_has_eleven_commands_and_two_groups():
+    # issue 36: at most 12 commands; `fly` for every flight, `serve` and `perception` groups of their own
+    import re
+
+    top = run("--help").stdout
+    names = re.findall(r"• ([a-z][a-z-]*)", top)
+    assert names == ["envs", "rollout", "train", "eval", "plot", "export", "fly", "fit", "paper", "serve", "perception"]
+    assert re.findall(r"• ([a-z][a-z-]*)", run("serve", "--help").stdout) == ["test-vehicle", "sitl-bridge"]
+    assert re.findall(r"• ([a-z][a-z-]*)", run("perception", "--help").stdout) == ["bench", "demo"]
+    proc = run("perception", "bench", "--frames", "0", check=False)
+    assert proc.returncode == 2 and "--frames must be >= 1" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_an_unknown_task_or_another_task_s_option_is_one_line_naming_the_valid_ones(tmp_path):
+    proc = run("train", "nope", "--out", str(tmp_path / "r"), check=False)
+    assert proc.returncode == 2 and "hydrobatics" in proc.stderr and "waypoint" in proc.stderr
+    proc = run("train", "waypoint", "--shapes", "line", "--out", str(tmp_path / "r"), check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    (line,) = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert "--shapes applies to the tracking task only" in line and "--preset, --reward" in line
+
+
 @pytest.mark.parametrize("preset", ["report", "report_code"])
 def test_rollout_prints_evaluation_json_and_plots(tmp_path, preset):
     png = tmp_path / "traj.png"

@@ -158,9 +158,9 @@ def test_runner_refuses_a_policy_that_does_not_fit(tmp_path, exported):
             Runner(path, [GOAL], RunnerConfig())
     with pytest.raises(DeployError, match="no goals"):
         Runner(out, [], RunnerConfig())
-    with pytest.raises(DeployError, match="--track flies a tracking policy"):
+    with pytest.raises(DeployError, match="--shapes flies a tracking policy"):
         Runner(out, [GOAL], RunnerConfig(track="line"))
-    with pytest.raises(DeployError, match="--manoeuvre and --manoeuvre-rate fly a hydrobatics policy"):
+    with pytest.raises(DeployError, match="--manoeuvres and --rate fly a hydrobatics policy"):
         Runner(out, [GOAL], RunnerConfig(manoeuvre="roll"))
     with pytest.raises(DeployError, match="manoeuvre_direction must be 1 or -1"):
         Runner(out, [GOAL], RunnerConfig(manoeuvre_direction=0))
@@ -257,7 +257,7 @@ def test_waypoint_files(tmp_path):
 # ------------------------------------------------------------------ loopback flights
 def _runner(out, vehicle, tmp_path, **kw):
     host, port = vehicle.address
-    cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10,
+    cfg = RunnerConfig(target=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10,
                        log=tmp_path / "flight.csv", **kw)
     return Runner(out, [GOAL], cfg)
 
@@ -427,7 +427,7 @@ def test_runner_refuses_a_vehicle_that_is_not_a_submarine(exported):
     th = threading.Thread(target=serve, daemon=True)
     th.start()
     try:
-        runner = Runner(out, [GOAL], RunnerConfig(connect=f"udpout:127.0.0.1:{plane.getsockname()[1]}", connect_timeout_s=2))
+        runner = Runner(out, [GOAL], RunnerConfig(target=f"udpout:127.0.0.1:{plane.getsockname()[1]}", connect_timeout_s=2))
         with pytest.raises(DeployError, match="heard only type 1 autopilot 3.*not a submarine"):
             runner.run()
     finally:
@@ -436,18 +436,54 @@ def test_runner_refuses_a_vehicle_that_is_not_a_submarine(exported):
         plane.close()
 
 
+def test_fly_refuses_what_a_flight_does_not_take(tmp_path, exported):
+    # one name per concept across flights, and an option a flight does not read is an error naming those that do
+    import json
+
+    from torchsub.deploy.diveplan import plan_json
+    from torchsub.deploy.fly import FlightOptions, SitlOptions, fly
+    from torchsub.deploy.runner import LinkOptions
+
+    _, out, _ = exported  # a waypoint policy
+    with pytest.raises(DeployError, match="--manoeuvres applies to hydrobatics flights, not to a waypoint flight on a URL"):
+        fly(str(out), flight=FlightOptions(manoeuvres="roll"))
+    with pytest.raises(DeployError, match="--goals applies to waypoint on sitl flights"):
+        fly(str(out), flight=FlightOptions(goals=5))
+    with pytest.raises(DeployError, match="--bridge-parameters applies to --target sitl"):
+        fly(str(out), flight=FlightOptions(goal=(1.0, 0.0, 0.0, 0.0)), sitl=SitlOptions(bridge_parameters="wu_2018"))
+    with pytest.raises(DeployError, match="--record applies to excitation on a URL flights"):
+        fly("steps", link=LinkOptions(target="sitl"), flight=FlightOptions(record=tmp_path / "x.tlog"))
+    with pytest.raises(DeployError, match="steps flies on --target sitl only"):
+        fly("steps")
+    with pytest.raises(DeployError, match="excitation on sitl: give --out"):
+        fly("excitation", link=LinkOptions(target="sitl"))
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps(plan_json("vectored", 0)))
+    with pytest.raises(DeployError, match="a plan file flies on a URL"):
+        fly(str(plan), link=LinkOptions(target="sitl"))
+    from torchsub.deploy.export import PolicyFileError
+
+    with pytest.raises(PolicyFileError, match="does not exist"):
+        fly(str(tmp_path / "none.pt"))
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")
 def test_deploy_cli_errors_are_one_line(tmp_path, exported):
     _, out, _ = exported
-    proc = subprocess.run([EXE, "deploy", str(out)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([EXE, "fly", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "no goals: pass one of --goal" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([EXE, "deploy", str(out), "--trajectory", "square", "--goal", "1", "0", "0", "0"],
+    proc = subprocess.run([EXE, "fly", str(out), "--trajectory", "square", "--goal", "1", "0", "0", "0"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "give one of --goal" in proc.stderr
-    proc = subprocess.run([EXE, "deploy", str(out), "--track", "line"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "--track flies a tracking policy" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([EXE, "deploy", str(tmp_path / "none.pt"), "--goal", "1", "0", "0", "0"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([EXE, "fly", str(out), "--shapes", "line"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--shapes applies to tracking flights, not to a waypoint flight" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    proc = subprocess.run([EXE, "fly", str(out), "--goal", "1", "0", "0", "0", "--instance", "3"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--instance applies to --target sitl" in proc.stderr
+    proc = subprocess.run([EXE, "fly", "steps"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "steps flies on --target sitl only" in proc.stderr
+    proc = subprocess.run([EXE, "fly", str(tmp_path / "none.pt"), "--goal", "1", "0", "0", "0"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([EXE, "export", str(tmp_path / "norun"), "--out", str(tmp_path / "p.pt")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "does not exist" in proc.stderr
@@ -488,7 +524,7 @@ def test_goals_are_offsets_from_the_start_with_hold_and_timeout(exported, tmp_pa
     goals = [GOAL, (20.0, 0.0, 0.2, 0.0)]  # the 2nd: 20 m away, out of reach within the timeout
     with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}, start_position_ned=start) as vehicle:
         host, port = vehicle.address
-        cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, hold_s=0.5,
+        cfg = RunnerConfig(target=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, hold_s=0.5,
                            goal_timeout_s=4.0, duration_s=30, log=tmp_path / "flight.csv")
         result = Runner(out, goals, cfg).run()
     assert [round(v, 2) for v in result["origin_ned"]] == list(start)
@@ -514,7 +550,7 @@ def test_neutral_input_precedes_arming_so_the_pilot_failsafe_cannot_disarm_a_lat
                          params={"FS_PILOT_TIMEOUT": 3.0}) as vehicle:
         time.sleep(2.6)  # the runner's arming lands around the failsafe's 3 s after boot
         host, port = vehicle.address
-        cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, duration_s=3.0)
+        cfg = RunnerConfig(target=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, duration_s=3.0)
         result = Runner(out, [GOAL], cfg).run()
         arm_t = next(e.t for e in vehicle.events if e.kind == "arm")
     assert not any(e.kind == "disarm" and "failsafe" in e.detail for e in vehicle.events), vehicle.events
@@ -523,7 +559,7 @@ def test_neutral_input_precedes_arming_so_the_pilot_failsafe_cannot_disarm_a_lat
 
     with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
         host, port = vehicle.address
-        cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, duration_s=20.0)
+        cfg = RunnerConfig(target=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, duration_s=20.0)
         runner = Runner(out, [(5.0, 0.0, 0.0, 0.0)], cfg)
         timer = threading.Timer(2.0, lambda: (vehicle._text(2, "Lost manual control"), vehicle._arm(False, "test")))
         timer.start()
@@ -539,11 +575,11 @@ def test_fixed_legs_fly_each_goal_for_its_whole_time_without_judging_arrival(exp
     _, out, _ = exported
     with pytest.raises(DeployError, match="goal_timeout_s"):
         RunnerConfig(fixed_legs=True).validate()
-    with pytest.raises(DeployError, match="not to --track"):
+    with pytest.raises(DeployError, match="not to --shapes"):
         RunnerConfig(fixed_legs=True, goal_timeout_s=5.0, track="line").validate()
     with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
         host, port = vehicle.address
-        cfg = RunnerConfig(connect=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, goal_timeout_s=2.0,
+        cfg = RunnerConfig(target=f"udpout:{host}:{port}", arm=True, connect_timeout_s=10, goal_timeout_s=2.0,
                            fixed_legs=True, duration_s=30)
         runner = Runner(out, [GOAL, (0.0, 0.0, 0.0, 0.0)], cfg)
         result = runner.run()

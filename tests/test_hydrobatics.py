@@ -195,7 +195,7 @@ def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
     export_run(run, tmp_path / "hydro.pt", onnx=False)
     for direction in (1, -1):
         with LoopbackVehicle(model="bluerov2_6dof", model_options={"frame": "vectored_6dof"}) as vehicle:
-            cfg = RunnerConfig(connect=f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", arm=True,
+            cfg = RunnerConfig(target=f"udpout:{vehicle.address[0]}:{vehicle.address[1]}", arm=True,
                                manoeuvre_rate=3.0, manoeuvre_direction=direction)
             flight = Runner(tmp_path / "hydro.pt", [], cfg).run()
         h = flight["hydrobatics"]

@@ -167,3 +167,32 @@ def test_the_repository_stands_alone():
     assert hits == []
     for doc in ("spec.md", "ardusub.md", "perception.md"):
         assert (ROOT / "docs" / doc).is_file(), doc
+
+
+@pytest.mark.slow
+def test_the_wheel_installs_one_top_level_package(tmp_path):
+    # the layers install as torchsub.envs, ...: nothing named envs, policies, deploy or perception (PyPI projects)
+    # lands at the top of site-packages, and the whole tree of each layer is in the wheel
+    import subprocess
+    import sys
+    import zipfile
+
+    import shutil
+
+    src = tmp_path / "src_tree"  # a copy: setuptools builds in the source tree (build/, *.egg-info)
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    for folder, _ in LAYERS.values():
+        shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(src), "-w", str(tmp_path)],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    (wheel,) = tmp_path.glob("torchsub-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert {n.split("/")[0] for n in names} == {"torchsub", wheel.name.split("-py")[0] + ".dist-info"}
+    expected = {f"{package.replace('.', '/')}/{path.relative_to(ROOT / folder).as_posix()}"
+                for package, (folder, _) in LAYERS.items() if package != "torchsub.cli"
+                for path in (ROOT / folder).rglob("*.py")}
+    expected |= {f"torchsub/{p.name}" for p in (ROOT / "src/torchsub").glob("*.py")}
+    assert expected <= set(names), sorted(expected - set(names))

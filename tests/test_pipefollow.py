@@ -99,7 +99,7 @@ def test_pipeline_policy_flies_on_camera_frames_and_stages_search_neutral_hold(p
 
         with CameraSimulator(truth, ("127.0.0.1", port), TRACKS["analysis"], 3.0, rate_hz=10.0) as cam:
             host, vport = vehicle.address
-            cfg = RunnerConfig(connect=f"udpout:{host}:{vport}", arm=True, connect_timeout_s=10, camera=f"127.0.0.1:{port}",
+            cfg = RunnerConfig(target=f"udpout:{host}:{vport}", arm=True, connect_timeout_s=10, camera=f"127.0.0.1:{port}",
                                duration_s=60, neutral_s=1.0, log=tmp_path / "flight.csv")
             runner = Runner(out, [], cfg)
             runner.mode_name = "MANUAL"  # as a policy trained in MANUAL: the hold is then a mode switch to ALT_HOLD

@@ -577,7 +577,7 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
     policy = policies["vectored_6dof"]
     with ArduSubSitl("vectored_6dof", start_position_ned=(0.0, 0.0, 3.0), bridge_options={"record_hz": 20}) as sitl:
         proxy = _Proxy(sitl.mavlink_port)
-        cfg = RunnerConfig(connect=f"tcp:127.0.0.1:{proxy.port}", arm=True, connect_timeout_s=120, exit_on_arrival=False,
+        cfg = RunnerConfig(target=f"tcp:127.0.0.1:{proxy.port}", arm=True, connect_timeout_s=120, exit_on_arrival=False,
                            duration_s=300, telemetry_timeout_s=0.3, disarm_after_s=1.0)
         runner = Runner(policy, [(0.4, -0.3, 0.2, 0.5)], cfg)
         result = {}
@@ -609,7 +609,7 @@ def test_failsafes_on_the_real_firmware(policies, tmp_path):
         timings = {"cut_link": {"neutral_s": round(t_neutral, 2), "disarmed_s": round(t_disarm, 2),
                                 "bad_data_counted": result["counts"]["bad_data"]}}
         # SIGTERM: the runner stops safely by itself
-        exe = [sys.executable, "-m", "torchsub.cli", "deploy", str(policy), "--connect", sitl.url, "--arm",
+        exe = [sys.executable, "-m", "torchsub.cli", "fly", str(policy), "--target", sitl.url, "--arm",
                "--no-exit-on-arrival", "--duration-s", "120", "--goal", "0.3", "0", "0", "0"]
         for sig in (signal.SIGTERM, signal.SIGKILL):
             proc = subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

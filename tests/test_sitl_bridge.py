@@ -189,7 +189,7 @@ def test_helix_pitch_and_radius_as_set():
 
 
 def test_sitl_flights_wait_for_the_vehicle_to_level_between_them(monkeypatch):
-    """`sitl-track`'s next flight starts only once the disarmed vehicle is level and still (its last one may have
+    """`fly --target sitl`'s next flight starts only once the disarmed vehicle is level and still (its last one may have
     ended at the tilt limit); a vehicle that never levels is flown anyway after the timeout, not waited on forever."""
     import threading
     import time

@@ -123,7 +123,7 @@ def test_dive_plan_is_seeded_bounded_and_round_trips(tmp_path):
 
 # ----------------------------------------------------------------------------- logs
 def test_read_dataflash_log_of_ardusub_sitl():
-    """The head (25 s) of a real ArduSub 4.7 SITL dive log (`torchsub sitl-dive`), read onto a 10 Hz grid."""
+    """The head (25 s) of a real ArduSub 4.7 SITL dive log (`torchsub fly excitation --target sitl`), read onto a 10 Hz grid."""
     log = read_log(DATA / "sitl_dive_head.bin")
     assert log.kind == "bin" and 24.0 < log.duration_s < 26.0
     assert {"RCOU", "XKF1", "XKQ", "IMU"} <= set(log.counts)
@@ -515,7 +515,7 @@ def test_cli_fit_plan_prints_the_plan(capsys):
 
 
 def test_fly_plan_records_a_tlog_over_udp_and_stops_on_a_lost_downlink(tmp_path):
-    """`torchsub fly-plan --record` against the MAVLink test vehicle (NOT ArduSub) over UDP: the .tlog carries the
+    """`torchsub fly --record` against the MAVLink test vehicle (NOT ArduSub) over UDP: the .tlog carries the
     fit's streams at the asked 50 Hz and reads back; a downlink cut mid-plan stops it with neutral and a disarm."""
     import threading
 

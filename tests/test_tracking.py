@@ -96,7 +96,7 @@ def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
     assert man["observation"]["names"][:3] == ["ref1_x", "ref1_y", "ref1_z"] and man["observation"]["units"][0] == "m"
     with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False}) as vehicle:
         host, port = vehicle.address
-        result = Runner(tmp_path / "track.pt", [], RunnerConfig(connect=f"udpout:{host}:{port}", arm=True,
+        result = Runner(tmp_path / "track.pt", [], RunnerConfig(target=f"udpout:{host}:{port}", arm=True,
                                                                  connect_timeout_s=10, duration_s=60)).run()
     tr = result["tracking"]
     assert tr["end"] == "complete" and tr["success"] and tr["completion"] == 1.0, tr

@@ -2,7 +2,7 @@
 
 Every place that takes a named parameter set takes a file instead:
 ``envs.make(..., parameters=PATH)``, ``torchsub train --parameters PATH``,
-``torchsub sitl-bridge --parameters PATH`` (and the SITL harness's bridge).
+``torchsub serve sitl-bridge --parameters PATH`` (and the SITL harness's bridge).
 
 Format (``"format": "torchsub-parameters/1"``)::
 

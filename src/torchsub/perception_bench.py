@@ -1,4 +1,4 @@
-"""``torchsub perception-bench``: detector accuracy on rendered frames and the estimator's figures, as one JSON object.
+"""``torchsub perception bench``: detector accuracy on rendered frames and the estimator's figures, as one JSON object.
 
 Detector: for each water type and altitude, ``frames`` rendered views of
 the three pipeline tracks (a random point along the track, lateral offset
@@ -27,7 +27,7 @@ from torchsub.perception.estimation import lawnmower, run_estimator, simulate_se
 from torchsub.perception.pipeline import detect
 from torchsub.perception.render import WATER, render, visible_endpoints
 
-__all__ = ["detector_bench", "estimator_bench", "random_view"]
+__all__ = ["bench", "detector_bench", "estimator_bench", "random_view"]
 
 
 def random_view(rng: np.random.Generator, track: np.ndarray):
@@ -85,3 +85,29 @@ def estimator_bench(seconds: float = 600.0, seed: int = 0) -> dict:
     r = run_estimator(truth, simulate_sensors(truth, seed=seed))
     r.pop("track")
     return r
+
+
+def bench(frames: int = 20, seconds: float = 600.0, seed: int = 0) -> dict:
+    """``torchsub perception bench``: the detector on rendered frames and the filter's survey, one summary."""
+    if frames < 1 or seconds < 60:
+        raise ValueError(f"--frames must be >= 1 and --seconds >= 60, got {frames}, {seconds}")
+    start = time.perf_counter()
+    det = detector_bench(frames=frames, seed=seed)
+    est = estimator_bench(seconds=seconds, seed=seed)
+    per = det["per_condition"]
+
+    def pooled(key, cond):
+        vals = [v[key] for k, v in per.items() if cond(k) and v.get(key) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    return {
+        "endpoint_error_median_m": per.get("clear@2m", {}).get("endpoint_error_median_m"),
+        "endpoint_error_p95_m": per.get("clear@2m", {}).get("endpoint_error_p95_m"),
+        "detection_rate": pooled("detection_rate", lambda k: not k.endswith("empty")),
+        "false_positive_rate": pooled("false_positive_rate", lambda k: k.endswith("empty")),
+        "fps": round(det["fps"], 1),
+        "usbl_rmse_m": round(est["usbl_rmse_m"], 3), "estimate_rmse_m": round(est["estimate_rmse_m"], 3),
+        "outliers_rejected": est["outliers_rejected"], "outliers": est["outliers"],
+        "note": "endpoint errors at top level: clear water, 2 m altitude; detection/false-positive rates: mean over conditions",
+        "per_condition": per, "estimator": est, "wall_time_s": round(time.perf_counter() - start, 1),
+    }

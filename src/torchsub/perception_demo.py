@@ -1,4 +1,4 @@
-"""``torchsub perception-demo``: a rendered flight along a pipeline with detections, and the filter's plot.
+"""``torchsub perception demo``: a rendered flight along a pipeline with detections, and the filter's plot.
 
 * ``strip.png``: frames of a flight along the ``analysis`` track (the
   heuristic supervisor flying the paper's AUV at ``altitude``), every
