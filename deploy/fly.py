@@ -60,7 +60,7 @@ class FlightOptions:
     seed: int = 0
     """waypoint on sitl: the goal chain's seed; excitation: the plan's seed (another seed: a held-out dive)"""
     hold_s: Optional[float] = None
-    """waypoint: stay at each goal this long (s) before the next (default 0 on a URL, 1 on sitl)"""
+    """waypoint: stay at each goal this long (s) before the next (default 0; 1 on sitl with the autopilot's position)"""
     goal_timeout_s: Optional[float] = None
     """waypoint: give up a goal after this long (s) (default: never on a URL, 6 s on sitl, the policy's episode with
     --navigation filter)"""
@@ -102,7 +102,8 @@ class FlightOptions:
     settle: float = 25.0
     """steps: SITL seconds to wait for the EKF before arming"""
     record: Optional[Path] = None
-    """excitation, on a URL: also record the telemetry as a .tlog here (fit it as DIVE.bin+THIS.tlog)"""
+    """excitation, on a URL: also record the telemetry as a .tlog here (fit it as DIVE.bin+THIS.tlog). The dive streams
+    open-loop sticks: a downlink silent for 1 s stops it, or for --telemetry-timeout-s when given otherwise than 0.3"""
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,8 @@ class SitlOptions:
     speedup: float = 1.0
     """SITL --speedup (lockstep: the bridge's speed caps it)"""
     start_depth: Optional[float] = None
-    """the bridge's start depth (m, down +; default 3 for waypoint and steps, 4 for the others, 15 for excitation)"""
+    """the bridge's start depth (m, down +; default 3 for waypoint on the autopilot and steps, 4 for the others, 15 for
+    excitation)"""
     bridge_parameters: Optional[str] = None
     """the SITL vehicle's physics: a parameter set or file (default: the policy's own model's; excitation: ours)"""
     plot: Optional[Path] = None
@@ -126,17 +128,20 @@ class SitlOptions:
     strip.png); excitation: where SITL's DataFlash .bin log goes (the .tlog beside it)"""
 
 
-#: FlightOptions field -> the flights that read it (``task`` or ``task@target``, target ``url`` or ``sitl``)
+#: FlightOptions field -> the flights that read it (``task`` or ``task@target``, target ``url`` or ``sitl``; a
+#: waypoint flight on the navigation filter is ``waypoint-filter``, a dive plan file ``plan``)
 _USERS = {
-    "goal": ("waypoint@url",), "waypoints": ("waypoint@url",), "trajectory": ("waypoint@url",),
-    "size": ("waypoint@url",), "spacing": ("waypoint@url",), "origin": ("waypoint@url",),
-    "goals": ("waypoint@sitl",), "seed": ("waypoint@sitl", "excitation"), "hold_s": ("waypoint",),
-    "goal_timeout_s": ("waypoint",), "fixed_legs": ("waypoint",), "exit_on_arrival": ("waypoint@url",),
+    **{name: ("waypoint@url", "waypoint-filter@url") for name in ("goal", "waypoints", "trajectory", "size", "spacing",
+                                                                 "origin")},
+    "goals": ("waypoint@sitl",), "seed": ("waypoint@sitl", "waypoint-filter@sitl", "excitation"),
+    "hold_s": ("waypoint", "waypoint-filter"), "goal_timeout_s": ("waypoint", "waypoint-filter"),
+    "fixed_legs": ("waypoint@url", "waypoint-filter"), "exit_on_arrival": ("waypoint@url", "waypoint-filter@url"),
     "steps": ("waypoint@sitl",), "shapes": ("tracking",), "repeats": ("tracking@sitl",),
     "manoeuvres": ("hydrobatics",), "rate": ("hydrobatics",), "direction": ("hydrobatics",),
     "track": ("pipeline_rov@sitl",), "camera_hz": ("pipeline_rov@sitl",), "water": ("pipeline_rov@sitl",),
-    "perception_sim": ("pipeline_rov@sitl",), "minutes": ("waypoint@sitl",), "usbl_seed": ("waypoint@sitl",),
-    "frame": ("excitation", "steps"), "rates": ("steps",), "settle": ("steps",), "record": ("excitation@url",),
+    "perception_sim": ("pipeline_rov@sitl",), "minutes": ("waypoint-filter@sitl",), "usbl_seed": ("waypoint-filter@sitl",),
+    "frame": ("excitation", "steps"), "rates": ("steps",), "settle": ("steps",),
+    "record": ("excitation@url", "plan@url"),
 }
 
 
@@ -151,8 +156,37 @@ def _check_applies(flight: FlightOptions, kind: str, where: str) -> None:
         users = _USERS[name]
         if not any(u in (kind, f"{kind}@{where}") for u in users):
             flag = "--" + name.replace("_", "-")
-            raise DeployError(f"{flag} applies to {', '.join(u.replace('@url', ' on a URL').replace('@sitl', ' on sitl') for u in users)} flights, "
-                              f"not to a {kind} flight on {'sitl' if where == 'sitl' else 'a URL'}")
+            def say(u):
+                return (u.replace("waypoint-filter", "waypoint (--navigation filter)").replace("plan", "a plan file's")
+                        .replace("@url", " on a URL").replace("@sitl", " on sitl"))
+
+            raise DeployError(f"{flag} applies to {', '.join(say(u) for u in users)} flights, not to the "
+                              f"{say(kind)} flight on {'sitl' if where == 'sitl' else 'a URL'}")
+
+
+#: runner options a SITL validator sets itself (giving them would be ignored): per task flown there
+_SITL_OWN = {"waypoint-filter": ("usbl", "depth_message", "start_depth_m", "clock", "duration_s"),
+             "pipeline_rov": ("camera", "clock", "duration_s"),
+             # one runner flight per shape or manoeuvre: one --log file would keep only the last
+             "tracking": ("log",), "hydrobatics": ("log",)}
+
+
+def _check_runner_options(kind: str, where: str, runner_given: dict) -> None:
+    """Link, navigation and camera options the flight does not read: one clear error (a silently dropped option
+    is a wrong flight)."""
+    nav_fields = {f.name for f in dataclasses.fields(NavOptions)}
+    camera_fields = {f.name for f in dataclasses.fields(CameraOptions)}
+    for name in runner_given:
+        flag = "--" + name.replace("_", "-")
+        if name in camera_fields and kind != "pipeline_rov":
+            raise DeployError(f"{flag} applies to pipeline_rov flights (the camera's frames), not to a {kind} flight")
+        if name in nav_fields and not kind.startswith("waypoint"):
+            raise DeployError(f"{flag} applies to waypoint flights (the position source), not to a {kind} flight")
+        if name in nav_fields - {"navigation"} and kind == "waypoint":
+            raise DeployError(f"{flag} configures the navigation filter: give --navigation filter")
+        if where == "sitl" and name in _SITL_OWN.get(kind, ()):
+            raise DeployError(f"{flag} is set by the {kind} flight on sitl itself (or would keep only one of its "
+                              f"flights); leave it out")
 
 
 def _one(value: Optional[str], name: str) -> Optional[str]:
@@ -185,9 +219,12 @@ def fly(what: str, link: LinkOptions = LinkOptions(), flight: FlightOptions = Fl
         raise DeployError(f"--{next(iter(_given(sitl))).replace('_', '-')} applies to --target sitl")
     if what in PROGRAMS:
         _check_applies(flight, what, where)
+        if runner_given and (where == "sitl" or set(runner_given) - {"connect_timeout_s", "telemetry_timeout_s"}):
+            raise DeployError(f"{what} flies its own sticks: of the link's options it takes --target, and on a URL "
+                              f"--connect-timeout-s and --telemetry-timeout-s (got --{next(iter(runner_given)).replace('_', '-')})")
         return _fly_program(what, where, link, flight, sitl, runner_given, progress)
     if _is_plan(what):  # a dive plan file (`torchsub fit --plan > plan.json`, perhaps edited): flown as excitation
-        _check_applies(flight, "excitation", where)
+        _check_applies(flight, "plan", where)
         if where == "sitl":
             raise DeployError("a plan file flies on a URL; on sitl fly `excitation` (its --frame and --seed make the plan)")
         return _fly_program("excitation", where, link, flight, sitl, runner_given, progress, plan_file=Path(what))
@@ -195,7 +232,9 @@ def fly(what: str, link: LinkOptions = LinkOptions(), flight: FlightOptions = Fl
 
     _, manifest = load_policy(Path(what))  # a missing or malformed file: one PolicyFileError line
     task = manifest["task"]
-    _check_applies(flight, task, where)
+    kind = "waypoint-filter" if task == "waypoint" and nav.navigation == "filter" else task
+    _check_applies(flight, kind, where)
+    _check_runner_options(kind, where, runner_given)
     if where == "url":
         return _fly_url(Path(what), task, link, flight, nav, camera)
     return _fly_sitl(Path(what), task, flight, sitl, nav, runner_given, progress)
@@ -303,7 +342,7 @@ def _fly_sitl(policy: Path, task: str, flight: FlightOptions, sitl: SitlOptions,
 
 def _is_plan(what: str) -> bool:
     path = Path(what)
-    if path.suffix != ".json" or not path.is_file():
+    if path.suffix == ".pt" or not path.is_file():
         return False
     try:
         return str(json.loads(path.read_text()).get("format", "")).startswith("torchsub-dive-plan/")
@@ -318,13 +357,12 @@ def _fly_program(what: str, where: str, link, flight: FlightOptions, sitl: SitlO
     if what == "steps":
         if where != "sitl":
             raise DeployError("steps flies on --target sitl only (the comparison needs the bridge's truth)")
-        if runner_given or sitl.bridge_parameters is not None:
-            raise DeployError("steps flies its own sticks on the default vehicle: no link, navigation or "
-                              "--bridge-parameters options")
+        if sitl.bridge_parameters is not None:
+            raise DeployError("steps flies its own sticks on the default vehicle: no --bridge-parameters")
         from .modes import plot_modes, sitl_modes
 
         result = sitl_modes(flight.frame, rates=flight.rates, settle_s=flight.settle, progress=progress,
-                            sitl_options={"binary": sitl.sitl, "instance": sitl.instance},
+                            sitl_options={"binary": sitl.sitl, "instance": sitl.instance, "speedup": sitl.speedup},
                             **({} if sitl.start_depth is None else {"start_depth": sitl.start_depth}))
         png = plot_modes(result, sitl.plot or Path(f"sitl-modes-{flight.frame}.png"))
         _write(result, sitl.out)
@@ -334,11 +372,13 @@ def _fly_program(what: str, where: str, link, flight: FlightOptions, sitl: SitlO
     if where == "sitl":
         if sitl.out is None:
             raise DeployError("excitation on sitl: give --out DIVE.bin (SITL's DataFlash log is copied there)")
+        if sitl.plot is not None:
+            raise DeployError("--plot: the excitation dive writes logs, not a plot (`torchsub fit --plot` draws the fit)")
         from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS
 
         return record_dive_sitl(sitl.out, frame=flight.frame, seed=flight.seed, progress=progress,
                                 parameters=sitl.bridge_parameters or DEFAULT_PARAMETERS,
-                                sitl_options={"binary": sitl.sitl, "instance": sitl.instance},
+                                sitl_options={"binary": sitl.sitl, "instance": sitl.instance, "speedup": sitl.speedup},
                                 **({} if sitl.start_depth is None else {"start_depth": sitl.start_depth}))
     plan = read_plan(plan_file) if plan_file is not None else dive_plan(flight.frame, flight.seed)
     # the plan streams open-loop sticks: a downlink silent for 1 s (not the policies' 0.3 s) stops it, unless given

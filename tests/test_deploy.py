@@ -442,25 +442,39 @@ def test_fly_refuses_what_a_flight_does_not_take(tmp_path, exported):
 
     from torchsub.deploy.diveplan import plan_json
     from torchsub.deploy.fly import FlightOptions, SitlOptions, fly
-    from torchsub.deploy.runner import LinkOptions
+    from torchsub.deploy.runner import CameraOptions, LinkOptions, NavOptions
 
     _, out, _ = exported  # a waypoint policy
-    with pytest.raises(DeployError, match="--manoeuvres applies to hydrobatics flights, not to a waypoint flight on a URL"):
+    with pytest.raises(DeployError, match="--manoeuvres applies to hydrobatics flights, not to the waypoint flight on a URL"):
         fly(str(out), flight=FlightOptions(manoeuvres="roll"))
     with pytest.raises(DeployError, match="--goals applies to waypoint on sitl flights"):
         fly(str(out), flight=FlightOptions(goals=5))
     with pytest.raises(DeployError, match="--bridge-parameters applies to --target sitl"):
         fly(str(out), flight=FlightOptions(goal=(1.0, 0.0, 0.0, 0.0)), sitl=SitlOptions(bridge_parameters="wu_2018"))
-    with pytest.raises(DeployError, match="--record applies to excitation on a URL flights"):
+    with pytest.raises(DeployError, match="--record applies to excitation on a URL, a plan file's on a URL flights"):
         fly("steps", link=LinkOptions(target="sitl"), flight=FlightOptions(record=tmp_path / "x.tlog"))
     with pytest.raises(DeployError, match="steps flies on --target sitl only"):
         fly("steps")
+    with pytest.raises(DeployError, match="--fixed-legs applies to waypoint on a URL, waypoint \\(--navigation filter\\) flights"):
+        fly(str(out), link=LinkOptions(target="sitl"), flight=FlightOptions(fixed_legs=True))
+    with pytest.raises(DeployError, match="--minutes applies to waypoint \\(--navigation filter\\) on sitl flights"):
+        fly(str(out), link=LinkOptions(target="sitl"), flight=FlightOptions(minutes=2.0))
+    with pytest.raises(DeployError, match="--usbl configures the navigation filter"):
+        fly(str(out), nav=NavOptions(usbl="0.0.0.0:27001"), flight=FlightOptions(goal=(1.0, 0.0, 0.0, 0.0)))
+    with pytest.raises(DeployError, match="--usbl is set by the waypoint-filter flight on sitl"):
+        fly(str(out), link=LinkOptions(target="sitl"), nav=NavOptions(navigation="filter", usbl="0.0.0.0:27001"))
+    with pytest.raises(DeployError, match="--camera applies to pipeline_rov flights"):
+        fly(str(out), camera=CameraOptions(camera="0.0.0.0:27101"), flight=FlightOptions(goal=(1.0, 0.0, 0.0, 0.0)))
+    with pytest.raises(DeployError, match="excitation flies its own sticks"):
+        fly("excitation", link=LinkOptions(target="sitl", log=tmp_path / "x.csv"), sitl=SitlOptions(out=tmp_path / "d.bin"))
     with pytest.raises(DeployError, match="excitation on sitl: give --out"):
         fly("excitation", link=LinkOptions(target="sitl"))
     plan = tmp_path / "plan.json"
     plan.write_text(json.dumps(plan_json("vectored", 0)))
     with pytest.raises(DeployError, match="a plan file flies on a URL"):
         fly(str(plan), link=LinkOptions(target="sitl"))
+    with pytest.raises(DeployError, match="--seed applies to"):
+        fly(str(plan), flight=FlightOptions(seed=3))  # the file fixes the plan
     from torchsub.deploy.export import PolicyFileError
 
     with pytest.raises(PolicyFileError, match="does not exist"):
@@ -477,7 +491,7 @@ def test_deploy_cli_errors_are_one_line(tmp_path, exported):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "give one of --goal" in proc.stderr
     proc = subprocess.run([EXE, "fly", str(out), "--shapes", "line"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "--shapes applies to tracking flights, not to a waypoint flight" in proc.stderr
+    assert proc.returncode == 2 and "--shapes applies to tracking flights, not to the waypoint flight" in proc.stderr
     assert "Traceback" not in proc.stderr
     proc = subprocess.run([EXE, "fly", str(out), "--goal", "1", "0", "0", "0", "--instance", "3"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--instance applies to --target sitl" in proc.stderr
