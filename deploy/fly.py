@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Literal, Optional
 
 from . import DeployError
-from .runner import CameraOptions, LinkOptions, NavOptions, RunnerConfig
+from .runner import CameraOptions, LinkOptions, NavOptions, Runner, RunnerConfig, read_goals
 
 __all__ = ["FlightOptions", "SitlOptions", "fly", "PROGRAMS"]
 
@@ -244,8 +244,6 @@ def _fly_url(policy: Path, task: str, link, flight: FlightOptions, nav, camera) 
     import signal
 
     from torchsub.envs.trajectories import trajectory as make_trajectory
-
-    from .runner import Runner, read_goals
 
     if sum(x is not None for x in (flight.goal, flight.waypoints, flight.trajectory)) > 1:
         raise DeployError("give one of --goal N E D YAW, --waypoints FILE or --trajectory SHAPE")
