@@ -37,19 +37,20 @@ from . import DeployError
 
 __all__ = ["SEQUENCES", "sitl_modes", "plot_modes", "RESPONSES"]
 
-#: stick steps per mode: (axis or None for neutral sticks, amplitude, seconds). The standard frame's ALT_HOLD
-#: sequence climbs only: its two vertical thrusters sit 0.12 m ahead of the centre of gravity (docs/spec.md §D1)
-#: against a 1 cm buoyancy lever, so any vertical force above ~5.6 N (a descent faster than ~0.05 m/s against
-#: its 2.3 N of buoyancy) pitches it past 90° in our physics, on SITL as in the sim (measured: a −0.2 throttle
-#: step tumbled both, a +0.25 one SITL), after which the two flights are chaotic and a comparison says nothing.
-#: ±0.15/−0.12 ask for climb rates of +6 and −3 cm/s.
+#: stick steps per mode: (axis or None for neutral sticks, amplitude, seconds). STABILIZE's throttle step is −0.2
+#: (1420 µs on each vertical thruster): a −0.1 step (1460 µs) sat 12 µs outside the T200's dead band (1472–1528 µs,
+#: envs/vehicles/thrusters.py), where the attitude loops' few-µs corrections and the firmware's whole-µs PWM switch
+#: thrusters in and out of it, and the depth response measured the dead band's edge (Heavy: 0.087 and 0.107 relative
+#: RMS in two flights on one commit). The standard frame's ALT_HOLD sequence (small climb-rate steps, +6 and −3 cm/s)
+#: dates from the old 0.12 m pitch arm of its vertical thrusters, which tumbled it at larger ones (docs/spec.md §D1,
+#: corrected); it is kept so that frame's figures stay comparable with the earlier ones.
 SEQUENCES_VECTORED_ALT_HOLD = ((None, 0.0, 3.0), ("throttle", 0.15, 3.0), (None, 0.0, 4.0), ("throttle", -0.12, 3.0),
                                (None, 0.0, 4.0),
                                ("yaw", 0.5, 3.0), (None, 0.0, 3.0), ("forward", 0.5, 3.0), (None, 0.0, 3.0))
 SEQUENCES = {
     "stabilize": ((None, 0.0, 2.0), ("yaw", 0.5, 3.0), (None, 0.0, 3.0), ("yaw", -1.0, 2.0), (None, 0.0, 3.0),
                   ("forward", 0.5, 3.0), (None, 0.0, 3.0), ("lateral", -0.5, 3.0), (None, 0.0, 3.0),
-                  ("throttle", -0.1, 2.0), (None, 0.0, 3.0)),
+                  ("throttle", -0.2, 2.0), (None, 0.0, 3.0)),
     "alt_hold": ((None, 0.0, 3.0), ("throttle", -0.2, 3.0), (None, 0.0, 4.0), ("throttle", 0.2, 3.0), (None, 0.0, 4.0),
                  ("yaw", 0.5, 3.0), (None, 0.0, 3.0), ("forward", 0.5, 3.0), (None, 0.0, 3.0)),
 }
