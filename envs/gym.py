@@ -88,14 +88,11 @@ from .tasks.base import masked_where
 __all__ = ["TorchsubGymEnv", "TorchsubVectorEnv", "GYM_IDS", "task_figures"]
 
 
-#: per-step figures of each task copied into ``info`` (m, rad)
-_INFO_KEYS = {"waypoint": ("distance",), "tracking": ("cross_track", "heading_error"), "hydrobatics": ("twist", "tilt", "heading", "drift", "attitude_error")}
-
-
-def task_figures(task: str, entries: dict) -> dict[str, torch.Tensor]:
-    """The figures ``info`` carries, each a ``[B]`` tensor, from a step's or reset's entries."""
+def task_figures(env, entries: dict) -> dict[str, torch.Tensor]:
+    """The figures ``info`` carries, each a ``[B]`` tensor, from a step's or reset's entries: success and the
+    task env's :attr:`~torchsub.envs.tasks.base.TaskEnv.info_keys`."""
     figures = {"success": entries["success"][:, 0], "success_position": entries["success_position"][:, 0]}
-    for key in _INFO_KEYS.get(task, ()):
+    for key in env.info_keys:
         figures[key] = entries[key][:, 0]
     return figures
 
@@ -135,11 +132,20 @@ def _check_options(options, known: tuple[str, ...] = ()) -> dict:
     return options
 
 
-def _check_render_mode(render_mode) -> None:
-    # Plots of episodes come from `torchsub plot`, not from the env. TypeError, as for any keyword a callable
-    # does not take: SB3's make_vec_env asks for "rgb_array" first and retries without it on a TypeError.
-    if render_mode is not None:
-        raise TypeError(f"render_mode {render_mode!r} is not supported: these envs do not render (render_mode=None)")
+RENDER_MODES = ["rgb_array"]
+
+
+def _renderer(env, render_mode, task: str):
+    """A :class:`torchsub.envs.render.Renderer` for ``render_mode="rgb_array"``, None for no render mode."""
+    if render_mode is None:
+        return None
+    if render_mode not in RENDER_MODES:
+        # TypeError, as for a keyword a callable does not take: SB3's make_vec_env asks for "rgb_array" first
+        # and retries without it on a TypeError
+        raise TypeError(f"render_mode {render_mode!r} is not supported; these envs render {RENDER_MODES} or None")
+    from .render import Renderer
+
+    return Renderer(env, title=task)
 
 
 def _numpy(x: torch.Tensor, dtype=None) -> np.ndarray:
@@ -150,13 +156,15 @@ def _numpy(x: torch.Tensor, dtype=None) -> np.ndarray:
 class TorchsubGymEnv(gym.Env):
     """A single-vehicle Gymnasium view of a torchsub TorchRL env (module docstring)."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": RENDER_MODES}
 
     def __init__(self, task: str = "waypoint", render_mode: str | None = None, **make_kwargs):
-        _check_render_mode(render_mode)
         make_kwargs.setdefault("device", "cpu")
         self._task = task
         self._env = make(task, batch_size=[1], **make_kwargs)
+        self.render_mode = render_mode
+        self._renderer = _renderer(self._env, render_mode, task)
+        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self._env.model.dt)}
         # a seed given here seeds the episodes; else the first reset() without one draws a seed
         self._seeded = make_kwargs.get("seed") is not None
         self.observation_space, self.action_space = _spaces(self._env)
@@ -172,7 +180,7 @@ class TorchsubGymEnv(gym.Env):
 
     def _info(self, entries) -> dict:
         return {k: (bool(v[0]) if v.dtype == torch.bool else float(v[0]))
-                for k, v in task_figures(self._task, entries).items()}
+                for k, v in task_figures(self._env, entries).items()}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = _check_seed(seed)
@@ -181,6 +189,8 @@ class TorchsubGymEnv(gym.Env):
         _seed_torch_env(self, seed)
         with torch.no_grad():
             self._entries = self._env.reset_entries()
+        if self._renderer is not None:
+            self._renderer.record(self._entries)
         return self._obs(self._entries), self._info(self._entries)
 
     def step(self, action):
@@ -190,8 +200,19 @@ class TorchsubGymEnv(gym.Env):
         with torch.no_grad():
             out = self._env.step_entries(self._entries, a.unsqueeze(0))
         self._entries = out
+        if self._renderer is not None:
+            self._renderer.record(out, np.zeros(1, bool))
         return (self._obs(out), float(out["reward"][0, 0]), bool(out["terminated"][0, 0]), bool(out["truncated"][0, 0]),
                 self._info(out))
+
+    def render(self):
+        """``render_mode="rgb_array"``: the frame ``uint8 [H, W, 3]`` of the vehicle now (:mod:`torchsub.envs.render`);
+        None without a render mode, as Gymnasium's envs do."""
+        if self._renderer is None:
+            return None
+        if self._entries is None:
+            raise RuntimeError("call reset() before render()")
+        return self._renderer.frame(self._entries, 0)
 
 
 def _seed_torch_env(env, seed: int | None) -> None:
@@ -222,11 +243,10 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
     vector envs do. :attr:`torchrl_env` is the batched TorchRL env.
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": RENDER_MODES, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, task: str = "waypoint", autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
                  render_mode: str | None = None, **make_kwargs):
-        _check_render_mode(render_mode)
         num_envs = int(check_range("num_envs", int(num_envs) if isinstance(num_envs, np.integer) else num_envs, 1,
                                    10_000_000, integer=True))
         if isinstance(autoreset_mode, str):
@@ -238,7 +258,11 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
         self._env = make(task, batch_size=[num_envs], **make_kwargs)
         self._seeded = make_kwargs.get("seed") is not None
         self.num_envs = num_envs
-        self.metadata = {**type(self).metadata, "autoreset_mode": autoreset_mode}
+        self.render_mode = render_mode
+        self._renderer = _renderer(self._env, render_mode, task)
+        self._shown = None  # the entries the last observation shows (what render() draws)
+        self.metadata = {**type(self).metadata, "autoreset_mode": autoreset_mode,
+                         "render_fps": round(1.0 / self._env.model.dt)}
         self.autoreset_mode = autoreset_mode
         self.single_observation_space, self.single_action_space = _spaces(self._env)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
@@ -253,7 +277,7 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
 
     def _infos(self, entries: dict, mask: np.ndarray | None = None) -> dict:
         info = {}
-        for k, v in task_figures(self._task, entries).items():
+        for k, v in task_figures(self._env, entries).items():
             info[k] = _numpy(v)
             info["_" + k] = np.ones(self.num_envs, dtype=bool) if mask is None else mask.copy()
         return info
@@ -278,6 +302,7 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
                 fresh = self._env.reset_entries(m)
                 self._entries = {**self._entries, **{k: masked_where(m, fresh[k], self._entries[k]) for k in fresh}}
         self._pending = None
+        self._show(self._entries, mask)
         # after a masked reset, Gymnasium's masks say which elements the info is about (the reset ones)
         return _numpy(self._entries["observation"], np.float32), self._infos(self._entries, mask)
 
@@ -293,9 +318,11 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
                 out, nxt = env.step_and_reset_entries(self._entries, a, keep=self._pending)
             terminated, truncated = out["terminated"][:, 0], out["truncated"][:, 0]
             reward = out["reward"][:, 0]
+            fresh = None  # the elements whose shown state starts an episode
             if mode == AutoresetMode.SAME_STEP:
                 info = self._infos(nxt)
                 done = out["done"][:, 0]
+                fresh, shown = done, nxt
                 if bool(done.any()):
                     done_np = _numpy(done)
                     final = _numpy(out["observation"], np.float32)
@@ -314,14 +341,33 @@ class TorchsubVectorEnv(gym.vector.VectorEnv):
                     reward = torch.where(pending, torch.zeros_like(reward), reward)
                     terminated, truncated = terminated & ~pending, truncated & ~pending
                 done = terminated | truncated
+                fresh, shown = pending, {**nxt, **out}
                 self._pending = done if bool(done.any()) else None
                 info = self._infos(out)
                 obs = out["observation"]
             else:
                 info = self._infos(out)
-                obs = out["observation"]
+                obs, shown = out["observation"], out
         self._entries = nxt
+        if self._renderer is not None:
+            self._show(shown, np.zeros(self.num_envs, bool) if fresh is None else _numpy(fresh))
         return (_numpy(obs, np.float32), _numpy(reward, np.float64), _numpy(terminated), _numpy(truncated), info)
+
+    def _show(self, entries: dict, fresh) -> None:
+        """Keep the entries the returned observations show, and each element's trail (``fresh``: restarted)."""
+        if self._renderer is not None:
+            self._shown = entries
+            self._renderer.record(entries, fresh)
+
+    def render(self):
+        """``render_mode="rgb_array"``: a tuple of ``num_envs`` frames ``uint8 [H, W, 3]``, each element as its
+        last observation shows it (:mod:`torchsub.envs.render`); None without a render mode. The cost grows with
+        ``num_envs`` (a frame each): record a few vehicles."""
+        if self._renderer is None:
+            return None
+        if self._shown is None:
+            raise RuntimeError("call reset() before render()")
+        return tuple(self._renderer.frame(self._shown, i) for i in range(self.num_envs))
 
     def close_extras(self, **kwargs):
         self._entries = None

@@ -137,7 +137,10 @@ class TorchsubVecEnv(VecEnv):
         return [False] * len(self._all(indices))
 
     def get_images(self):
-        return [None] * self.num_envs
+        """Each vehicle's frame with ``render_mode="rgb_array"`` (SB3's ``render()`` tiles them; its
+        ``VecVideoRecorder`` records that), else None for each."""
+        frames = self.venv.render()
+        return list(frames) if frames is not None else [None] * self.num_envs
 
 
 def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None, start_index: int = 0,

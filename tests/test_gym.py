@@ -178,8 +178,6 @@ def test_vector_env_bad_input():
             vec.step(np.zeros(shape, np.float32))
     with pytest.raises(ValueError, match="numeric"):
         vec.step([["a"] * 4] * 3)
-    with pytest.raises(TypeError, match="render_mode"):
-        gym.make_vec(WAYPOINT, num_envs=2, render_mode="rgb_array")
     with pytest.raises(ValueError, match="unknown preset"):
         gym.make_vec(WAYPOINT, num_envs=2, preset="nope")
 

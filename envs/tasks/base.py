@@ -226,6 +226,20 @@ class TaskEnv(EnvBase):
 
     #: the attitude limit (rad) this task applies, or None (:func:`resolve_max_tilt`); a task sets it
     max_tilt: float | None = None
+    #: per-step figures (m, rad) of the step's entries that Gymnasium's ``info`` carries and pictures show
+    info_keys: ClassVar[tuple[str, ...]] = ()
+
+    def scene(self, entries: dict, index: int = 0) -> dict:
+        """What a picture of element ``index`` shows besides the vehicle (:class:`torchsub.envs.render.Scene`'s
+        keys: ``goal``, ``path``, ``pipe``, ``start``, ``figures``, ``camera``); a task adds its own. Host values.
+        This default: the task's :attr:`info_keys` figures."""
+        return {"figures": {k: float(entries[k][index, 0]) for k in self.info_keys if k in entries}}
+
+    def ned_pose(self, pose: torch.Tensor) -> torch.Tensor:
+        """NED position and heading ``[..., 4]`` of model-frame poses ``[..., 4]`` (goals; the inverse of
+        :meth:`~torchsub.envs.vehicles.base.VehicleModel.pose_from_ned`)."""
+        nav = self.model.navigation(self.model.initial_state(pose[..., :3], pose[..., 3]))
+        return torch.cat((nav["position_ned"], nav["euler"][..., 2:3]), -1)
 
     def _over_tilt(self, state: torch.Tensor) -> torch.Tensor | None:
         """``[*B]`` True where |roll| or |pitch| exceeds :attr:`max_tilt` (None without a limit)."""

@@ -215,6 +215,12 @@ class HydrobaticsEnv(TaskEnv):
         self._signs = torch.tensor(self.directions, device=self.device, dtype=dtype)
         self._ready(seed)
 
+    info_keys = ("twist", "tilt", "heading", "drift", "attitude_error")
+
+    def scene(self, entries: dict, index: int = 0) -> dict:
+        """The manoeuvre's start point (NED)."""
+        return {**super().scene(entries, index), "start": entries["start"][index, 0:3].detach().cpu().numpy()}
+
     observation_dim = 25
 
     @property

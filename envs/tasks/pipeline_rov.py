@@ -80,6 +80,8 @@ about 35 ms per vehicle and decision: small batches only.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from typing import Sequence
 
@@ -259,6 +261,7 @@ class PipelineROVEnv(TaskEnv):
         self.search_yaw, self.lost_penalty = float(search_yaw), float(lost_penalty)
         self.complete_margin, self.start_noise = float(complete_margin), float(start_noise)
         self.perception = bool(perception)
+        self.water = "clear"  # the picture's water without the camera in the loop (render_mode)
         if self.perception:
             from torchsub.perception.render import WATER
 
@@ -269,6 +272,21 @@ class PipelineROVEnv(TaskEnv):
 
     observation_names = OBSERVATION_NAMES
     observation_dim = len(OBSERVATION_NAMES)
+    info_keys = ("cross_track", "completion")
+
+    def scene(self, entries: dict, index: int = 0) -> dict:
+        """The pipe and the downward camera's view at the vehicle's altitude (:func:`torchsub.perception.render.render`)."""
+        from torchsub.perception.render import render
+
+        state = entries["state"][index:index + 1]
+        pos, yaw = state[0, 0:3].detach().cpu().tolist(), float(self.model.yaw(state)[0])
+        # to the centimetre: the renderer caches its per-pixel geometry per altitude (as deploy.camera does)
+        height = max(round(self.seabed_depth - pos[2], 2), 0.3)
+        # the same camera (field of view, tilt, mount) at the picture's panel size: a sixth of the pixels to render
+        small = dataclasses.replace(self.camera, width=256, height=192)
+        view = render((pos[0], pos[1], yaw), height, self.tracks[index].detach().cpu().numpy(), small, self.water)
+        return {**super().scene(entries, index), "pipe": self.tracks[index].detach().cpu().numpy(),
+                "camera": np.ascontiguousarray(view[..., ::-1])}
 
     def _limit(self, length: float) -> int:
         """The default step limit of a pipeline ``length`` m long: flown at ``min_speed``."""

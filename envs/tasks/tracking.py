@@ -192,6 +192,13 @@ class TrackingEnv(TaskEnv):
         self.complete_distance = 0.3  # m from the last point that completes the path
         self._ready(seed)
 
+    info_keys = ("cross_track", "heading_error")
+
+    def scene(self, entries: dict, index: int = 0) -> dict:
+        """The reference path (NED)."""
+        path = self.ref_ned[index, : int(self.ref_len[index])].detach().cpu().numpy()
+        return {**super().scene(entries, index), "path": path}
+
     @property
     def observation_dim(self) -> int:
         return 3 * len(self.lookahead) + 1 + len(self.model.motion_feature_names)

@@ -307,6 +307,12 @@ class WaypointEnv(TaskEnv):
             self.host_hooks = True
         self._ready(seed)
 
+    info_keys = ("distance",)
+
+    def scene(self, entries: dict, index: int = 0) -> dict:
+        """The waypoint and its heading (NED)."""
+        return {**super().scene(entries, index), "goal": self.ned_pose(entries["goal"][index]).detach().cpu().numpy()}
+
     # ---------------------------------------------------------------- specs
     @property
     def observation_dim(self) -> int:

@@ -99,6 +99,8 @@ def eval_cmd(
     options: Annotated[EvalOptions, tyro.conf.OmitArgPrefixes] = EvalOptions(),
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     threads: int = 1,
+    video: Optional[Path] = None,
+    video_episodes: int = 4,
 ) -> None:
     """Evaluate a run's deterministic policy over N episodes (one batch); baselines on the same episodes.
 
@@ -107,12 +109,17 @@ def eval_cmd(
         options: the evaluation's episodes and overrides.
         json_output: print one JSON object (otherwise a short summary).
         threads: torch CPU threads.
+        video: also write an mp4 of --video-episodes episodes (the same seed and overrides), one after another:
+            the vehicle from above with its trail and goal or path, its state and, on the pipeline, its camera.
+        video_episodes: episodes in the video.
     """
     _threads(threads)
     import dataclasses
 
     trajectory = options.trajectory
     options = dataclasses.asdict(options)
+    if video is not None and run.is_file():
+        raise ValueError("--video takes a run directory (torchsub train's), not an exported policy file")
     if run.is_file():  # an exported policy
         from torchsub.deploy.export import evaluate_exported
 
@@ -121,6 +128,11 @@ def eval_cmd(
         from torchsub.policies.reports import evaluate_run
 
         result = evaluate_run(run, **options)
+    if video is not None:
+        from torchsub.policies.video import run_video
+
+        result["video"] = run_video(run, video, episodes=video_episodes,
+                                    **{k: v for k, v in options.items() if k != "episodes"})
     json_output = json_output or trajectory is not None
     if json_output:
         print(json.dumps(result, indent=2))
