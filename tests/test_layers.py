@@ -158,7 +158,7 @@ def test_every_layer_imports_alone(package):
 
 def test_the_repository_stands_alone():
     # no doc or docstring points at files outside the checkout (the project's sources are restated in docs/)
-    paths = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    paths = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md")), *sorted((ROOT / "docs").glob("*.py"))]
     for folder in (*(f for f, _ in LAYERS.values()), "benchmarks", "tests"):
         paths += sorted((ROOT / folder).rglob("*.py"))
     needles = ("../" + "shared", "shared/" + "seeds")  # spelled in parts so this file does not match itself
@@ -172,7 +172,8 @@ def test_the_repository_stands_alone():
 @pytest.mark.slow
 def test_the_wheel_installs_one_top_level_package(tmp_path):
     # the layers install as torchsub.envs, ...: nothing named envs, policies, deploy or perception (PyPI projects)
-    # lands at the top of site-packages, and the whole tree of each layer is in the wheel
+    # lands at the top of site-packages, and the whole tree of each layer is in the wheel; the sdist and the wheel
+    # pass twine's checks (the long description renders), with the licence file inside
     import subprocess
     import sys
     import zipfile
@@ -181,15 +182,23 @@ def test_the_wheel_installs_one_top_level_package(tmp_path):
 
     src = tmp_path / "src_tree"  # a copy: setuptools builds in the source tree (build/, *.egg-info)
     src.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy(ROOT / name, src / name)
     for folder, _ in LAYERS.values():
         shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
-    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(src), "-w", str(tmp_path)],
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    (wheel,) = tmp_path.glob("torchsub-*.whl")
+    dist = tmp_path / "dist"
+    out = subprocess.run([sys.executable, "-m", "build", "--sdist", "--wheel", "--outdir", str(dist), str(src)],
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    files = sorted(str(p) for p in dist.iterdir())
+    assert len(files) == 2, files
+    out = subprocess.run([sys.executable, "-m", "twine", "check", "--strict", *files], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0 and out.stdout.count("PASSED") == 2, out.stdout + out.stderr
+    (wheel,) = dist.glob("torchsub-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names), [n for n in names if "dist-info" in n]
+    names = [n for n in names if not n.endswith(".dist-info/licenses/LICENSE")]
     assert {n.split("/")[0] for n in names} == {"torchsub", wheel.name.split("-py")[0] + ".dist-info"}
     expected = {f"{package.replace('.', '/')}/{path.relative_to(ROOT / folder).as_posix()}"
                 for package, (folder, _) in LAYERS.items() if package != "torchsub.cli"

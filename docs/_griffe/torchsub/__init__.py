@@ -1,0 +1,1 @@
+../../../src/torchsub/__init__.py
