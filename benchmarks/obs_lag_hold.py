@@ -11,7 +11,7 @@ are enough). A goal counts as held when the vehicle stays within the
 policy's success thresholds for ``--hold-s`` (``torchsub fly --target sitl``'s
 test). Also the late depth error's spread (std over the last half, mean
 over goals): a limit cycle shows there first. Why: ArduSub SITL's EKF depth
-lags the truth by ~0.2 s (README, "Assisted modes"). ``--parameters``: fly
+lags the truth by ~0.2 s (docs/assisted-modes.md). ``--parameters``: fly
 a vehicle other than the policy's own (a parameter file or set), the same
 test of a policy trained on one model flown on another.
 """

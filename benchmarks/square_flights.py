@@ -1,10 +1,11 @@
-"""The README's square, flown N times on a fresh test vehicle each, from different start states.
+"""The square of docs/results/deployment.md, flown N times on a fresh test vehicle each, from different start states.
 
     python benchmarks/square_flights.py runs/main.pt --flights 20 --out runs/square    # about 35 s a flight
 
 Each flight starts ``torchsub serve test-vehicle`` (its own port and disturbance seed), waits 2-6 s (the vehicle drifts
 in its identified disturbance meanwhile, so every flight starts elsewhere, and the runner arms it at a different
-time after its boot: the pilot-input failsafe's window, README "Deployment"), then flies ``torchsub fly POLICY
+time after its boot: the pilot-input failsafe's window, docs/results/deployment.md,
+"Deployment of the main job's policy"), then flies ``torchsub fly POLICY
 --arm --trajectory square --size 2 --spacing 0.5``. Prints one JSON line per flight and a summary: goals reached,
 wall time, start offset, how the flight ended.
 """

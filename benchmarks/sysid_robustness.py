@@ -15,7 +15,7 @@ draws its truth from (issue: "von Benzon with ±30 % on damping, added mass and 
 * ``half_thrust``: thrust ×0.5;   ``heavy_loaded``: thrust ×0.5, added mass ×2, damping ×0.5;
 * ``quarter_thrust``: thrust ×0.25, added mass ×2, damping ×0.5.
 
-Why: ``torchsub fit``'s sim-to-real check (README "System identification on ArduSub SITL") asks that a policy
+Why: ``torchsub fit``'s sim-to-real check (docs/results/system-identification.md, "Sim-to-real") asks that a policy
 trained on the fitted model fly the true vehicle better than one trained on the default; that needs a task whose
 success depends on the model. This measures whether the waypoint task's does.
 """

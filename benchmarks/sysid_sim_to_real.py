@@ -1,7 +1,7 @@
 """Sim-to-real for ``torchsub fit``: waypoint policies trained on the default, the true and the fitted vehicle,
-flown on the true one (prints JSON; the README's "System identification on ArduSub SITL").
+flown on the true one (prints JSON; docs/results/system-identification.md, "Sim-to-real").
 
-For every seed and every vehicle the policy is trained on, exactly the README's commands, run here as
+For every seed and every vehicle the policy is trained on, exactly that section's commands, run here as
 subprocesses so the figures are theirs:
 
 * ``torchsub train waypoint --algo ppo --model bluerov2_6dof --frame vectored_6dof [--parameters P] --seed S``

@@ -13,8 +13,8 @@ a deterministic evaluation every ``--eval-every`` frames on the same 256
 goals. For each run it prints one JSON line: the settings, the frames and
 training seconds at which that evaluation first reached ``--level``
 (None if never), and the final 1000-episode evaluation. It runs exactly
-what ``torchsub train ... --eval-every N`` runs (the README's "Off-policy
-learning" and "Time-optimal waypoints" rows), for many settings in one command,
+what ``torchsub train ... --eval-every N`` runs (docs/results/waypoint.md's
+"Off-policy learning" and "Time-optimal waypoints" rows), for many settings in one command,
 for any algorithm (``benchmarks/ppo_sweep.py`` is the earlier PPO-only sweep
 that chose the 4-DOF PPO defaults, kept as it was run).
 """

@@ -112,7 +112,8 @@ class DiveLog:
         ``lead_s``: each grid point takes the last output logged at or before ``t + lead_s``. The log shows an
         output change only at its first sample after it (``RCOU`` at ~10 Hz), and the logged motion may lag the
         outputs, so the logged outputs trail the thrust; :func:`torchsub.deploy.fit.fit_logs` picks the lead that fits
-        the data best (measured on ArduSub SITL: README "System identification"). ``mean``: the held outputs'
+        the data best (measured on ArduSub SITL: docs/results/system-identification.md,
+        "The set-up and the fit"). ``mean``: the held outputs'
         time average over ``[t + lead_s, t + lead_s + dt)`` instead, the step's mean input (:func:`held_outputs`).
         ``jitter``: every sample that shows a change moved anywhere within ± half its interval (seeded), for the
         fit's input-timing uncertainty.

@@ -54,8 +54,9 @@ def _scan(loss, xs, refine_rounds: int, report) -> tuple[float, dict]:
     """The ``x`` of least ``loss(x)``: over ``xs``, then ``refine_rounds`` times halfway to the best one's neighbours,
     then at the vertex of the parabola through the best three. Returns ``(best, {x: loss})``.
 
-    The fit's loss is steep in a lead, and the parameters follow it (on SITL with 50 Hz outputs, README "System
-    identification on ArduSub SITL": 0.025 s off the best input lead nearly doubled the loss), hence the refining.
+    The fit's loss is steep in a lead, and the parameters follow it (on SITL with 50 Hz outputs,
+    docs/results/system-identification.md, "The set-up and the fit": the short fits' loss was 10754 at the best
+    input lead, −0.003 s, 19219 at +0.0125 and 29233 at +0.025 s), hence the refining.
     """
     losses: dict[float, float] = {}
 

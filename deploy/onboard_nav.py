@@ -17,8 +17,9 @@
 Process noise: the sim's filter's (an acceleration random walk of 0.05 m/s²/√Hz,
 ``RunnerConfig.accel_walk``). It needs an aligned AHRS: on ArduSub SITL, flown 2 s after boot, before its
 EKF had converged, ``ATTITUDE`` was 3.8° of roll and 14° of yaw off the truth, the IMU path leaked
-gravity, the fixes were gated out and the filter re-initialised 8 times in 47 s; after the EKF's ~45 s
-alignment the errors are 0.1° and 1° (``torchsub fly --target sitl --navigation filter``, README).
+gravity, the fixes were gated out and the filter re-initialised 8 times in 47 s (the 2 s and the 8 in 47 s
+measured once, not recorded in the docs); after the EKF's ~45 s alignment the errors are 0.06° and 0.64°
+(``torchsub fly --target sitl --navigation filter``; docs/ardusub.md, "SITL with an external physics (`--model JSON`)").
 
 The estimate is in the USBL's frame (its transceiver's origin), the frame a topside positioning system
 gives. The filter starts at a fix that the next one confirms (within 3 σ plus 1 m/s of motion: a 20 m jump

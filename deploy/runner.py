@@ -690,7 +690,8 @@ class Runner:
         if self.cfg.arm:
             # neutral pilot input from now until the loop's first command: ArduSub's pilot-input failsafe counts
             # FS_PILOT_TIMEOUT (3 s) from boot or the last input, and on a vehicle that booted about that long ago
-            # it fired just after our arming and disarmed it (one of 20 flights of the README's square)
+            # it fired just after our arming and disarmed it (one of 20 flights of the square in
+            # docs/results/deployment.md, "Deployment of the main job's policy")
             self._neutral_until_flying = True
             self._keep_link()
             self._command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
@@ -836,7 +837,8 @@ class Runner:
                 break
             t = self.tel
             if was_armed and t.get("armed") is False and not self.counts["disarm_sent"]:
-                # disarmed by the vehicle (a failsafe, its pilot): commanding on would fly nothing (README square)
+                # disarmed by the vehicle (a failsafe, its pilot): commanding on would fly nothing (the square
+                # of docs/results/deployment.md, "Deployment of the main job's policy")
                 said = [txt for _, txt in self.vehicle_text[-3:]]
                 self._warn(f"the vehicle disarmed itself during the flight{f' ({said[-1]!r})' if said else ''}: "
                            f"flight ended")

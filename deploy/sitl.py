@@ -13,7 +13,7 @@ Where the firmware comes from: ``binary=`` or ``$ARDUSUB_SITL`` (a build of
 ``defaults=`` (files), or the frame's file (:data:`DEFAULTS_FILES`) in
 ``$ARDUSUB_DEFAULTS`` (a directory: ArduPilot's
 ``Tools/autotest/default_params``) or beside the binary; none found is an
-error. See the README, "Real-SITL tests".
+error. See docs/sitl.md, "Real-SITL tests".
 
 Facts this relies on (ArduSub 4.7 SITL, measured here; docs/ardusub.md):
 

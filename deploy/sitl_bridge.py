@@ -36,7 +36,7 @@ per packet, so a 1200 Hz SITL ran at a third of real time (SITL waits for
 each reply, so it stays correct, only slower); at ``SIM_RATE_HZ`` 400
 (:mod:`torchsub.deploy.sitl`) it keeps real time.
 
-How the three pieces run together (SITL, bridge, runner) is in the README.
+How the three pieces run together (SITL, bridge, runner) is in docs/sitl.md, "Running SITL by hand".
 """
 
 from __future__ import annotations

@@ -554,7 +554,8 @@ def sitl_track(policy: Path, shapes=None, start_depth: float = 4.0, sitl_options
     ``repeats``: fly each shape that many times in the session (each from where the last one ended, each against
     its own sim flight). A shape's figures are then pooled over its flights: the cross-track RMS over all their
     decisions, the mean completion and time (``flights`` keeps each one's). A short path's RMS over a few dozen
-    decisions moves from run to run by more than 10 % (README "Tracking flown on SITL").
+    decisions moves from run to run (the ALT_HOLD line: +10.8 % against the sim in an earlier run, +20.1 % in a
+    later one; docs/results/assisted-modes.md, "Tracking flown on SITL").
     """
     from .pathtrack import PathTracker
 

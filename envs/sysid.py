@@ -12,16 +12,16 @@ differenced; with ``start_position=False`` the velocity alone, 3), and is
 stepped by the model under the logged inputs.
 Anchoring every segment on the log keeps an error from growing over the whole
 dive. Freeing the start velocity keeps the fit off the EKF's velocity, which
-on ArduSub SITL drifts by 0.05-0.15 m/s while its position stays within a
-few centimetres (README "System identification"). Freeing the start position
+on ArduSub SITL drifts by up to 0.15 m/s while its position stays within a
+few centimetres (docs/ardusub.md, "Dive logs (what `deploy/ardulog.py` and `torchsub fit` rely on)"). Freeing the start position
 (it keeps a residual against its measurement) fits each segment's offset
 from all of its positions instead of its first alone: on ArduSub SITL the
 EKF's horizontal position is quantised and at times held (in two dives, 43 %
 of the ``XKF1`` north moves are whole multiples of the GPS's 1e-7° latitude
 grid, 1.1 cm, against 10 % at random, and 6 % of its 10 Hz samples repeat the
 one before; ``benchmarks/sysid_truth_states.py``), so one sample can be a
-step off the path the others give (README "System identification on ArduSub
-SITL": refits with the start position held and freed). All segments step
+step off the path the others give (docs/results/system-identification.md,
+"The set-up and the fit": refits with the start position held and freed). All segments step
 together, as one batch of the model's physics, and the parameters are one
 vector shared by the batch (L-BFGS, float64, autograd through the model's
 own RK4).
@@ -40,8 +40,8 @@ residuals ``r`` and their scales ``σ``:
   ``f + g·mean(R(q)ᵀ e₃)``.
 
   - Why the accelerometer: the position is the EKF's, whose few-centimetre
-    errors over a 2 s segment the fit reads as motion (README "System
-    identification on ArduSub SITL"); the accelerometer measures
+    errors over a 2 s segment the fit reads as motion
+    (docs/results/system-identification.md, "The set-up and the fit"); the accelerometer measures
     ``forces/(m + A)`` directly.
   - Why gravity at the log's attitude: so that an attitude the model predicts
     a degree off (g·1° = 0.17 m/s²) does not count as a wrong acceleration.
@@ -111,8 +111,8 @@ FIT_KEYS = {"bluerov2_6dof": ("added_mass", "linear_damping", "quadratic_damping
 #: residual scales (module docstring)
 SIGMAS = {"position": 0.03, "velocity": 0.02, "rate": 0.05, "attitude": 0.02, "accel": 0.05}
 #: L-BFGS iterations of a fit (on SITL's dives 200 stopped short: the loss fell from 11560 to 11449 at 400 and 11416
-#: at 800, every parameter with a non-zero truth within 1.0 point of the 800's at 400; README "System identification
-#: on ArduSub SITL")
+#: at 800, every parameter with a non-zero truth within 1.0 point of the 800's at 400; docs/results/system-identification.md,
+#: "The set-up and the fit")
 ITERS = 400
 #: seconds per accelerometer residual: the mean acceleration over 0.5 s blocks of each segment (module docstring)
 ACCEL_WINDOW_S = 0.5
@@ -370,7 +370,8 @@ def _objective(model, par: _Param, x0, u, y, n_free: int, acc=None):
 def _initial_start(x0: torch.Tensor, y: torch.Tensor, dt: float) -> torch.Tensor:
     """Each segment's start guess ``[S, 6]``: the measured start position, and the velocity (body) from its first two
     measured positions, differenced, rotated into the body frame (the fit refines both; the log's EKF velocity is
-    not used, README "System identification": on ArduSub SITL it drifts by 0.05-0.15 m/s while its position stays
+    not used, docs/ardusub.md, "Dive logs (what `deploy/ardulog.py` and `torchsub fit` rely on)":
+    on ArduSub SITL it drifts by up to 0.15 m/s while its position stays
     within centimetres)."""
     v_ned = (y[:, 1, 0:3] - x0[:, 0:3]) / (2 * dt)
     return torch.cat((x0[:, 0:3], quat_rotate_inverse(x0[:, 3:7], v_ned)), -1)

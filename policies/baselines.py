@@ -158,7 +158,7 @@ class PipelineSupervisorCore(nn.Module):
     forward stick ``u_max cos α`` (no surge while it points more than 90° off), lateral stick
     ``K_y e_dist`` towards the pipe's centre line (``e_dist = (x1 + x2)/2``), throttle ``−K_z dz``
     (throttle + climbs). Out of view it centres the sticks (the env's search flies then). Gains tuned
-    here on the random tracks in ALT_HOLD (README "Pipeline following on the BlueROV2"):
+    here on the random tracks in ALT_HOLD (docs/results/pipeline.md, "Trained"):
     ``K_ψ = 1.5, u_max = 0.5, K_y = 0.8, K_z = 1.0``.
     """
 

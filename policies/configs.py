@@ -3,7 +3,7 @@
 One :class:`TrainConfig` holds everything a run needs; it is written resolved
 to ``<run>/config.json`` and read back by ``eval``, ``plot`` and ``--resume``.
 Every algorithm has its own config with defaults tuned on the waypoint task
-(see the README for the figures they produce); only the chosen one is used.
+(see docs/reproductions/report.md, "Training on the waypoint task", for the figures they produce); only the chosen one is used.
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ __all__ = [
 ]
 
 ALGOS = ("ppo", "a2c", "sac", "td3", "ddpg")
-#: default frame budget per algorithm (what the README's figures used)
+#: default frame budget per algorithm (what the figures of docs/reproductions/report.md, "Training on the waypoint task", used)
 DEFAULT_FRAMES = {"ppo": 1_000_000, "a2c": 5_000_000, "sac": 1_000_000, "td3": 1_000_000, "ddpg": 1_000_000}
 #: default vehicles per batch: on-policy methods want wide batches, the replay-buffer ones many updates per frame
-#: (README "Off-policy learning": SAC at 1024 envs and 4 steps per env made 2 k updates per 1 M frames, and 0.1 %)
+#: (docs/results/waypoint.md, "Off-policy learning": SAC at 1024 envs and 4 steps per env made 2 k updates per 1 M frames, and 0.1 %)
 DEFAULT_NUM_ENVS = {"ppo": 1024, "a2c": 1024, "sac": 256, "td3": 256, "ddpg": 256}
 #: frames between checkpoints by default (TrainConfig.checkpoint_every)
 CHECKPOINT_FRAMES = 163_840
@@ -221,7 +221,7 @@ class A2CConfig(OnPolicyConfig):
 class OffPolicyConfig:
     """Settings shared by the replay-buffer algorithms.
 
-    Measured on the 4-DOF ``report_code`` waypoint task (README "Off-policy learning"; ``benchmarks/train_sweep.py``
+    Measured on the 4-DOF ``report_code`` waypoint task (docs/results/waypoint.md, "Off-policy learning"; ``benchmarks/train_sweep.py``
     sweeps them): the update count, not the frame count, limits these methods here, and one-step targets
     carry the +1000 success bonus back one decision per target-network time constant (1/τ = 200 updates).
     The former defaults (1024 envs × 4 steps, 8 updates per batch, one-step TD) made 2 k updates in 1 M frames
@@ -276,7 +276,7 @@ class TD3Config(DDPGConfig):
     """the smoothing noise is clipped to ±this"""
     loss_function: Optional[Literal["l2", "smooth_l1"]] = "l2"
     """critic loss: l2 (as DDPGLoss), not TD3Loss's smooth_l1, whose gradient stops growing past a TD error of 1
-    (measured, README "Off-policy learning": 23.2 % with smooth_l1, 100 % with l2 at 1 M frames)"""
+    (measured, docs/results/waypoint.md, "Off-policy learning": 23.2 % with smooth_l1, 100 % with l2 at 1 M frames)"""
 
 
 @dataclass(frozen=True)

@@ -169,7 +169,7 @@ READING_CHOICES = {
 }
 
 
-#: the reading ``torchsub paper`` runs by default (README "Pipeline following: the paper": why this one)
+#: the reading ``torchsub paper`` runs by default (docs/reproductions/paper.md, "What the paper's results depend on": why this one)
 DEFAULT_READING = Reading()
 
 #: choices the text leaves open that are not ablated (fixed in every reading)

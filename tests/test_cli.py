@@ -71,7 +71,7 @@ def test_rollout_on_the_heavy_6dof_frame():
     torch.manual_seed(0)
     ref = episode_metrics(run_episodes(env, make_controller("report_pid", env)))
     assert out["success_rate"] == ref["success_rate"] and out["mean_length"] == ref["mean_length"]
-    assert out["success_rate"] >= 0.9  # the PID's 99.8 % on 1000 episodes (README); 20 episodes of that
+    assert out["success_rate"] >= 0.9  # the PID's 99.7 % on 1000 episodes (docs/reproductions/report.md, "The report's PID baseline"); 20 episodes of that
 
 
 def test_bad_values_give_one_clear_line():

@@ -555,9 +555,9 @@ def test_goals_are_offsets_from_the_start_with_hold_and_timeout(exported, tmp_pa
 
 
 def test_neutral_input_precedes_arming_so_the_pilot_failsafe_cannot_disarm_a_late_connected_vehicle(exported):
-    """The README's square once failed: the test vehicle booted ~3 s before the runner armed it, ArduSub's
+    """The square of docs/results/deployment.md ("Deployment of the main job's policy") once failed: the test vehicle booted ~3 s before the runner armed it, ArduSub's
     pilot-input failsafe (FS_PILOT_TIMEOUT from boot) fired just after the arming, and the runner flew a disarmed
-    vehicle for 140 s. Now neutral input reaches the vehicle before the arm command, and a vehicle that disarms
+    vehicle for 140 s (a figure not recorded in the docs). Now neutral input reaches the vehicle before the arm command, and a vehicle that disarms
     itself in flight ends the flight with a warning naming its message."""
     _, out, _ = exported
     with LoopbackVehicle(model="bluerov2_4dof", model_options={"disturbance": False},
@@ -742,7 +742,9 @@ def test_validation_goals_follow_the_usbl_preset_within_their_box():
     assert g[:, :2].abs().max() <= 8.0 and g[:, 2].abs().max() <= 1.2
     turn = torch.remainder(g[1:, 3] - g[:-1, 3] + math.pi, 2 * math.pi) - math.pi
     assert turn.abs().max() > 2.5  # heading changes up to ±π, as the preset's random start and goal headings
-    # the report_code chain (the README's earlier sitl-nav and sitl-validate figures) is the one from before the options
+    # the report_code chain (the earlier sitl-nav and sitl-validate figures: docs/results/navigation.md,
+    # "The navigation filter on the vehicle"; docs/results/deployment.md, "Sim versus the real firmware") is the one
+    # from before the options
     assert validation_goals(3, 0) == [(-0.6428, -0.2978, 0.1627, -1.0649), (-0.7308, -0.9804, -0.3298, 0.2853),
                                       (-0.161, -1.5597, 0.0237, -0.8497)]
     for bad in (dict(depth_change=(0.5, 1.0)), dict(depth_change=(-2.0, 2.0)), dict(min_distance=6.0)):

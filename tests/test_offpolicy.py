@@ -104,7 +104,7 @@ def test_offpolicy_defaults_resolve_and_bad_values_are_refused():
 @pytest.mark.slow
 def test_sac_defaults_learn_the_report_code_task(tmp_path):
     # The shipped SAC defaults (256 envs, 1 step each, 4 updates of 256, 5-step returns), seed 0. Measured
-    # curves (README "Off-policy learning", --eval-every 32000 on 256 fixed goals): seed 0 evaluates at
+    # curves (docs/results/waypoint.md, "Off-policy learning", --eval-every 32000 on 256 fixed goals): seed 0 evaluates at
     # 100 % from 384 k frames on, seed 1 from 352 k; before that both pass through 10-90 %. 448 k leaves a
     # margin past the transition; the old defaults gave 0.1 % at 1 M frames, so this fails if they return.
     m = train(TrainConfig(algo="sac", frames=448_000, eval_episodes=500, seed=0), tmp_path / "sac", progress=False)

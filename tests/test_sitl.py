@@ -307,7 +307,7 @@ def test_fit_from_ardusub_own_dataflash_log(tmp_path):
     merged = read_log(f"{dive['log']}+{dive['tlog']}")
     assert merged.counts["outputs_match_RCOU"] >= 0.9 and merged.counts["outputs_interval_s"] <= 0.025
     assert float(merged.valid.double().mean()) > 0.95 and abs(merged.duration_s - log.duration_s) < 0.5
-    # at the leads the full dives' scans chose (README "System identification on ArduSub SITL")
+    # at the leads the full dives' scans chose (docs/results/system-identification.md, "The set-up and the fit")
     # the prior whose unfitted values (mass, volume, inertia, CoB, C_A whole) are the truth's: von Benzon's set
     res = fit_logs([f"{dive['log']}+{dive['tlog']}"], out=tmp_path / "fit.json", leads=(-0.003,), accel_leads=(0.025,),
                    iters=60, blocks=0, prior="von_benzon_2022", progress=False)
@@ -415,7 +415,8 @@ def test_the_navigation_filter_flies_on_the_firmware_within_its_usbl_error(tmp_p
     on the runner's navigation filter (ArduSub's IMU, pressure and attitude, USBL fixes over UDP from the bridge's
     truth), each 2-5 m goal for its whole 15 s episode: the filter stays within its USBL's error (measured over
     5 min: 0.66 m RMS against the raw fixes' 0.82 m without their jumps), rejects the jumps, never
-    re-initialises, and the goals are reached on the truth (measured: 19 of 19 in 5 min, README)."""
+    re-initialises, and the goals are reached on the truth (measured: 20 of 20 in 5 min, docs/results/navigation.md,
+    "A waypoint policy on its own navigation")."""
     from torchsub.deploy.export import export_run
     from torchsub.deploy.validate import plot_nav_validation, sitl_nav
     from torchsub.policies.configs import EnvConfig, TrainConfig
@@ -443,7 +444,7 @@ def test_the_navigation_filter_flies_on_the_firmware_within_its_usbl_error(tmp_p
 @needs_sitl
 def test_a_pipeline_policy_follows_the_pipe_on_the_firmware_on_its_camera(tmp_path):
     """A Heavy ALT_HOLD pipeline_rov policy (seed 2, 5 M frames, about 150 s; training is deterministic here, and 2
-    of 4 seeds learn the task within 5 M frames, README), exported and flown along the ``analysis`` pipeline on SITL
+    of 4 seeds learn the task within 5 M frames, docs/results/pipeline.md, "Trained"), exported and flown along the ``analysis`` pipeline on SITL
     on camera frames rendered from the bridge's truth and sent over UDP: it reaches the pipe's end as in the sim, the
     detector sees the pipe in at least 95 % of the decisions, and the cross-track RMS on the truth is within 25 % of
     the same policy's in the sim (measured on the validation pipelines: +5 % and +6 %)."""

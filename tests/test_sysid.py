@@ -336,8 +336,8 @@ def test_fit_recovers_the_6dof_vehicle_from_its_motion():
 
 def test_each_segment_s_start_position_is_fitted_against_its_measurement():
     """A segment's start position and velocity are variables of the fit: a start sample that is off (ArduSub SITL's
-    EKF position is quantised to the GPS's 1.1 cm grid and at times held, README "System identification on ArduSub
-    SITL") costs its own residual, and does not move the segment's whole predicted path."""
+    EKF position is quantised to the GPS's 1.1 cm grid and at times held, docs/results/system-identification.md,
+    "The set-up and the fit") costs its own residual, and does not move the segment's whole predicted path."""
     model = envs.make_model("bluerov2_6dof", frame="vectored_6dof", action_mode="thrusters")
     pilot = envs.make_model("bluerov2_6dof", frame="vectored_6dof")
     params = pilot.default_params([1], dtype=torch.float64)

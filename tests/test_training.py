@@ -49,7 +49,7 @@ def test_train_eval_plot_end_to_end(tmp_path, algo):
 @pytest.mark.slow
 def test_ppo_learns_the_report_code_task_on_a_small_budget(ppo_run):
     _, m = ppo_run  # 400 k frames, 512 envs, seed 0 (tests/conftest.py)
-    assert m["success_rate"] >= 0.9, m  # 1.0 at 1 M frames (README); 400 k is enough for 90 %
+    assert m["success_rate"] >= 0.9, m  # 100 % at the default 655 k frames (docs/reproductions/report.md, "Training on the waypoint task"); 400 k is enough for 90 %
     assert m["mean_length"] < 30
 
 

@@ -85,7 +85,7 @@ def resolve_max_tilt(model: VehicleModel, max_tilt: float | None) -> float | Non
 
     ``None`` (the tasks' default): :data:`DEFAULT_MAX_TILT` when the model flies an assisted mode
     (``mode="stabilize"``/``"alt_hold"``), off in MANUAL (the report's vehicle had no limit, and the
-    MANUAL figures of the README were made without one). ``math.inf``: off. A limit on a model without
+    MANUAL figures of the docs were made without one, docs/assisted-modes.md). ``math.inf``: off. A limit on a model without
     roll and pitch (the 4-DOF ones) is refused.
     """
     has_tilt = model.has_roll_pitch

@@ -31,7 +31,7 @@ Start state and goals (``preset``)
     radius 1 m; goal yaw ~ U(−π/2, π/2); success 0.1 m and 0.2 rad.
     ``usbl``: goals for a vehicle navigating on a USBL-aided filter (this
     package's, ``estimate=True``; on ArduSub SITL it erred 0.66 m RMS, p95
-    1.16 m horizontally and 1 cm in depth, README "The navigation filter on
+    1.16 m horizontally and 1 cm in depth, docs/results/navigation.md, "The navigation filter on
     the vehicle"): start yaw ~ U(−π, π); goal 2–5 m away horizontally
     (uniform distance and azimuth) and U(−1, 1) m in depth; goal yaw
     ~ U(−π, π); success within 1 m (the filter's p90-p95 error, so that a
@@ -74,8 +74,9 @@ Observation latency (``max_obs_lag``, decisions; default 0: off)
     repeated until there are enough): latency randomisation, so that a
     policy survives the estimator and link delays of a real autopilot
     (measured: ArduSub SITL's EKF depth lags the truth by ~0.2 s, and a
-    policy trained without lag, which holds 100 % of goals in the sim with
-    none, holds 1 % with 0.2 s; README "Assisted modes").
+    policy trained without lag, which holds 98 % of goals in the sim with
+    none, holds 0 % with 0.2 s; docs/assisted-modes.md, and the table in
+    docs/results/assisted-modes.md, "Flown on SITL").
 
 Filtered navigation (``estimate=True``)
     The observation is built from a navigation filter's estimate instead of
@@ -144,7 +145,7 @@ PRESETS: dict[str, WaypointPreset] = {
         start_yaw=(-math.pi, math.pi), goal_radius=(2.0, 5.0), goal_in_ball=False, goal_depth=(-1.0, 1.0),
         goal_yaw=(-math.pi, math.pi), success_distance=1.0, success_heading=0.2, max_steps=150,
         reward="report_code", source="this package: the radius from the navigation filter's error on ArduSub SITL "
-                                     "(README \"The navigation filter on the vehicle\")",
+                                     "(docs/results/navigation.md, \"The navigation filter on the vehicle\")",
     ),
 }
 
@@ -217,11 +218,11 @@ def _env_options(cfg) -> dict:
     # against 13 s for the fallbacks (32 steps, 4 epochs, γ 0.99, 1 M frames); A2C's γ 0.98 as PPO's.
     # Not for the 6-DOF models: a standard-frame policy trained with them reached 100 % from rest but
     # tumbled on chained goals (5 % on ArduSub SITL's 20-goal validation, against 100 % with the fallbacks)
-    # SAC's 640 k frames: 100 % from 384 k on (seed 0), README "Off-policy learning"
+    # SAC's 640 k frames: 100 % from 384 k on (seed 0), docs/results/waypoint.md, "Off-policy learning"
     train_defaults={"bluerov2_4dof": {"frames": {"ppo": 655_360, "sac": 640_000},
                                       "ppo": {"gamma": 0.98, "steps_per_env": 16, "epochs": 2},
                                       "a2c": {"gamma": 0.98}},
-                    # the report preset's heading (0.1 rad) takes longer: README "Time-optimal waypoints"
+                    # the report preset's heading (0.1 rad) takes longer: docs/reproductions/report.md, "The `report` preset at its default budget"
                     ("bluerov2_4dof", "report"): {"frames": {"ppo": 2_097_152}, "ppo": {"epochs": 4}}})
 class WaypointEnv(TaskEnv):
     """Batched waypoint task (full description in the module docstring).

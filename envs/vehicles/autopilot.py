@@ -57,8 +57,8 @@ Differences from the firmware, and why
     * Euler-angle errors instead of the quaternion thrust-vector/heading
       split (identical at small tilt; the tasks stop at 20-30° of tilt).
     * The loop runs at ``rate_hz`` (default 40 Hz, not 400 Hz) with one
-      physics step per tick: chosen by measurement against SITL (README,
-      "Assisted modes": 40 Hz matched it as closely as 400 Hz, at a tenth of
+      physics step per tick: chosen by measurement against SITL (docs/results/assisted-modes.md,
+      "The layer against ArduSub": 40 Hz matched it as closely as 400 Hz, at a tenth of
       the cost); the filters' coefficients follow the tick length.
     * Not modelled: the surface and bottom detectors (the tasks have no free
       surface or sea floor), SET_ATTITUDE_TARGET, battery limits.

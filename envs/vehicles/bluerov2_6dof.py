@@ -35,8 +35,8 @@ the four sticks forward, lateral, throttle, yaw on both frames (roll and
 pitch held level), the controller ticks at ``autopilot_hz`` (default 40 Hz)
 inside each control period with one semi-implicit Euler step of the
 physics per tick (velocities, then the pose with the new velocities; the
-firmware's 400 Hz with RK4 matched SITL no better, README "Assisted
-modes"), and its memory (:data:`~torchsub.envs.vehicles.autopilot.STATE_NAMES`) is
+firmware's 400 Hz with RK4 matched SITL no better, docs/results/assisted-modes.md,
+"The layer against ArduSub"), and its memory (:data:`~torchsub.envs.vehicles.autopilot.STATE_NAMES`) is
 carried after the 13 physical states (``state_dim`` 13 + 27).
 
 Integration: classical RK4, ``substeps`` steps per control period ``dt``
@@ -579,7 +579,7 @@ class BlueROV2_6DOF(VehicleModel):
             axes, mem = ap.tick(cfg, gains, mem, sticks, euler, phys[10:13], phys[2], vz)
             tau = _shift_height((allocation @ curve(mix_rows(axes, frame, motor_matrix))) * scale, pre["dz"][0])  # [6, B]
             # semi-implicit Euler: the velocities first, then the pose with the new velocities (one force
-            # evaluation per tick; at 40 Hz as close to SITL as RK4 at 400 Hz, README "Assisted modes")
+            # evaluation per tick; at 40 Hz as close to SITL as RK4 at 400 Hz, docs/results/assisted-modes.md, "The layer against ArduSub")
             nu = torch.add(phys[7:13], f(phys, tau, pre)[7:13], alpha=h)
             q = phys[3:7]
             phys = torch.cat((torch.add(phys[0:3], quat_rotate(q, nu[0:3], dim=0), alpha=h),
