@@ -17,6 +17,7 @@ exclude_docs: |
   hooks/
   requirements.txt
   pictures.py
+  run_blocks.py
 
 # figures from benchmarks/results/*.json: {{ result NAME KEY ... }} (docs/hooks/results.py)
 hooks:

@@ -51,3 +51,31 @@ def test_the_task_pages_pictures_exist():
     for page in sorted((ROOT / "docs" / "envs").glob("*.md")):
         for image in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", page.read_text()):
             assert (page.parent / image).is_file(), (page.name, image)
+
+
+def _blocks_module():
+    import sys
+
+    spec = importlib.util.spec_from_file_location("run_blocks", ROOT / "docs" / "run_blocks.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["run_blocks"] = mod  # its dataclass looks itself up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_docs_code_block_runs_in_ci_or_says_why_not(tmp_path):
+    # docs/run_blocks.py (run by .ci/run) executes them; here: each block's directive parses and applies
+    mod = _blocks_module()
+    blocks = mod.all_blocks()
+    assert len(blocks) >= 20
+    runs = [b for b in blocks if b.skip is None]
+    assert len(runs) >= len(blocks) // 2  # most of them run
+    assert all(b.skip.strip() for b in blocks if b.skip is not None)
+    # a directive that does not apply is an error, not a silent no-op
+    page = tmp_path / "p.md"
+    page.write_text("<!-- ci: 1_000 -> 10 -->\n```bash\necho 5\n```\n")
+    with pytest.raises(ValueError, match="does not apply"):
+        mod.blocks(page)
+    page.write_text("<!-- ci: 5 -> 6 -->\n```bash\necho 5\n```\n<!-- ci: skip: needs a vehicle -->\n```python\nx = 1\n```\n")
+    (a, b) = mod.blocks(page)
+    assert a.code == "echo 6\n" and a.skip is None and b.skip == "needs a vehicle"
