@@ -19,3 +19,33 @@ def ppo_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("ppo") / "run"
     cfg = TrainConfig(algo="ppo", frames=400_000, num_envs=512, eval_episodes=500, seed=0, env=EnvConfig(preset="report_code"))
     return run, train(cfg, run, progress=False)
+
+
+class CliResult:
+    """What ``torchsub ARGS`` returned: ``returncode``, ``stdout``, ``stderr`` (as subprocess.CompletedProcess)."""
+
+    def __init__(self, returncode: int, stdout: str, stderr: str):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+@pytest.fixture
+def cli_in_process():
+    """``torchsub ARGS`` through ``torchsub.cli.main`` in this process: the same parsing and the same one-line errors
+    (exit 2) without a new interpreter's 3-4 s of imports per call, for the tests that check many bad values. The
+    console script itself is run as a user runs it by tests/test_cli.py and the end-to-end training tests."""
+    import contextlib
+    import io
+
+    from torchsub.cli import main
+
+    def run(*args) -> CliResult:
+        out, err, code = io.StringIO(), io.StringIO(), 0
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                main([str(a) for a in args])
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        torch.set_num_threads(1)  # what a command set stays with the command
+        return CliResult(code, out.getvalue(), err.getvalue())
+
+    return run

@@ -38,10 +38,10 @@ def test_the_command_line_has_eleven_commands_and_two_groups():
     assert proc.returncode == 2 and "--frames must be >= 1" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_an_unknown_task_or_another_task_s_option_is_one_line_naming_the_valid_ones(tmp_path):
-    proc = run("train", "nope", "--out", str(tmp_path / "r"), check=False)
+def test_an_unknown_task_or_another_task_s_option_is_one_line_naming_the_valid_ones(tmp_path, cli_in_process):
+    proc = cli_in_process("train", "nope", "--out", str(tmp_path / "r"))
     assert proc.returncode == 2 and "hydrobatics" in proc.stderr and "waypoint" in proc.stderr
-    proc = run("train", "waypoint", "--shapes", "line", "--out", str(tmp_path / "r"), check=False)
+    proc = cli_in_process("train", "waypoint", "--shapes", "line", "--out", str(tmp_path / "r"))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     (line,) = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert "--shapes applies to the tracking task only" in line and "--preset, --reward" in line
@@ -74,12 +74,12 @@ def test_rollout_on_the_heavy_6dof_frame():
     assert out["success_rate"] >= 0.9  # the PID's 99.7 % on 1000 episodes (docs/reproductions/report.md, "The report's PID baseline"); 20 episodes of that
 
 
-def test_bad_values_give_one_clear_line():
-    proc = run("rollout", "--episodes", "0", check=False)
+def test_bad_values_give_one_clear_line(cli_in_process):
+    proc = cli_in_process("rollout", "--episodes", "0")
     assert proc.returncode == 2 and "--episodes must be >= 1, got 0" in proc.stderr and "Traceback" not in proc.stderr
-    proc = run("rollout", "--preset", "easy", check=False)
+    proc = cli_in_process("rollout", "--preset", "easy")
     assert proc.returncode != 0 and "easy" in proc.stderr and "Traceback" not in proc.stderr
-    proc = run("rollout", "--threads", "0", check=False)
+    proc = cli_in_process("rollout", "--threads", "0")
     assert proc.returncode == 2 and "--threads" in proc.stderr
-    proc = run("rollout", "--frame", "vectored_6dof", check=False)  # 4-DOF model: the option would be lost
+    proc = cli_in_process("rollout", "--frame", "vectored_6dof")  # 4-DOF model: the option would be lost
     assert proc.returncode == 2 and "--frame applies to bluerov2_6dof only" in proc.stderr

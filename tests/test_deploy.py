@@ -482,24 +482,22 @@ def test_fly_refuses_what_a_flight_does_not_take(tmp_path, exported):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")
-def test_deploy_cli_errors_are_one_line(tmp_path, exported):
+def test_deploy_cli_errors_are_one_line(tmp_path, exported, cli_in_process):
     _, out, _ = exported
-    proc = subprocess.run([EXE, "fly", str(out)], capture_output=True, text=True, timeout=120)
+    proc = cli_in_process("fly", str(out))
     assert proc.returncode == 2 and "no goals: pass one of --goal" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([EXE, "fly", str(out), "--trajectory", "square", "--goal", "1", "0", "0", "0"],
-                          capture_output=True, text=True, timeout=120)
+    proc = cli_in_process("fly", str(out), "--trajectory", "square", "--goal", "1", "0", "0", "0")
     assert proc.returncode == 2 and "give one of --goal" in proc.stderr
-    proc = subprocess.run([EXE, "fly", str(out), "--shapes", "line"], capture_output=True, text=True, timeout=120)
+    proc = cli_in_process("fly", str(out), "--shapes", "line")
     assert proc.returncode == 2 and "--shapes applies to tracking flights, not to the waypoint flight" in proc.stderr
     assert "Traceback" not in proc.stderr
-    proc = subprocess.run([EXE, "fly", str(out), "--goal", "1", "0", "0", "0", "--instance", "3"], capture_output=True, text=True, timeout=120)
+    proc = cli_in_process("fly", str(out), "--goal", "1", "0", "0", "0", "--instance", "3")
     assert proc.returncode == 2 and "--instance applies to --target sitl" in proc.stderr
-    proc = subprocess.run([EXE, "fly", "steps"], capture_output=True, text=True, timeout=120)
+    proc = cli_in_process("fly", "steps")
     assert proc.returncode == 2 and "steps flies on --target sitl only" in proc.stderr
-    proc = subprocess.run([EXE, "fly", str(tmp_path / "none.pt"), "--goal", "1", "0", "0", "0"], capture_output=True, text=True, timeout=120)
+    proc = cli_in_process("fly", str(tmp_path / "none.pt"), "--goal", "1", "0", "0", "0")
     assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([EXE, "export", str(tmp_path / "norun"), "--out", str(tmp_path / "p.pt")], capture_output=True, text=True, timeout=120)
+    proc = cli_in_process("export", str(tmp_path / "norun"), "--out", str(tmp_path / "p.pt"))
     assert proc.returncode == 2 and "does not exist" in proc.stderr
 
 

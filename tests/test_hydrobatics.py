@@ -166,7 +166,7 @@ def test_hydrobatics_bad_input():
             EnvConfig(**kw).make(2, 0)
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 def test_ppo_learns_the_barrel_roll_on_a_small_budget(tmp_path):
     """TorchRL PPO through the training loop, 1 M frames (about 30 s): rolls both ways, ends level, holds position.
     Then the CLI's eval (per-manoeuvre figures, the PD on the same episodes) and plot."""

@@ -101,7 +101,7 @@ def test_offpolicy_defaults_resolve_and_bad_values_are_refused():
     assert (report.ppo.gamma, report.ppo.steps_per_env) == (code.ppo.gamma, code.ppo.steps_per_env) == (0.98, 16)
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 def test_sac_defaults_learn_the_report_code_task(tmp_path):
     # The shipped SAC defaults (256 envs, 1 step each, 4 updates of 256, 5-step returns), seed 0. Measured
     # curves (docs/results/waypoint.md, "Off-policy learning", --eval-every 32000 on 256 fixed goals): seed 0 evaluates at

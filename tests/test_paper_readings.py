@@ -214,7 +214,7 @@ def test_table_markdown_has_one_row_per_reading():
     assert md.count("\n") == 4 and "| camera=1.9 | yes | yes (yes) |" in md
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 @pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")
 def test_paper_ablate_command_writes_the_table(tmp_path):
     out = tmp_path / "ablate"

@@ -214,7 +214,7 @@ def test_sarsa_greedy_scan_and_update():
     assert float(td["delta"]) == pytest.approx(0.8 * q_next - q_sa)
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 def test_small_budget_cacla_run_improves_the_return():
     """The first 150 episodes of a 500-episode trial of supervised CACLA (skew 22.5°), 2 repeats (about 26 s)."""
     learners = make_learners(["sup_cacla_skew_22.5"], 2, PaperConfig())
@@ -228,7 +228,7 @@ def test_small_budget_cacla_run_improves_the_return():
             .expand(2, -1))["k"] > 0).all()  # trust in the supervisor grew where the vehicle starts
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 @pytest.mark.skipif(EXE is None, reason="torchsub console script not installed")
 def test_paper_command_writes_table_and_figures(tmp_path):
     out = tmp_path / "paper"

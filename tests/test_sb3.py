@@ -85,7 +85,7 @@ def test_sb3_algorithms_train_on_it_unchanged(algo):
     assert action.shape == (8, 4)
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 def test_sb3_ppo_learns_on_the_batched_env():
     # 200 k steps of SB3's PPO (64 vehicles, n_steps 64, minibatches of 1024, 5 epochs, γ 0.98), ~10 s here.
     # Measured with this script over seeds 0, 1, 2: 64 %, 29 %, 20 % of 500 report_code episodes; the

@@ -62,7 +62,7 @@ def test_the_4dof_disturbance_runs_in_tracking():
     assert torch.isfinite(td["next", "observation"]).all()
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 def test_ppo_learns_to_complete_the_line_on_a_small_budget(tmp_path):
     """TorchRL PPO through the training loop, 500 k frames (about 12 s): the 4-DOF vehicle completes the line."""
     from torchsub.policies.configs import EnvConfig, TrainConfig

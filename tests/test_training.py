@@ -98,13 +98,12 @@ def test_bad_configs_and_missing_runs_are_clear_errors(tmp_path):
 
 
 @pytest.mark.slow
-@needs_cli
-def test_cli_errors_name_the_problem(tmp_path):
-    proc = cli("eval", str(tmp_path / "missing"), check=False)
+def test_cli_errors_name_the_problem(tmp_path, cli_in_process):
+    proc = cli_in_process("eval", str(tmp_path / "missing"))
     assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
-    proc = cli("train", "waypoint", "--out", str(tmp_path / "r"), "--ppo.lr", "-1", check=False)
+    proc = cli_in_process("train", "waypoint", "--out", str(tmp_path / "r"), "--ppo.lr", "-1")
     assert proc.returncode == 2 and "ppo.lr" in proc.stderr
-    proc = cli("train", "waypoint", "--out", str(tmp_path / "r"), "--algo", "dqn", check=False)
+    proc = cli_in_process("train", "waypoint", "--out", str(tmp_path / "r"), "--algo", "dqn")
     assert proc.returncode != 0 and "dqn" in proc.stderr
 
 
