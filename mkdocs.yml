@@ -18,6 +18,7 @@ exclude_docs: |
   requirements.txt
   pictures.py
   run_blocks.py
+  screenshots/
 
 # figures from benchmarks/results/*.json: {{ result NAME KEY ... }} (docs/hooks/results.py)
 hooks:

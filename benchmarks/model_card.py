@@ -2,6 +2,8 @@
 
     python benchmarks/model_card.py --out runs/model_card      # model_card.json + model_card.png, JSON printed
 
+and benchmarks/results/model_card.json, which the docs' model card reads.
+
 For each parameter set (ours, ``torchsub``, and the published ones: von Benzon 2022, Wu 2018, Einarsson &
 Lipenitis 2020; docs/spec.md §D1) on the standard (``vectored``) and Heavy (``vectored_6dof``) frames, from rest,
 level, in still water, float64, one full stick held for ``--seconds`` (default 40 s):
@@ -19,12 +21,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import sys
 from pathlib import Path
 
 import torch
 
 from torchsub.envs.vehicles.bluerov2_6dof import DEFAULT_PARAMETERS, PARAMETER_SETS, PUBLISHED_SETS, BlueROV2_6DOF
 from torchsub.envs.vehicles.thrusters import THRUST_CURVES
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from results import write_result  # noqa: E402
 
 SETS = (DEFAULT_PARAMETERS, *PUBLISHED_SETS)
 FRAMES = ("vectored", "vectored_6dof")
@@ -35,15 +42,15 @@ KGF = 9.80665  # N per kgf
 
 #: Published figures of the real vehicle, each with its source. ``model`` names the model figure it is held to.
 PUBLISHED = (
-    {"figure": "T200 thrust at full forward command, 16 V (N)", "value": 5.25 * KGF, "model": "thrust_full_N",
+    {"key": "thrust_16v_forward", "figure": "T200 thrust at full forward command, 16 V (N)", "value": 5.25 * KGF, "model": "thrust_full_N",
      "source": "Blue Robotics T200 test data: 5.25 kgf forward at 16 V (docs/spec.md §D1)"},
-    {"figure": "T200 thrust at full reverse command, 16 V (N)", "value": 4.07 * KGF, "model": "thrust_full_N",
+    {"key": "thrust_16v_reverse", "figure": "T200 thrust at full reverse command, 16 V (N)", "value": 4.07 * KGF, "model": "thrust_full_N",
      "source": "Blue Robotics T200 test data: 4.07 kgf reverse at 16 V (docs/spec.md §D1)"},
-    {"figure": "T200 thrust at full forward command, 12 V (N)", "value": 3.71 * KGF, "model": "thrust_full_N",
+    {"key": "thrust_12v_forward", "figure": "T200 thrust at full forward command, 12 V (N)", "value": 3.71 * KGF, "model": "thrust_full_N",
      "source": "Blue Robotics T200 test data: 3.71 kgf forward at 12 V (docs/spec.md §D1)"},
-    {"figure": "standard BlueROV2 mass in air, default ballast and battery (kg)", "value": 11.5, "model": "mass_vectored",
+    {"key": "mass_standard", "figure": "standard BlueROV2 mass in air, default ballast and battery (kg)", "value": 11.5, "model": "mass_vectored",
      "source": "Blue Robotics staff, discuss.bluerobotics.com/t/bluerov-heavy-2-technical-details/12667: 11-12 kg"},
-    {"figure": "standard BlueROV2 pitch at full forward, stock trim (deg, upper bound)", "value": 15.0,
+    {"key": "pitch_full_forward_standard", "figure": "standard BlueROV2 pitch at full forward, stock trim (deg, upper bound)", "value": 15.0,
      "model": "pitch_full_forward_manual_vectored",
      "source": "discuss.bluerobotics.com/t/rov2-dives-downward-with-payload-skid-4-enclosure/9877: ~15° at forward "
                "is reported as a fault of an unbalanced payload; the stock vehicle 'moves as expected'"},
@@ -164,6 +171,10 @@ def main() -> None:
         (args.out / "model_card.json").write_text(json.dumps(result, indent=1))
         result["plot"] = str(plot(rows, traces, args.out / "model_card.png"))
     print(json.dumps(result, indent=1))
+    # the docs' tables read these (docs/results/model-card.md): rows by frame and set, published figures by key
+    write_result("model_card", {"seconds": args.seconds,
+                                "sets": {f: {r["parameters"]: r for r in rows if r["frame"] == f} for f in FRAMES},
+                                "published": {g["key"]: g for g in result["published"]}})
 
 
 if __name__ == "__main__":

@@ -37,6 +37,16 @@ def test_a_missing_result_fails_loudly():
         hook.substitute("{{ result no_such_benchmark x }}")
     with pytest.raises(hook.ResultError, match="no figure"):
         hook.substitute("{{ result render_cost ids no-such-id frame_ms }}")
+    with pytest.raises(hook.ResultError, match="does not apply"):
+        hook.substitute("{{ result render_cost ids :.2f }}")  # a table of figures, not a number
+
+
+def test_a_figure_can_carry_its_format():
+    hook = _hook()
+    value = hook.lookup("tracking_speed", ["shapes", "line", "policy", "cross_track_rms_m"])
+    assert hook.substitute("{{ result tracking_speed shapes line policy cross_track_rms_m :.2f }}") == f"{value:.2f}"
+    assert hook.substitute("{{ result tracking_speed shapes line los success_rate :.0% }}") == \
+        f"{hook.lookup('tracking_speed', ['shapes', 'line', 'los', 'success_rate']):.0%}"
 
 
 def test_the_readme_is_short_and_its_links_resolve():

@@ -2,7 +2,8 @@
 
 In a page, ``{{ result NAME KEY KEY ... }}`` is replaced by the value at that
 path in ``benchmarks/results/NAME.json``'s ``figures`` (keys separated by
-spaces, as they appear in the file), and ``{{ result_source NAME }}`` by what
+spaces, as they appear in the file; a last argument ``:SPEC`` formats it with
+Python's format spec, ``:.2f`` or ``:+.0%``), and ``{{ result_source NAME }}`` by what
 produced it: the command, the commit, the date and the machine. A missing file
 or key fails the build (``mkdocs build --strict`` and ``tests/test_docs.py``).
 """
@@ -51,7 +52,14 @@ def substitute(markdown: str) -> str:
         kind, args = match.group(1), match.group(2).split()
         if kind == "result_source":
             return source(args[0])
+        spec = args.pop()[1:] if len(args) > 1 and args[-1].startswith(":") else None
         value = lookup(args[0], args[1:])
+        if spec is not None:
+            try:
+                return format(value, spec)
+            except (TypeError, ValueError) as exc:
+                raise ResultError(f"{args[0]}.json {' '.join(args[1:])!r}: format {spec!r} does not apply to "
+                                  f"{value!r} ({exc})") from None
         return f"{value:g}" if isinstance(value, float) else str(value)
 
     return PATTERN.sub(one, markdown)
