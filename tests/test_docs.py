@@ -89,3 +89,52 @@ def test_every_docs_code_block_runs_in_ci_or_says_why_not(tmp_path):
     page.write_text("<!-- ci: 5 -> 6 -->\n```bash\necho 5\n```\n<!-- ci: skip: needs a vehicle -->\n```python\nx = 1\n```\n")
     (a, b) = mod.blocks(page)
     assert a.code == "echo 6\n" and a.skip is None and b.skip == "needs a vehicle"
+
+
+def _tables(text: str):
+    """``(line index of the header, rows)`` of each Markdown table in ``text``."""
+    lines, i = text.splitlines(), 0
+    while i < len(lines):
+        if lines[i].startswith("|") and i + 1 < len(lines) and lines[i + 1].startswith("|---"):
+            j = i + 2
+            while j < len(lines) and lines[j].startswith("|"):
+                j += 1
+            yield i, lines[i:j]
+            i = j
+        else:
+            i += 1
+
+
+def _typed_figures(rows: list[str]) -> list[str]:
+    """Cells (past the first column, which names the row) that hold a figure not read from a result file."""
+    hook, code, figure = re.compile(r"\{\{.*?\}\}"), re.compile(r"`[^`]*`"), re.compile(r"\d+\.\d+|\d+\s*%|\d+\s*°")
+    cells = [c for row in rows[2:] for c in re.split(r"(?<!\\)\|", row)[1:-1][1:]]
+    return [c.strip() for c in cells if figure.search(code.sub("", hook.sub("", c)))]
+
+
+def test_every_results_table_reads_its_figures_from_a_result_file_or_is_marked_typed():
+    # a table on a results page whose figures are typed says so (<!-- typed: ... -->, invisible), so a new typed table
+    # fails here; the marked ones are what is left to turn into benchmarks/results files (issue 37)
+    data, typed = [], []
+    for page in sorted((ROOT / "docs" / "results").glob("*.md")):
+        lines = page.read_text().splitlines()
+        for start, rows in _tables(page.read_text()):
+            k = start - 1
+            while k >= 0 and not lines[k].strip():
+                k -= 1
+            marked = k >= 0 and lines[k].startswith("<!-- typed:")
+            cells = _typed_figures(rows)
+            if cells:
+                assert marked, f"{page.name}:{start + 1}: typed figures {cells[:3]} with no result file and no marker"
+                typed.append((page.name, start + 1))
+            elif any("{{ result" in r for r in rows):
+                assert not marked, f"{page.name}:{start + 1}: marked typed, but every figure is read from a file"
+                data.append((page.name, start + 1))
+    assert len(data) >= 5, data  # the model card (2), the classic trackers, tracking at matched speed, render cost
+    print(f"results tables: {len(data)} read from result files, {len(typed)} typed (marked)")
+
+
+def test_the_typed_table_check_sees_a_typed_figure():
+    rows = ["| a | b | c |", "|---|---|---|", "| 4-DOF | {{ result x y }} | 0.5 m |", "| line | `--size 2` | ok |"]
+    assert _typed_figures(rows) == ["0.5 m"]
+    assert _typed_figures(rows[:3][:2] + ["| 4-DOF | {{ result x y :.2f }} | 12 |"]) == []
