@@ -1,9 +1,10 @@
-"""Env steps per second with random actions; prints one JSON object.
+"""Env steps per second with random actions; prints one JSON object and writes benchmarks/results/env_throughput.json.
 
     python benchmarks/env_throughput.py [--threads 1] [--batch-sizes 1 256 4096 65536] [--seconds 2] [--repeats 5] [--compile]
 
 For each model and batch size three figures (vehicle-steps per second), each
-the median of ``--repeats`` measurements (``*_runs`` lists them all):
+the median of ``--repeats`` measurements (``*_runs`` lists them all, ``*_range``
+gives their smallest and largest):
 
 * ``physics``: the pure batched step function alone (``model.step``).
 * ``env_step``: ``WaypointEnv.step`` through TorchRL's ``EnvBase`` (specs,
@@ -33,8 +34,14 @@ import platform
 import statistics
 import time
 
+import os
+import sys
+
 import numpy as np
 import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from results import write_result  # noqa: E402
 
 
 def _rate(fn, batch: int, seconds: float, repeats: int = 1, min_iters: int = 3) -> list[float]:
@@ -141,6 +148,7 @@ def bench_model(model_name: str, batch: int, seconds: float, repeats: int, compi
     out[f"env_auto_reset{'_compiled' if compiled else ''}_runs"] = _rate(auto_reset, batch, seconds, repeats)
     for k in [k for k in out if k.endswith("_runs")]:
         out[k[:-5]] = _median(out[k])
+        out[k[:-5] + "_range"] = [round(min(out[k])), round(max(out[k]))]
         out[k] = [round(x) for x in out[k]]
     if compiled:
         out["auto_reset_vs_physics_compiled"] = round(out["env_auto_reset_compiled"] / out["physics_compiled"], 3)
@@ -184,6 +192,7 @@ def main() -> None:
         for name, rows in result["models"].items()
     }
     print(json.dumps(result, indent=2))
+    write_result("env_throughput", result)  # benchmarks/results/env_throughput.json, which docs/results/throughput.md reads
 
 
 if __name__ == "__main__":

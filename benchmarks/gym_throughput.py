@@ -1,5 +1,7 @@
 """Gymnasium and SB3 env steps per second (vehicle-steps, random actions); prints one JSON object.
 
+Also writes benchmarks/results/gym_throughput.json, which docs/results/throughput.md reads.
+
     python benchmarks/gym_throughput.py [--seconds 1] [--repeats 5] [--threads 1] [--no-compile]
 
 Each figure is the median of ``--repeats`` measurements of ``--seconds``
@@ -37,6 +39,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from env_throughput import _median, _rate, report_style_loop  # noqa: E402
+from results import write_result  # noqa: E402
 
 IDS = {"4dof": "torchsub/Waypoint-BlueROV2-4DOF-v0", "6dof_heavy": "torchsub/Waypoint-BlueROV2Heavy-6DOF-v0"}
 
@@ -136,6 +139,7 @@ def main(argv=None) -> dict:
         out["sb3"]["dummy_vec_env_16"] = bench_sb3(IDS["4dof"], 16, args.seconds, args.repeats, dummy=True)
     out["report_style_loop"] = _median([report_style_loop(args.seconds) for _ in range(args.repeats)])
     print(json.dumps(out))
+    write_result("gym_throughput", out, ["benchmarks/gym_throughput.py", *(sys.argv[1:] if argv is None else argv)])
     return out
 
 

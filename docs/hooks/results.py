@@ -2,8 +2,9 @@
 
 In a page, ``{{ result NAME KEY KEY ... }}`` is replaced by the value at that
 path in ``benchmarks/results/NAME.json``'s ``figures`` (keys separated by
-spaces, as they appear in the file; a last argument ``:SPEC`` formats it with
-Python's format spec, ``:.2f`` or ``:+.0%``), and ``{{ result_source NAME }}`` by what
+spaces, as they appear in the file, or a list's index; a last argument ``:SPEC``
+formats it with Python's format spec, ``:.2f`` or ``:+.0%``, or ``:si`` as a
+rate, ``1.92 M``), and ``{{ result_source NAME }}`` by what
 produced it: the command, the commit, the date and the machine. A missing file
 or key fails the build (``mkdocs build --strict`` and ``tests/test_docs.py``).
 """
@@ -32,10 +33,23 @@ def load(name: str) -> dict:
 def lookup(name: str, keys: list[str]):
     value = load(name)["figures"]
     for k in keys:
-        if not isinstance(value, dict) or k not in value:
+        if isinstance(value, list) and k.lstrip("-").isdigit() and -len(value) <= int(k) < len(value):
+            value = value[int(k)]  # a list's item by its index (a benchmark's repeats)
+        elif isinstance(value, dict) and k in value:
+            value = value[k]
+        else:
             raise ResultError(f"{name}.json has no figure {' '.join(keys)!r} (stopped at {k!r})")
-        value = value[k]
     return value
+
+
+def si(value: float) -> str:
+    """A rate as the docs write it: 409, 10.6 k, 1.92 M."""
+    v = float(value)
+    if abs(v) >= 1e6:
+        return f"{v / 1e6:.2f} M"
+    if abs(v) >= 1e3:
+        return f"{v / 1e3:.3g} k"
+    return f"{v:.0f}"
 
 
 def source(name: str) -> str:
@@ -56,7 +70,7 @@ def substitute(markdown: str) -> str:
         value = lookup(args[0], args[1:])
         if spec is not None:
             try:
-                return format(value, spec)
+                return si(value) if spec == "si" else format(value, spec)
             except (TypeError, ValueError) as exc:
                 raise ResultError(f"{args[0]}.json {' '.join(args[1:])!r}: format {spec!r} does not apply to "
                                   f"{value!r} ({exc})") from None
