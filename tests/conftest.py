@@ -21,13 +21,6 @@ def ppo_run(tmp_path_factory):
     return run, train(cfg, run, progress=False)
 
 
-class CliResult:
-    """What ``torchsub ARGS`` returned: ``returncode``, ``stdout``, ``stderr`` (as subprocess.CompletedProcess)."""
-
-    def __init__(self, returncode: int, stdout: str, stderr: str):
-        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
-
-
 @pytest.fixture
 def cli_in_process():
     """``torchsub ARGS`` through ``torchsub.cli.main`` in this process: the same parsing and the same one-line errors
@@ -35,10 +28,11 @@ def cli_in_process():
     console script itself is run as a user runs it by tests/test_cli.py and the end-to-end training tests."""
     import contextlib
     import io
+    import subprocess
 
     from torchsub.cli import main
 
-    def run(*args) -> CliResult:
+    def run(*args) -> subprocess.CompletedProcess:
         out, err, code = io.StringIO(), io.StringIO(), 0
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             try:
@@ -46,6 +40,6 @@ def cli_in_process():
             except SystemExit as exc:
                 code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
         torch.set_num_threads(1)  # what a command set stays with the command
-        return CliResult(code, out.getvalue(), err.getvalue())
+        return subprocess.CompletedProcess(["torchsub", *map(str, args)], code, out.getvalue(), err.getvalue())
 
     return run
